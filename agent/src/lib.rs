@@ -1,0 +1,15 @@
+//! One robot's sequential-DMPC controller.
+//!
+//! * [`controller`]: the pure per-cycle step (`Controller::step(&Observation) -> StepOutput`);
+//! * [`qp`]: the QP as plain data in Clarabel's conic form, solve, residual check, export;
+//! * [`collision`]: the on-demand collision rows in the modes `paper`, `manhattan`, `hyperplane`;
+//! * [`neighbours`]: who counts as a neighbour (ring or proximity);
+//!
+//! The Zenoh node that drives the controller over the network sits apart from the maths.
+
+pub mod collision;
+pub mod controller;
+pub mod neighbours;
+pub mod qp;
+
+pub use controller::{Controller, LocalQp, Neighbour, Observation, StepOutput};

@@ -1,0 +1,253 @@
+//! The local QP as plain data, in Clarabel's standard conic form
+//!
+//! ```text
+//! minimise  ½ zᵀ P z + qᵀ z   subject to   A z + s = b,   s ∈ K = {0}^e × R_+^m
+//! ```
+//!
+//! built row by row through [`QpBuilder`], solved by [`QpProblem::solve`], checked by
+//! [`QpProblem::max_violation`], and exported (DESIGN.md's JSON) by [`QpProblem::export_json`].
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+use serde::Serialize;
+use serde_json::json;
+use std::ops::Range;
+
+/// Where each group of decision variables sits in `z`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct VarLayout {
+    /// `x_t = z[x.start + 3t .. +3]`, `t = 0..=T`.
+    pub x: Range<usize>,
+    /// `u_t = z[u.start + 2t .. +2]`, `t = 0..T`.
+    pub u: Range<usize>,
+    /// The terminal guiding box's slack.
+    pub s_terminal: usize,
+    /// Collision slacks, one per (active neighbour, step `t = 1..=T`).
+    pub s_collision: Range<usize>,
+    /// The paper's Manhattan auxiliaries `a_x, a_y` (mode `paper` only), two per slack.
+    pub aux: Range<usize>,
+    pub n: usize,
+}
+
+/// A QP in standard conic form, with the zero-cone rows first.
+#[derive(Debug, Clone)]
+pub struct QpProblem {
+    pub n: usize,
+    /// Upper-triangular `P` as triplets `(row, col, value)`.
+    pub p: Vec<(usize, usize, f64)>,
+    pub q: Vec<f64>,
+    /// `A` as triplets.
+    pub a: Vec<(usize, usize, f64)>,
+    pub b: Vec<f64>,
+    /// Rows `0..n_eq` are equalities, the rest nonnegative.
+    pub n_eq: usize,
+    pub layout: VarLayout,
+}
+
+/// The solver's outcome, before our own acceptance checks.
+#[derive(Debug, Clone)]
+pub struct QpSolution {
+    pub z: Vec<f64>,
+    pub status: SolverStatus,
+    pub objective: f64,
+    pub iterations: u32,
+}
+
+/// Appends rows to a QP; equalities must all come before inequalities.
+#[derive(Debug)]
+pub struct QpBuilder {
+    qp: QpProblem,
+    rows: usize,
+    in_inequalities: bool,
+}
+
+impl QpBuilder {
+    pub fn new(layout: VarLayout) -> Self {
+        let n = layout.n;
+        QpBuilder {
+            qp: QpProblem { n, p: Vec::new(), q: vec![0.0; n], a: Vec::new(), b: Vec::new(), n_eq: 0, layout },
+            rows: 0,
+            in_inequalities: false,
+        }
+    }
+
+    /// Adds `w * z_i^2` to the objective (diagonal `P` entry `2w`).
+    pub fn quadratic(&mut self, i: usize, w: f64) {
+        if w != 0.0 {
+            self.qp.p.push((i, i, 2.0 * w));
+        }
+    }
+
+    /// Adds `c * z_i` to the objective.
+    pub fn linear(&mut self, i: usize, c: f64) {
+        self.qp.q[i] += c;
+    }
+
+    /// `sum coef_k z_k == rhs`.
+    pub fn equal(&mut self, terms: &[(usize, f64)], rhs: f64) {
+        assert!(!self.in_inequalities, "equalities must precede inequalities");
+        self.row(terms, rhs);
+        self.qp.n_eq += 1;
+    }
+
+    /// `sum coef_k z_k <= rhs`.
+    pub fn at_most(&mut self, terms: &[(usize, f64)], rhs: f64) {
+        self.in_inequalities = true;
+        self.row(terms, rhs);
+    }
+
+    /// `lo <= z_i <= hi` as two rows.
+    pub fn bounds(&mut self, i: usize, lo: f64, hi: f64) {
+        self.at_most(&[(i, -1.0)], -lo);
+        self.at_most(&[(i, 1.0)], hi);
+    }
+
+    fn row(&mut self, terms: &[(usize, f64)], rhs: f64) {
+        for &(col, v) in terms {
+            if v != 0.0 {
+                self.qp.a.push((self.rows, col, v));
+            }
+        }
+        self.qp.b.push(rhs);
+        self.rows += 1;
+    }
+
+    pub fn finish(self) -> QpProblem {
+        self.qp
+    }
+}
+
+fn csc(m: usize, n: usize, triplets: &[(usize, usize, f64)]) -> CscMatrix<f64> {
+    let (i, j, v) = triplets.iter().fold((vec![], vec![], vec![]), |(mut i, mut j, mut v), t| {
+        i.push(t.0);
+        j.push(t.1);
+        v.push(t.2);
+        (i, j, v)
+    });
+    CscMatrix::new_from_triplets(m, n, i, j, v)
+}
+
+impl QpProblem {
+    pub fn m(&self) -> usize {
+        self.b.len()
+    }
+
+    pub fn cones(&self) -> Vec<SupportedConeT<f64>> {
+        let mut c = Vec::new();
+        if self.n_eq > 0 {
+            c.push(SupportedConeT::ZeroConeT(self.n_eq));
+        }
+        if self.m() > self.n_eq {
+            c.push(SupportedConeT::NonnegativeConeT(self.m() - self.n_eq));
+        }
+        c
+    }
+
+    pub fn p_csc(&self) -> CscMatrix<f64> {
+        csc(self.n, self.n, &self.p)
+    }
+
+    pub fn a_csc(&self) -> CscMatrix<f64> {
+        csc(self.m(), self.n, &self.a)
+    }
+
+    /// Solves with Clarabel (quiet, default tolerances). `None` if Clarabel refused the data.
+    pub fn solve(&self) -> Option<QpSolution> {
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .max_iter(100)
+            .build()
+            .ok()?;
+        let mut solver = DefaultSolver::new(&self.p_csc(), &self.q, &self.a_csc(), &self.b, &self.cones(), settings).ok()?;
+        solver.solve();
+        let sol = &solver.solution;
+        Some(QpSolution { z: sol.x.clone(), status: sol.status, objective: sol.obj_val, iterations: sol.iterations })
+    }
+
+    /// The largest violation of any constraint by `z` (equalities in absolute value,
+    /// inequalities by how far `A z` exceeds `b`); infinite if `z` is not finite.
+    pub fn max_violation(&self, z: &[f64]) -> f64 {
+        if z.len() != self.n || z.iter().any(|v| !v.is_finite()) {
+            return f64::INFINITY;
+        }
+        let mut az = vec![0.0; self.m()];
+        for &(r, c, v) in &self.a {
+            az[r] += v * z[c];
+        }
+        az.iter()
+            .zip(&self.b)
+            .enumerate()
+            .map(|(r, (lhs, rhs))| if r < self.n_eq { (lhs - rhs).abs() } else { (lhs - rhs).max(0.0) })
+            .fold(0.0, f64::max)
+    }
+
+    /// The objective `½ zᵀ P z + qᵀ z` (P given as its upper triangle).
+    pub fn objective(&self, z: &[f64]) -> f64 {
+        let mut quad = 0.0;
+        for &(r, c, v) in &self.p {
+            quad += if r == c { 0.5 * v * z[r] * z[c] } else { v * z[r] * z[c] };
+        }
+        quad + self.q.iter().zip(z).map(|(a, b)| a * b).sum::<f64>()
+    }
+
+    /// DESIGN.md's export format (Clarabel's CSC field names), with the optimum Clarabel found.
+    pub fn export_json(&self, solution: Option<&QpSolution>) -> serde_json::Value {
+        let mat = |m: &CscMatrix<f64>| {
+            json!({"m": m.m, "n": m.n, "colptr": m.colptr, "rowval": m.rowval, "nzval": m.nzval})
+        };
+        let cones: Vec<_> = self
+            .cones()
+            .iter()
+            .map(|c| match c {
+                SupportedConeT::ZeroConeT(d) => json!({"type": "zero", "dim": d}),
+                SupportedConeT::NonnegativeConeT(d) => json!({"type": "nonnegative", "dim": d}),
+                _ => unreachable!("the local QP uses zero and nonnegative cones only"),
+            })
+            .collect();
+        let l = &self.layout;
+        json!({
+            "form": "minimize 0.5 x'Px + q'x subject to Ax + s = b, s in K (P upper triangle)",
+            "P": mat(&self.p_csc()),
+            "q": self.q,
+            "A": mat(&self.a_csc()),
+            "b": self.b,
+            "cones": cones,
+            "objective": solution.map(|s| s.objective),
+            "status": solution.map(|s| format!("{:?}", s.status)),
+            "solution": solution.map(|s| s.z.clone()),
+            "variables": {
+                "x": {"range": [l.x.start, l.x.end], "layout": "x_t = [px, py, theta] for t = 0..=T"},
+                "u": {"range": [l.u.start, l.u.end], "layout": "u_t = [v, omega] for t = 0..T"},
+                "s_terminal": l.s_terminal,
+                "s_collision": {"range": [l.s_collision.start, l.s_collision.end], "layout": "per active neighbour, t = 1..=T"},
+                "aux": {"range": [l.aux.start, l.aux.end], "layout": "paper mode: [a_x, a_y] per collision slack"},
+                "n": l.n,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// min (z0-1)^2 + (z1-2)^2  s.t.  z0 + z1 = 1, z1 <= 0.2
+    #[test]
+    fn tiny_qp_solves_and_checks() {
+        let layout = VarLayout { n: 2, ..Default::default() };
+        let mut b = QpBuilder::new(layout);
+        b.quadratic(0, 1.0);
+        b.quadratic(1, 1.0);
+        b.linear(0, -2.0);
+        b.linear(1, -4.0);
+        b.equal(&[(0, 1.0), (1, 1.0)], 1.0);
+        b.at_most(&[(1, 1.0)], 0.2);
+        let qp = b.finish();
+        let sol = qp.solve().unwrap();
+        assert_eq!(sol.status, SolverStatus::Solved);
+        assert!((sol.z[0] - 0.8).abs() < 1e-6 && (sol.z[1] - 0.2).abs() < 1e-6, "{:?}", sol.z);
+        assert!(qp.max_violation(&sol.z) < 1e-7);
+        assert!((qp.objective(&sol.z) - sol.objective).abs() < 1e-6);
+        assert!(qp.max_violation(&[0.0, 0.0]) > 0.9);
+    }
+}

@@ -1,0 +1,235 @@
+//! The controller's settings: one struct, defaults written once (on [`MpcSettings::default`]),
+//! every field overridable from a scenario's `[controller]` table, checked by
+//! [`MpcSettings::validate`].
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// How a neighbour's predicted trajectory becomes a constraint on our own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CollisionMode {
+    /// The paper's Manhattan form (13)–(14) taken literally: auxiliaries `a_x >= |dx|`,
+    /// `a_y >= |dy|`, `a_x + a_y + s >= d_min`. It restricts nothing (see the README); kept to
+    /// reproduce the paper.
+    Paper,
+    /// One L1 face, chosen by the signs of the predicted offsets:
+    /// `sx*dx + sy*dy >= sqrt(2)*d_min - s`.
+    Manhattan,
+    /// The separating half-plane from linearising `||p_i - p_j|| >= d_min` about the predictions.
+    #[default]
+    Hyperplane,
+}
+
+impl fmt::Display for CollisionMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            CollisionMode::Paper => "paper",
+            CollisionMode::Manhattan => "manhattan",
+            CollisionMode::Hyperplane => "hyperplane",
+        })
+    }
+}
+
+/// Which robots an agent treats as neighbours.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum NeighbourMode {
+    /// The paper's ring: the predecessor and the successor in the sequence order.
+    Ring,
+    /// Every robot within `neighbour_radius` (default): in a ring, diagonal partners of the
+    /// four-robot intersection never see each other.
+    #[default]
+    Proximity,
+}
+
+impl fmt::Display for NeighbourMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            NeighbourMode::Ring => "ring",
+            NeighbourMode::Proximity => "proximity",
+        })
+    }
+}
+
+/// Every parameter of one robot's local QP. Units: metres, seconds, radians.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MpcSettings {
+    /// Prediction horizon (steps).
+    pub horizon: usize,
+    /// Speed bounds (TurtleBot3 Burger: 0.22 m/s; forward only by default).
+    pub v_min: f64,
+    pub v_max: f64,
+    /// Turn-rate bound (TurtleBot3 Burger: 2.84 rad/s).
+    pub omega_max: f64,
+    /// State weights `[qx, qy, qtheta]` on every predicted state.
+    pub q: [f64; 3],
+    /// Multiplier of `q` on the last predicted state.
+    pub terminal_weight: f64,
+    /// Input weights `[rv, romega]`.
+    pub r: [f64; 2],
+    /// The heading weight is zero within this distance of the goal (no spinning on the spot).
+    pub heading_deweight_radius: f64,
+    /// Terminal guiding box: subgoal at `x + alpha (goal - x)`.
+    pub alpha: f64,
+    /// Box half-width `eps = clamp(eps_gain * distance_to_goal, eps_min, eps_max)`.
+    pub eps_gain: f64,
+    pub eps_min: f64,
+    pub eps_max: f64,
+    /// The subgoal is clamped to `reach_fraction * v_max * T * dt` from the robot.
+    pub reach_fraction: f64,
+    /// Penalty on the terminal box's slack: the box guides, it must never make the QP infeasible.
+    pub lambda_terminal: f64,
+    /// Separation enforced by the constraint (the scoring threshold `d_safe` is smaller).
+    pub d_min: f64,
+    /// A neighbour's constraint is switched on when its predicted distance falls below this.
+    pub d_activate: f64,
+    /// Collision slack: penalty (`lambda_s >> 1`) and upper bound.
+    pub lambda_s: f64,
+    pub s_max: f64,
+    /// Penalty on the paper's Manhattan auxiliaries (mode `paper` only).
+    pub lambda_a: f64,
+    pub collision: CollisionMode,
+    pub neighbours: NeighbourMode,
+    /// Proximity neighbourhood radius.
+    pub neighbour_radius: f64,
+    /// Symmetry breaking: every constraint normal is turned by this angle (degrees,
+    /// counter-clockwise), so that robots pass each other on their right.
+    pub yield_angle_deg: f64,
+    /// Deadlock resolution: a robot that gained less than `stall_progress` metres towards its goal
+    /// over `stall_window` ticks while constrained detours to its right for `detour_ticks`.
+    pub stall_window: usize,
+    pub stall_progress: f64,
+    pub detour_ticks: usize,
+    /// Lateral offset of the detour waypoint.
+    pub detour_offset: f64,
+    /// A robot within this distance of its goal has arrived.
+    pub goal_tolerance: f64,
+}
+
+impl Default for MpcSettings {
+    fn default() -> Self {
+        MpcSettings {
+            horizon: 20,
+            v_min: 0.0,
+            v_max: 0.22,
+            omega_max: 2.84,
+            q: [10.0, 10.0, 0.5],
+            terminal_weight: 5.0,
+            r: [1.0, 0.5],
+            heading_deweight_radius: 0.5,
+            alpha: 0.5,
+            eps_gain: 0.2,
+            eps_min: 0.03,
+            eps_max: 0.3,
+            reach_fraction: 0.9,
+            lambda_terminal: 1e3,
+            d_min: 0.3,
+            d_activate: 1.0,
+            lambda_s: 1e4,
+            s_max: 0.5,
+            lambda_a: 1.0,
+            collision: CollisionMode::Hyperplane,
+            neighbours: NeighbourMode::Proximity,
+            neighbour_radius: 2.5,
+            yield_angle_deg: 45.0,
+            stall_window: 30,
+            stall_progress: 0.05,
+            detour_ticks: 30,
+            detour_offset: 0.6,
+            goal_tolerance: 0.05,
+        }
+    }
+}
+
+/// A setting that cannot work, named by field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("controller.{field}: {problem}")]
+pub struct SettingsError {
+    pub field: &'static str,
+    pub problem: String,
+}
+
+impl MpcSettings {
+    /// Checks every field; the first problem found is returned.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        let err = |field: &'static str, problem: String| Err(SettingsError { field, problem });
+        let finite: [(&'static str, f64); 22] = [
+            ("v_min", self.v_min),
+            ("v_max", self.v_max),
+            ("omega_max", self.omega_max),
+            ("q", self.q.iter().sum()),
+            ("terminal_weight", self.terminal_weight),
+            ("r", self.r.iter().sum()),
+            ("heading_deweight_radius", self.heading_deweight_radius),
+            ("alpha", self.alpha),
+            ("eps_gain", self.eps_gain),
+            ("eps_min", self.eps_min),
+            ("eps_max", self.eps_max),
+            ("reach_fraction", self.reach_fraction),
+            ("lambda_terminal", self.lambda_terminal),
+            ("d_min", self.d_min),
+            ("d_activate", self.d_activate),
+            ("lambda_s", self.lambda_s),
+            ("s_max", self.s_max),
+            ("lambda_a", self.lambda_a),
+            ("neighbour_radius", self.neighbour_radius),
+            ("yield_angle_deg", self.yield_angle_deg),
+            ("stall_progress", self.stall_progress),
+            ("detour_offset", self.detour_offset),
+        ];
+        for (field, v) in finite {
+            if !v.is_finite() {
+                return err(field, format!("must be a finite number, got {v}"));
+            }
+        }
+        if !self.goal_tolerance.is_finite() || self.goal_tolerance <= 0.0 {
+            return err("goal_tolerance", "must be > 0".into());
+        }
+        if !(1..=200).contains(&self.horizon) {
+            return err("horizon", format!("must be in 1..=200, got {}", self.horizon));
+        }
+        if self.v_max <= 0.0 || self.v_min > self.v_max {
+            return err("v_max", format!("need v_min <= v_max and v_max > 0, got [{}, {}]", self.v_min, self.v_max));
+        }
+        if self.omega_max <= 0.0 {
+            return err("omega_max", "must be > 0".into());
+        }
+        if self.q.iter().chain(self.r.iter()).any(|w| *w < 0.0) || self.r.iter().any(|w| *w <= 0.0) {
+            return err("r", "weights must be >= 0 and r > 0 (R positive definite)".into());
+        }
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return err("alpha", format!("must be in [0, 1], got {}", self.alpha));
+        }
+        if self.eps_min <= 0.0 || self.eps_min > self.eps_max {
+            return err("eps_min", "need 0 < eps_min <= eps_max".into());
+        }
+        if self.d_min <= 0.0 || self.d_activate < self.d_min {
+            return err("d_activate", "need 0 < d_min <= d_activate".into());
+        }
+        if self.lambda_s <= 0.0 || self.s_max < 0.0 || self.lambda_terminal <= 0.0 {
+            return err("lambda_s", "penalties must be > 0 and s_max >= 0".into());
+        }
+        if self.stall_window == 0 {
+            return err("stall_window", "must be >= 1".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        MpcSettings::default().validate().unwrap();
+    }
+
+    #[test]
+    fn nan_is_named() {
+        let s = MpcSettings { d_min: f64::NAN, ..Default::default() };
+        assert_eq!(s.validate().unwrap_err().field, "d_min");
+    }
+}

@@ -1,0 +1,17 @@
+//! The contract every part of the fleet agrees on: messages, key expressions, scenarios and the
+//! controller's settings, the unicycle model, metrics, and Zenoh session setup from CLI flags.
+//!
+//! Nothing here does I/O except [`zenoh_args`] (which only builds a `zenoh::Config`) and
+//! [`scenario::Scenario::load`] (which reads one file).
+
+pub mod config;
+pub mod keys;
+pub mod messages;
+pub mod metrics;
+pub mod model;
+pub mod scenario;
+pub mod zenoh_args;
+
+pub use config::{CollisionMode, MpcSettings, NeighbourMode};
+pub use messages::{CmdMsg, ControlStatus, PlanMsg, Pose, StateMsg};
+pub use scenario::Scenario;

@@ -1,0 +1,196 @@
+//! Every message on the wire, as JSON (serde). Field names are DESIGN.md's; they are what `z_sub`
+//! prints and what a three-line Python script writes.
+
+use serde::{Deserialize, Serialize};
+
+/// `[x, y, theta]`.
+pub type Pose = [f64; 3];
+
+/// `dmpc/{fleet}/agent/{id}/state`, put by the simulator once per tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateMsg {
+    pub id: u32,
+    pub tick: u64,
+    /// Simulated time, seconds.
+    pub t: f64,
+    pub pose: Pose,
+    /// The input applied over the previous tick, `[v, omega]`.
+    pub vel: [f64; 2],
+}
+
+/// `dmpc/{fleet}/agent/{id}/cmd`, put by the agent: the input for `tick`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CmdMsg {
+    pub id: u32,
+    pub tick: u64,
+    pub v: f64,
+    pub omega: f64,
+}
+
+/// How one control cycle ended. Anything but `Solved` means a fallback plan was sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlStatus {
+    /// Clarabel solved the QP and its solution passed our own residual check.
+    Solved,
+    /// The solve failed; the previous plan, shifted by one step, was used.
+    FallbackShifted,
+    /// The solve failed and no previous plan was usable: stop.
+    FallbackBrake,
+    /// The robot holds still on purpose (no goal, or cancelled).
+    Idle,
+}
+
+/// `dmpc/{fleet}/agent/{id}/plan`: the predicted trajectory of cycle `cycle`, made at `tick`.
+/// `poses[0]` is the state at `tick`; `inputs[t]` drives `poses[t]` to `poses[t+1]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanMsg {
+    pub id: u32,
+    pub cycle: u64,
+    pub tick: u64,
+    pub dt: f64,
+    pub poses: Vec<Pose>,
+    pub inputs: Vec<[f64; 2]>,
+    /// Neighbours whose collision constraints were switched on.
+    pub active: Vec<u32>,
+    /// Wall time of the QP build + solve, microseconds (not part of the deterministic result).
+    pub solve_us: u64,
+    pub status: ControlStatus,
+}
+
+impl PlanMsg {
+    /// The plan's poses as seen from `tick` (>= `self.tick`), `len` poses long: dropped from the
+    /// front by the age of the plan and padded by holding the last input, so that a plan made at
+    /// an older tick lines up with the consumer's own horizon.
+    pub fn shifted_poses(&self, tick: u64, len: usize) -> Vec<Pose> {
+        let shift = tick.saturating_sub(self.tick) as usize;
+        let mut out: Vec<Pose> = self.poses.iter().skip(shift).take(len).copied().collect();
+        if out.is_empty() {
+            out.push(*self.poses.last().expect("a plan has at least one pose"));
+        }
+        let last_u = self.inputs.last().copied().unwrap_or([0.0, 0.0]);
+        while out.len() < len {
+            let next = crate::model::step_midpoint(out.last().unwrap(), &last_u, self.dt);
+            out.push(next);
+        }
+        out
+    }
+}
+
+/// Per-agent line of the summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentSummary {
+    pub id: u32,
+    pub arrived: bool,
+    /// Time of (last) arrival at the final goal, seconds; `null` if it never arrived.
+    pub time_s: Option<f64>,
+    pub path_m: f64,
+    pub min_distance: f64,
+}
+
+/// Percentiles of the QP solve time, microseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct SolveStats {
+    pub p50: u64,
+    pub p99: u64,
+    pub max: u64,
+}
+
+/// The end-of-run summary (`sim/summary`, `--summary PATH`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub agents: usize,
+    pub mode: String,
+    pub neighbours: String,
+    pub success: bool,
+    pub arrived: usize,
+    /// Number of distinct pairs that came closer than `d_safe` at some tick.
+    pub collisions: usize,
+    pub min_distance: f64,
+    pub makespan_s: f64,
+    pub sum_time_s: f64,
+    pub path_length_ratio: f64,
+    pub ticks: u64,
+    pub wall_s: f64,
+    pub barrier_timeouts: u64,
+    pub fallbacks: u64,
+    /// Deadlock resolutions: how often a stalled robot was sent on a detour.
+    #[serde(default)]
+    pub detours: u64,
+    pub solve_us: SolveStats,
+    pub per_agent: Vec<AgentSummary>,
+}
+
+impl Summary {
+    /// The summary without the fields that depend on the wall clock, for comparing runs.
+    pub fn deterministic_part(&self) -> Summary {
+        Summary {
+            wall_s: 0.0,
+            solve_us: SolveStats::default(),
+            barrier_timeouts: 0,
+            ..self.clone()
+        }
+    }
+
+    /// A human-readable table.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "scenario {}  agents {}  mode {}  neighbours {}",
+            self.scenario, self.agents, self.mode, self.neighbours
+        );
+        let _ = writeln!(
+            s,
+            "success {}  arrived {}/{}  collisions {}  min_distance {:.3} m  makespan {:.1} s  sum_time {:.1} s  path_ratio {:.3}",
+            self.success, self.arrived, self.agents, self.collisions, self.min_distance,
+            self.makespan_s, self.sum_time_s, self.path_length_ratio
+        );
+        let _ = writeln!(
+            s,
+            "ticks {}  wall {:.2} s  barrier_timeouts {}  fallbacks {}  detours {}  solve p50 {} us  p99 {} us  max {} us",
+            self.ticks, self.wall_s, self.barrier_timeouts, self.fallbacks, self.detours,
+            self.solve_us.p50, self.solve_us.p99, self.solve_us.max
+        );
+        let _ = writeln!(s, "{:>4} {:>8} {:>9} {:>8} {:>9}", "id", "arrived", "time_s", "path_m", "min_dist");
+        for a in &self.per_agent {
+            let t = a.time_s.map(|t| format!("{t:.1}")).unwrap_or_else(|| "-".into());
+            let _ = writeln!(s, "{:>4} {:>8} {:>9} {:>8.2} {:>9.3}", a.id, a.arrived, t, a.path_m, a.min_distance);
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plan_shift_drops_and_pads() {
+        let plan = PlanMsg {
+            id: 1,
+            cycle: 3,
+            tick: 3,
+            dt: 0.1,
+            poses: vec![[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.2, 0.0, 0.0]],
+            inputs: vec![[1.0, 0.0], [1.0, 0.0]],
+            active: vec![],
+            solve_us: 0,
+            status: ControlStatus::Solved,
+        };
+        let s = plan.shifted_poses(4, 3);
+        assert_eq!(s.len(), 3);
+        assert!((s[0][0] - 0.1).abs() < 1e-12 && (s[2][0] - 0.3).abs() < 1e-12);
+        let s = plan.shifted_poses(10, 2);
+        assert!((s[0][0] - 0.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn floats_roundtrip_bit_exact() {
+        let x = 0.1f64 + 0.2 + 1e-17 * 3.0;
+        let y: f64 = serde_json::from_str(&serde_json::to_string(&x).unwrap()).unwrap();
+        assert_eq!(x.to_bits(), y.to_bits());
+    }
+}

@@ -1,0 +1,83 @@
+//! One set of Zenoh flags for every binary, in the style of zenoh's own `examples/src/lib.rs`
+//! (`CommonArgs`), converted into a `zenoh::Config` in exactly one place.
+
+use clap::Args;
+
+/// Zenoh session flags, flattened into every binary with `#[command(flatten)]`.
+#[derive(Debug, Clone, Default, Args)]
+pub struct ZenohArgs {
+    /// A configuration file (JSON5); the flags below override it.
+    #[arg(short, long, value_name = "FILE")]
+    pub config: Option<String>,
+    /// Session mode.
+    #[arg(short, long, value_parser = ["peer", "client"])]
+    pub mode: Option<String>,
+    /// Endpoints to connect to, e.g. `tcp/192.168.1.2:7447`.
+    #[arg(short = 'e', long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`.
+    #[arg(short, long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Disable multicast scouting (discovery then goes only through --connect).
+    #[arg(long)]
+    pub no_multicast_scouting: bool,
+}
+
+impl ZenohArgs {
+    /// Loopback-only args for tests and the embedded launcher: no multicast, explicit endpoints.
+    pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
+        ZenohArgs {
+            config: None,
+            mode: Some("peer".into()),
+            connect,
+            listen,
+            no_multicast_scouting: true,
+        }
+    }
+
+    /// Builds the session configuration: file first, then flag overrides.
+    pub fn to_config(&self) -> anyhow::Result<zenoh::Config> {
+        let mut config = match &self.config {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| anyhow::anyhow!("zenoh config {path}: {e}"))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |config: &mut zenoh::Config, key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
+        };
+        if let Some(mode) = &self.mode {
+            set(&mut config, "mode", format!("{mode:?}"))?;
+        }
+        if !self.connect.is_empty() {
+            set(&mut config, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        }
+        if !self.listen.is_empty() {
+            set(&mut config, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        }
+        if self.no_multicast_scouting {
+            set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        }
+        // Keep timestamps off the critical path: our messages carry their own tick.
+        Ok(config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_become_config() {
+        let a = ZenohArgs {
+            mode: Some("client".into()),
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            no_multicast_scouting: true,
+            ..Default::default()
+        };
+        let c = a.to_config().unwrap();
+        let s = format!("{c}");
+        assert!(s.contains("client"), "{s}");
+    }
+}

@@ -1,0 +1,152 @@
+//! `fleet`: the launcher. The single place where errors are reported and the exit status decided:
+//! 0 = the run succeeded, 3 = it ran but did not succeed, 2 = bad arguments or input.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use common::{CollisionMode, NeighbourMode, Scenario};
+use fleet::reference::ReferenceLoop;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "fleet", version, about = "Sequential distributed MPC fleet on Zenoh")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Overrides shared by every command that loads a scenario.
+#[derive(clap::Args, Clone)]
+struct ScenarioArgs {
+    /// Scenario file (TOML).
+    scenario: PathBuf,
+    /// Collision constraint mode (overrides the scenario).
+    #[arg(long, value_enum)]
+    collision: Option<CollisionMode>,
+    /// Neighbourhood (overrides the scenario).
+    #[arg(long, value_enum)]
+    neighbours: Option<NeighbourMode>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Sequential loop in one process, no network: the ground truth.
+    Reference {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        /// Write the summary JSON here.
+        #[arg(long)]
+        summary: Option<PathBuf>,
+        /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
+        #[arg(long)]
+        trace: Option<PathBuf>,
+    },
+    /// Write the QP that agent I solves at cycle K, in standard conic form, as JSON.
+    QpExport {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[arg(long)]
+        agent: u32,
+        #[arg(long)]
+        cycle: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// Bad input: reported, exit status 2.
+#[derive(Debug)]
+struct BadInput(String);
+impl std::fmt::Display for BadInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for BadInput {}
+
+fn load(args: &ScenarioArgs) -> anyhow::Result<Scenario> {
+    let mut s = Scenario::load(&args.scenario).map_err(|e| BadInput(e.to_string()))?;
+    if let Some(c) = args.collision {
+        s.controller.collision = c;
+    }
+    if let Some(n) = args.neighbours {
+        s.controller.neighbours = n;
+    }
+    Ok(s)
+}
+
+fn write_summary(path: &Option<PathBuf>, summary: &common::messages::Summary) -> anyhow::Result<()> {
+    if let Some(p) = path {
+        std::fs::write(p, serde_json::to_string_pretty(summary)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn run(cli: Cli) -> anyhow::Result<bool> {
+    match cli.command {
+        Command::Reference { scenario, summary, trace } => {
+            let s = load(&scenario)?;
+            let mut reference = ReferenceLoop::new(&s);
+            let result = reference.run();
+            print!("{}", result.table());
+            write_summary(&summary, &result)?;
+            if let Some(path) = trace {
+                std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory)).with_context(|| format!("writing {}", path.display()))?;
+            }
+            Ok(result.success)
+        }
+        Command::QpExport { scenario, agent, cycle, out } => {
+            let s = load(&scenario)?;
+            let index = s
+                .agents
+                .iter()
+                .position(|a| a.id == agent)
+                .ok_or_else(|| BadInput(format!("--agent {agent}: no such agent in {} (ids {:?})", scenario.scenario.display(), s.ids())))?;
+            let mut r = ReferenceLoop::new(&s);
+            r.controllers[index].keep_last_qp(true);
+            while r.controllers[index].cycle() <= cycle {
+                if r.world.done() {
+                    return Err(BadInput(format!("--cycle {cycle}: the run ends after {} cycles", r.controllers[index].cycle())).into());
+                }
+                r.step();
+            }
+            let (local, sol) = r.controllers[index].last_qp().expect("kept");
+            let mut json = local.qp.export_json(sol.as_ref());
+            json["agent"] = agent.into();
+            json["cycle"] = cycle.into();
+            json["active_neighbours"] = serde_json::to_value(&local.active)?;
+            std::fs::write(&out, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "agent {agent} cycle {cycle}: {} variables, {} rows ({} equalities), objective {}",
+                local.qp.n,
+                local.qp.m(),
+                local.qp.n_eq,
+                sol.as_ref().map_or("none".into(), |s| format!("{:.9}", s.objective))
+            );
+            Ok(true)
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+        }
+    };
+    match run(cli) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(3),
+        Err(e) if e.downcast_ref::<BadInput>().is_some() => {
+            eprintln!("fleet: {e}");
+            ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("fleet: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

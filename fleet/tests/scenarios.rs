@@ -1,0 +1,127 @@
+//! The reference loop on the shipped scenarios and on symmetric swaps invented here: every robot
+//! arrives, no pair ever comes closer than d_safe, in both separating modes.
+
+use common::{CollisionMode, Scenario};
+use fleet::reference::ReferenceLoop;
+use std::path::Path;
+
+fn shipped(name: &str) -> Scenario {
+    Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios").join(name)).unwrap()
+}
+
+fn check(mut s: Scenario, mode: CollisionMode) {
+    s.controller.collision = mode;
+    let mut r = ReferenceLoop::new(&s);
+    let sum = r.run();
+    let series = r.world.min_distance_series();
+    let worst = series.iter().cloned().fold(f64::INFINITY, f64::min);
+    println!("{}", sum.table());
+    assert!(sum.success, "{} in {mode} mode did not succeed:\n{}", s.name, sum.table());
+    assert!(worst >= s.d_safe, "{} {mode}: min distance {worst} < d_safe", s.name);
+    assert_eq!(series.len() as u64, sum.ticks + 1);
+}
+
+#[test]
+fn crossing2_hyperplane() {
+    check(shipped("crossing2.toml"), CollisionMode::Hyperplane);
+}
+#[test]
+fn crossing2_manhattan() {
+    check(shipped("crossing2.toml"), CollisionMode::Manhattan);
+}
+#[test]
+fn intersection4_hyperplane() {
+    check(shipped("intersection4.toml"), CollisionMode::Hyperplane);
+}
+#[test]
+fn intersection4_manhattan() {
+    check(shipped("intersection4.toml"), CollisionMode::Manhattan);
+}
+#[test]
+fn circle8_hyperplane() {
+    check(shipped("circle8.toml"), CollisionMode::Hyperplane);
+}
+#[test]
+fn circle8_manhattan() {
+    check(shipped("circle8.toml"), CollisionMode::Manhattan);
+}
+
+fn inline(text: &str) -> Scenario {
+    Scenario::parse(text, "inline", "inline").unwrap()
+}
+
+/// Two robots exactly head-on along the x axis.
+#[test]
+fn head_on_pair_resolves() {
+    let s = inline("name='head_on'\nmax_time=60\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1.5,0,0]\ngoal=[1.5,0]\n[[agents]]\nstart=[1.5,0,3.141592653589793]\ngoal=[-1.5,0]\n");
+    check(s.clone(), CollisionMode::Hyperplane);
+    check(s, CollisionMode::Manhattan);
+}
+
+/// Four robots on the axes swapping through the centre (a "plus", rotated 45° from the paper's).
+#[test]
+fn plus_swap_resolves() {
+    let s = inline("name='plus4'\nmax_time=90\narena={min=[-2.5,-2.5],max=[2.5,2.5]}\n[circle]\nn=4\nradius=1.6\n");
+    check(s.clone(), CollisionMode::Hyperplane);
+    check(s, CollisionMode::Manhattan);
+}
+
+/// Three robots on a triangle, and six and twelve on circles: odd and larger symmetric swaps.
+#[test]
+fn triangle_and_larger_circles_resolve() {
+    for (n, r) in [(3, 1.5), (6, 1.8), (12, 2.2)] {
+        let s = inline(&format!("name='circle{n}'\nmax_time=150\narena={{min=[-3,-3],max=[3,3]}}\n[circle]\nn={n}\nradius={r}\n"));
+        check(s, CollisionMode::Hyperplane);
+    }
+}
+
+/// A robot parked on its goal, right on another robot's straight path, must let it pass.
+#[test]
+fn parked_robot_lets_another_through() {
+    let s = inline("name='parked'\nmax_time=60\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1.5,0,0]\ngoal=[1.5,0]\n[[agents]]\nstart=[0,0,1.57]\ngoal=[0,0]\n");
+    check(s, CollisionMode::Hyperplane);
+}
+
+/// Two pairs swapping along parallel lanes 0.4 m apart (closer than d_min + margins).
+#[test]
+fn parallel_lane_swaps_resolve() {
+    let s = inline("name='lanes'\nmax_time=90\narena={min=[-2.5,-2],max=[2.5,2]}\n[[agents]]\nstart=[-1.8,0.2,0]\ngoal=[1.8,0.2]\n[[agents]]\nstart=[1.8,0.2,3.14159]\ngoal=[-1.8,0.2]\n[[agents]]\nstart=[-1.8,-0.2,0]\ngoal=[1.8,-0.2]\n[[agents]]\nstart=[1.8,-0.2,3.14159]\ngoal=[-1.8,-0.2]\n");
+    check(s, CollisionMode::Hyperplane);
+}
+
+/// Random starts and goals (seeded).
+#[test]
+fn random_ten_resolve() {
+    let s = inline("name='random10'\nmax_time=120\narena={min=[-2.5,-2.5],max=[2.5,2.5]}\n[random]\nn=10\nseed=11\n");
+    check(s, CollisionMode::Hyperplane);
+}
+
+/// The reference loop is deterministic: two runs, identical summaries and trajectories (bitwise).
+#[test]
+fn reference_loop_is_deterministic() {
+    let s = shipped("intersection4.toml");
+    let mut a = ReferenceLoop::new(&s);
+    let mut b = ReferenceLoop::new(&s);
+    let (sa, sb) = (a.run(), b.run());
+    assert_eq!(sa.deterministic_part(), sb.deterministic_part());
+    assert_eq!(a.trajectory.len(), b.trajectory.len());
+    for (x, y) in a.trajectory.iter().flatten().zip(b.trajectory.iter().flatten()) {
+        assert_eq!(x.map(f64::to_bits), y.map(f64::to_bits));
+    }
+}
+
+/// Mode `paper` runs to the end and is reported as it is (the test only requires that it runs
+/// and that the summary is internally consistent; see the README for what happens).
+#[test]
+fn paper_mode_runs_and_reports() {
+    for name in ["crossing2.toml", "intersection4.toml"] {
+        let mut s = shipped(name);
+        s.controller.collision = CollisionMode::Paper;
+        let mut r = ReferenceLoop::new(&s);
+        let sum = r.run();
+        println!("{}", sum.table());
+        let worst = r.world.min_distance_series().iter().cloned().fold(f64::INFINITY, f64::min);
+        assert_eq!(sum.min_distance, worst);
+        assert_eq!(sum.success, sum.arrived == sum.agents && sum.collisions == 0);
+    }
+}

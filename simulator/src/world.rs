@@ -1,0 +1,250 @@
+//! `World`: the robots' true states and everything the summary reports.
+
+use common::messages::{AgentSummary, SolveStats, StateMsg, Summary};
+use common::metrics::{min_pairwise, pairs_closer_than, percentile};
+use common::model::{dist, step_exact, wrap_angle};
+use common::scenario::Scenario;
+use std::collections::BTreeSet;
+
+/// Per-robot bookkeeping.
+#[derive(Debug, Clone)]
+struct Robot {
+    id: u32,
+    pose: [f64; 3],
+    vel: [f64; 2],
+    final_goal: [f64; 2],
+    straight_line_m: f64,
+    path_m: f64,
+    min_distance: f64,
+    /// Tick at which the robot last entered the goal tolerance (and has stayed since).
+    arrived_at: Option<u64>,
+}
+
+/// The simulated fleet.
+#[derive(Debug, Clone)]
+pub struct World {
+    scenario: Scenario,
+    robots: Vec<Robot>,
+    tick: u64,
+    min_distance: f64,
+    min_distance_series: Vec<f64>,
+    collision_pairs: BTreeSet<(u32, u32)>,
+    rejected_commands: u64,
+}
+
+impl World {
+    pub fn new(scenario: &Scenario) -> Self {
+        let robots = scenario
+            .agents
+            .iter()
+            .map(|a| {
+                let mut prev = [a.start[0], a.start[1]];
+                let mut straight = 0.0;
+                for w in &a.route {
+                    straight += dist(&prev, w);
+                    prev = *w;
+                }
+                Robot {
+                    id: a.id,
+                    pose: [a.start[0], a.start[1], wrap_angle(a.start[2])],
+                    vel: [0.0, 0.0],
+                    final_goal: *a.route.last().expect("validated route is non-empty"),
+                    straight_line_m: straight,
+                    path_m: 0.0,
+                    min_distance: f64::INFINITY,
+                    arrived_at: None,
+                }
+            })
+            .collect();
+        let mut w = World {
+            scenario: scenario.clone(),
+            robots,
+            tick: 0,
+            min_distance: f64::INFINITY,
+            min_distance_series: Vec::new(),
+            collision_pairs: BTreeSet::new(),
+            rejected_commands: 0,
+        };
+        w.observe();
+        w
+    }
+
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+    pub fn time(&self) -> f64 {
+        self.tick as f64 * self.scenario.dt
+    }
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+    pub fn ids(&self) -> Vec<u32> {
+        self.robots.iter().map(|r| r.id).collect()
+    }
+    pub fn pose(&self, id: u32) -> Option<[f64; 3]> {
+        self.robots.iter().find(|r| r.id == id).map(|r| r.pose)
+    }
+    pub fn positions(&self) -> Vec<(u32, [f64; 2])> {
+        self.robots.iter().map(|r| (r.id, [r.pose[0], r.pose[1]])).collect()
+    }
+    /// Minimum pairwise distance at every tick so far (index = tick).
+    pub fn min_distance_series(&self) -> &[f64] {
+        &self.min_distance_series
+    }
+    /// Commands that were not finite and were replaced by a stop.
+    pub fn rejected_commands(&self) -> u64 {
+        self.rejected_commands
+    }
+
+    /// The state message of every robot at the current tick.
+    pub fn states(&self) -> Vec<StateMsg> {
+        self.robots
+            .iter()
+            .map(|r| StateMsg { id: r.id, tick: self.tick, t: self.time(), pose: r.pose, vel: r.vel })
+            .collect()
+    }
+
+    /// Applies `commands` (`[v, omega]` per id; a robot without one stops) for one `dt`,
+    /// clamped to the robot's limits, and advances the tick.
+    pub fn step(&mut self, commands: &[(u32, [f64; 2])]) {
+        let s = &self.scenario.controller;
+        let dt = self.scenario.dt;
+        for r in &mut self.robots {
+            let u = commands.iter().find(|(id, _)| *id == r.id).map(|(_, u)| *u).unwrap_or([0.0, 0.0]);
+            let u = if u.iter().all(|v| v.is_finite()) {
+                [u[0].clamp(s.v_min.min(0.0), s.v_max), u[1].clamp(-s.omega_max, s.omega_max)]
+            } else {
+                self.rejected_commands += 1;
+                [0.0, 0.0]
+            };
+            let next = step_exact(&r.pose, &u, dt);
+            r.path_m += dist(&r.pose, &next);
+            r.pose = [next[0], next[1], wrap_angle(next[2])];
+            r.vel = u;
+        }
+        self.tick += 1;
+        self.observe();
+    }
+
+    fn observe(&mut self) {
+        let pos: Vec<[f64; 2]> = self.robots.iter().map(|r| [r.pose[0], r.pose[1]]).collect();
+        let (d, _) = min_pairwise(&pos);
+        self.min_distance = self.min_distance.min(d);
+        self.min_distance_series.push(d);
+        for (i, j) in pairs_closer_than(&pos, self.scenario.d_safe) {
+            self.collision_pairs.insert((self.robots[i].id, self.robots[j].id));
+        }
+        for i in 0..self.robots.len() {
+            for j in 0..self.robots.len() {
+                if i != j {
+                    let d = dist(&pos[i], &pos[j]);
+                    if d < self.robots[i].min_distance {
+                        self.robots[i].min_distance = d;
+                    }
+                }
+            }
+        }
+        let tol = self.scenario.controller.goal_tolerance;
+        let tick = self.tick;
+        for r in &mut self.robots {
+            let inside = dist(&r.pose, &r.final_goal) <= tol;
+            match (inside, r.arrived_at) {
+                (true, None) => r.arrived_at = Some(tick),
+                (false, Some(_)) => r.arrived_at = None,
+                _ => {}
+            }
+        }
+    }
+
+    pub fn all_arrived(&self) -> bool {
+        self.robots.iter().all(|r| r.arrived_at.is_some())
+    }
+
+    /// The run ends when everyone has arrived or at `max_time`.
+    pub fn done(&self) -> bool {
+        self.all_arrived() || self.tick >= self.scenario.max_ticks()
+    }
+
+    /// The end-of-run summary. `solve_us` are all solve times seen; the rest is from the world.
+    pub fn summary(&self, wall_s: f64, solve_us: &[u64], barrier_timeouts: u64, fallbacks: u64, detours: u64) -> Summary {
+        let dt = self.scenario.dt;
+        let per_agent: Vec<AgentSummary> = self
+            .robots
+            .iter()
+            .map(|r| AgentSummary {
+                id: r.id,
+                arrived: r.arrived_at.is_some(),
+                time_s: r.arrived_at.map(|k| k as f64 * dt),
+                path_m: r.path_m,
+                min_distance: r.min_distance,
+            })
+            .collect();
+        let arrived = per_agent.iter().filter(|a| a.arrived).count();
+        let times: Vec<f64> = per_agent.iter().filter_map(|a| a.time_s).collect();
+        let straight: f64 = self.robots.iter().map(|r| r.straight_line_m).sum();
+        let path: f64 = self.robots.iter().map(|r| r.path_m).sum();
+        let collisions = self.collision_pairs.len();
+        Summary {
+            scenario: self.scenario.name.clone(),
+            agents: self.robots.len(),
+            mode: self.scenario.controller.collision.to_string(),
+            neighbours: self.scenario.controller.neighbours.to_string(),
+            success: arrived == self.robots.len() && collisions == 0,
+            arrived,
+            collisions,
+            min_distance: self.min_distance,
+            makespan_s: times.iter().cloned().fold(0.0, f64::max),
+            sum_time_s: times.iter().sum(),
+            path_length_ratio: if straight > 0.0 { path / straight } else { 1.0 },
+            ticks: self.tick,
+            wall_s,
+            barrier_timeouts,
+            fallbacks,
+            detours,
+            solve_us: SolveStats {
+                p50: percentile(solve_us, 50.0),
+                p99: percentile(solve_us, 99.0),
+                max: solve_us.iter().copied().max().unwrap_or(0),
+            },
+            per_agent,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scenario() -> Scenario {
+        Scenario::parse(
+            "arena = { min = [-2, -2], max = [2, 2] }\nmax_time = 1.0\n[[agents]]\nstart = [0, 0, 0]\ngoal = [1, 0]\n[[agents]]\nstart = [0, 0.5, 0]\ngoal = [0, 0.5]\n",
+            "w",
+            "w",
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn inputs_are_clamped_and_nan_stops() {
+        let mut w = World::new(&scenario());
+        w.step(&[(0, [10.0, 0.0]), (1, [f64::NAN, 0.0])]);
+        let p = w.pose(0).unwrap();
+        assert!((p[0] - 0.022).abs() < 1e-12, "{p:?}");
+        assert_eq!(w.pose(1).unwrap(), [0.0, 0.5, 0.0]);
+        assert_eq!(w.rejected_commands(), 1);
+    }
+
+    #[test]
+    fn collisions_and_arrival_are_tracked() {
+        let mut w = World::new(&scenario());
+        for _ in 0..10 {
+            w.step(&[(0, [0.0, 0.0])]);
+        }
+        assert!(w.done());
+        let s = w.summary(0.0, &[], 0, 0, 0);
+        assert_eq!(s.arrived, 1);
+        assert!(!s.success);
+        assert_eq!(s.collisions, 0);
+        assert!((s.min_distance - 0.5).abs() < 1e-12);
+    }
+}
