@@ -25,13 +25,23 @@ pub struct CollisionPair<'a> {
 /// The separation direction at one step: from the neighbour's prediction to our nominal,
 /// falling back to the current offset, then to +x, when the predictions coincide; then turned
 /// counter-clockwise by `yield_deg` so that both robots of a head-on pair pass on their right.
-pub fn separation_direction(nominal: [f64; 2], other: [f64; 2], now: [f64; 2], other_now: [f64; 2], yield_deg: f64) -> [f64; 2] {
+pub fn separation_direction(
+    nominal: [f64; 2],
+    other: [f64; 2],
+    now: [f64; 2],
+    other_now: [f64; 2],
+    yield_deg: f64,
+) -> [f64; 2] {
     let mut d = [nominal[0] - other[0], nominal[1] - other[1]];
     if d[0].hypot(d[1]) < 1e-6 {
         d = [now[0] - other_now[0], now[1] - other_now[1]];
     }
     let norm = d[0].hypot(d[1]);
-    let d = if norm < 1e-6 { [1.0, 0.0] } else { [d[0] / norm, d[1] / norm] };
+    let d = if norm < 1e-6 {
+        [1.0, 0.0]
+    } else {
+        [d[0] / norm, d[1] / norm]
+    };
     let (s, c) = yield_deg.to_radians().sin_cos();
     [c * d[0] - s * d[1], s * d[0] + c * d[1]]
 }
@@ -57,16 +67,35 @@ pub fn manhattan_face(off: [f64; 2], dir: [f64; 2]) -> (f64, f64) {
     }
 }
 
+/// Whether a step of an active pair needs a constraint: its predicted distance is below
+/// `d_activate` (Algorithm 1's test, applied per step as well as per neighbour).
+fn step_is_active(s: &MpcSettings, nominal: Pose, other: Pose) -> bool {
+    (nominal[0] - other[0]).hypot(nominal[1] - other[1]) < s.d_activate
+}
+
 /// Appends every collision row (and the slack bounds) to `b`.
-pub fn add_collision_rows(b: &mut QpBuilder, s: &MpcSettings, layout: &VarLayout, nominal: &[Pose], pose: &Pose, pairs: &[CollisionPair]) {
+pub fn add_collision_rows(
+    b: &mut QpBuilder,
+    s: &MpcSettings,
+    layout: &VarLayout,
+    nominal: &[Pose],
+    pose: &Pose,
+    pairs: &[CollisionPair],
+) {
     let t_len = s.horizon;
     let xi = |t: usize, k: usize| layout.x.start + 3 * t + k;
     for (j, pair) in pairs.iter().enumerate() {
         for t in 1..=t_len {
             let slack = layout.s_collision.start + j * t_len + (t - 1);
             b.linear(slack, s.lambda_s);
-            b.bounds(slack, 0.0, s.s_max);
             let q = pair.poses[t];
+            if !step_is_active(s, nominal[t], q) {
+                // A step beyond d_activate gets no collision row; its slack is pinned to 0 by
+                // its cost and a single bound.
+                b.at_most(&[(slack, -1.0)], 0.0);
+                continue;
+            }
+            b.bounds(slack, 0.0, s.s_max);
             let dir = separation_direction(
                 [nominal[t][0], nominal[t][1]],
                 [q[0], q[1]],
@@ -77,13 +106,19 @@ pub fn add_collision_rows(b: &mut QpBuilder, s: &MpcSettings, layout: &VarLayout
             match s.collision {
                 CollisionMode::Hyperplane => {
                     // -n·p - s <= -(d_min + n·q)
-                    b.at_most(&[(xi(t, 0), -dir[0]), (xi(t, 1), -dir[1]), (slack, -1.0)], -(s.d_min + dir[0] * q[0] + dir[1] * q[1]));
+                    b.at_most(
+                        &[(xi(t, 0), -dir[0]), (xi(t, 1), -dir[1]), (slack, -1.0)],
+                        -(s.d_min + dir[0] * q[0] + dir[1] * q[1]),
+                    );
                 }
                 CollisionMode::Manhattan => {
                     let off = [nominal[t][0] - q[0], nominal[t][1] - q[1]];
                     let (sx, sy) = manhattan_face(off, dir);
                     let d = std::f64::consts::SQRT_2 * s.d_min;
-                    b.at_most(&[(xi(t, 0), -sx), (xi(t, 1), -sy), (slack, -1.0)], -(d + sx * q[0] + sy * q[1]));
+                    b.at_most(
+                        &[(xi(t, 0), -sx), (xi(t, 1), -sy), (slack, -1.0)],
+                        -(d + sx * q[0] + sy * q[1]),
+                    );
                 }
                 CollisionMode::Paper => {
                     let ax = layout.aux.start + 2 * (j * t_len + (t - 1));

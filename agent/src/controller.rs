@@ -17,7 +17,7 @@ use crate::qp::{QpBuilder, QpProblem, QpSolution, VarLayout};
 use clarabel::solver::SolverStatus;
 use common::messages::{CmdMsg, ControlStatus, PlanMsg, Pose};
 use common::model::{dist, jacobians_midpoint, rollout_midpoint, wrap_angle, Input};
-use common::scenario::{Arena, AgentSpec};
+use common::scenario::{AgentSpec, Arena};
 use common::MpcSettings;
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -94,7 +94,13 @@ pub struct Controller {
 }
 
 impl Controller {
-    pub fn new(spec: &AgentSpec, settings: MpcSettings, dt: f64, arena: Arena, robot_radius: f64) -> Self {
+    pub fn new(
+        spec: &AgentSpec,
+        settings: MpcSettings,
+        dt: f64,
+        arena: Arena,
+        robot_radius: f64,
+    ) -> Self {
         Controller {
             id: spec.id,
             settings,
@@ -157,17 +163,42 @@ impl Controller {
         let t_len = self.settings.horizon;
         if obs.pose.iter().any(|v| !v.is_finite()) {
             // Nothing sensible can be planned from a broken state: stop.
-            return self.finish(obs, vec![[0.0, 0.0]; t_len], ControlStatus::FallbackBrake, vec![], started, 0.0, 0);
+            return self.finish(
+                obs,
+                vec![[0.0, 0.0]; t_len],
+                ControlStatus::FallbackBrake,
+                vec![],
+                started,
+                0.0,
+                0,
+            );
         }
         let Some(goal) = self.advance_route(obs.pose) else {
-            return self.finish(obs, vec![[0.0, 0.0]; t_len], ControlStatus::Idle, vec![], started, 0.0, 0);
+            return self.finish(
+                obs,
+                vec![[0.0, 0.0]; t_len],
+                ControlStatus::Idle,
+                vec![],
+                started,
+                0.0,
+                0,
+            );
         };
         let target = self.monitor_deadlock(obs, goal);
 
         let nominal_inputs = self.nominal_inputs(obs.tick);
         let local = self.build_qp_from(obs, target, &nominal_inputs);
-        let solution = local.qp.solve();
-        let accepted = solution.as_ref().and_then(|sol| self.accept(&local.qp, sol));
+        let mut solution = local.qp.solve();
+        let mut accepted = solution
+            .as_ref()
+            .and_then(|sol| self.accept(&local.qp, sol));
+        if accepted.is_none() {
+            // One retry with Clarabel's iterative refinement before falling back.
+            solution = local.qp.solve_refined();
+            accepted = solution
+                .as_ref()
+                .and_then(|sol| self.accept(&local.qp, sol));
+        }
         let active = local.active.clone();
         self.recently_constrained = if active.is_empty() {
             self.recently_constrained.saturating_sub(1)
@@ -179,7 +210,15 @@ impl Controller {
             self.last_qp = Some((local.clone(), solution.clone()));
         }
         match accepted {
-            Some((inputs, violation)) => self.finish(obs, inputs, ControlStatus::Solved, active, started, violation, iterations),
+            Some((inputs, violation)) => self.finish(
+                obs,
+                inputs,
+                ControlStatus::Solved,
+                active,
+                started,
+                violation,
+                iterations,
+            ),
             None => {
                 self.fallbacks += 1;
                 let (inputs, status) = self.fallback_inputs(obs);
@@ -234,7 +273,10 @@ impl Controller {
             return goal;
         }
         let point = self.detour_point(obs, goal, d_goal);
-        self.detour = Some(Detour { point, until_tick: obs.tick + s.detour_ticks as u64 });
+        self.detour = Some(Detour {
+            point,
+            until_tick: obs.tick + s.detour_ticks as u64,
+        });
         self.detours += 1;
         self.progress.clear();
         point
@@ -247,13 +289,22 @@ impl Controller {
     fn detour_point(&self, obs: &Observation, goal: [f64; 2], d_goal: f64) -> [f64; 2] {
         let s = &self.settings;
         let heading = (goal[1] - obs.pose[1]).atan2(goal[0] - obs.pose[0]);
-        let lo = [self.arena.min[0] + self.robot_radius, self.arena.min[1] + self.robot_radius];
-        let hi = [self.arena.max[0] - self.robot_radius, self.arena.max[1] - self.robot_radius];
+        let lo = [
+            self.arena.min[0] + self.robot_radius,
+            self.arena.min[1] + self.robot_radius,
+        ];
+        let hi = [
+            self.arena.max[0] - self.robot_radius,
+            self.arena.max[1] - self.robot_radius,
+        ];
         let _ = d_goal;
         let mut best = ([obs.pose[0], obs.pose[1]], f64::NEG_INFINITY);
         for deg in [-90.0f64, -135.0, 180.0, 135.0, 90.0, -45.0, 45.0] {
             let a = heading + deg.to_radians();
-            let p = [obs.pose[0] + s.detour_offset * a.cos(), obs.pose[1] + s.detour_offset * a.sin()];
+            let p = [
+                obs.pose[0] + s.detour_offset * a.cos(),
+                obs.pose[1] + s.detour_offset * a.sin(),
+            ];
             let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
             let clearance = obs
                 .neighbours
@@ -280,13 +331,20 @@ impl Controller {
             Some(p) => {
                 let shift = tick.saturating_sub(p.tick) as usize;
                 let last = *p.inputs.last().unwrap_or(&[0.0, 0.0]);
-                (0..t_len).map(|t| *p.inputs.get(t + shift).unwrap_or(&last)).collect()
+                (0..t_len)
+                    .map(|t| *p.inputs.get(t + shift).unwrap_or(&last))
+                    .collect()
             }
             None => vec![[0.0, 0.0]; t_len],
         }
     }
 
-    fn build_qp_from(&self, obs: &Observation, target: [f64; 2], nominal_inputs: &[Input]) -> LocalQp {
+    fn build_qp_from(
+        &self,
+        obs: &Observation,
+        target: [f64; 2],
+        nominal_inputs: &[Input],
+    ) -> LocalQp {
         let s = &self.settings;
         let t_len = s.horizon;
         let dt = self.dt;
@@ -296,15 +354,26 @@ impl Controller {
         let pairs: Vec<CollisionPair> = obs
             .neighbours
             .iter()
-            .filter(|n| n.id != self.id && n.poses.len() == t_len + 1 && n.poses.iter().flatten().all(|v| v.is_finite()))
+            .filter(|n| {
+                n.id != self.id
+                    && n.poses.len() == t_len + 1
+                    && n.poses.iter().flatten().all(|v| v.is_finite())
+            })
             .filter(|n| (1..=t_len).any(|t| dist(&nominal[t], &n.poses[t]) < s.d_activate))
-            .map(|n| CollisionPair { id: n.id, poses: &n.poses })
+            .map(|n| CollisionPair {
+                id: n.id,
+                poses: &n.poses,
+            })
             .collect();
 
         let n_x = 3 * (t_len + 1);
         let n_u = 2 * t_len;
         let n_slack = pairs.len() * t_len;
-        let n_aux = if s.collision == common::CollisionMode::Paper { 2 * n_slack } else { 0 };
+        let n_aux = if s.collision == common::CollisionMode::Paper {
+            2 * n_slack
+        } else {
+            0
+        };
         let layout = VarLayout {
             x: 0..n_x,
             u: n_x..n_x + n_u,
@@ -323,9 +392,20 @@ impl Controller {
             let w = if t == t_len { s.terminal_weight } else { 1.0 };
             let nom = nominal[t];
             let to_goal = [target[0] - nom[0], target[1] - nom[1]];
-            let heading_w = if to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius { 0.0 } else { s.q[2] };
+            let heading_w = if to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius {
+                0.0
+            } else {
+                s.q[2]
+            };
             let heading_ref = nom[2] + wrap_angle(to_goal[1].atan2(to_goal[0]) - nom[2]);
-            for (k, (weight, reference)) in [(s.q[0], target[0]), (s.q[1], target[1]), (heading_w, heading_ref)].into_iter().enumerate() {
+            for (k, (weight, reference)) in [
+                (s.q[0], target[0]),
+                (s.q[1], target[1]),
+                (heading_w, heading_ref),
+            ]
+            .into_iter()
+            .enumerate()
+            {
                 b.quadratic(xi(t, k), w * weight);
                 b.linear(xi(t, k), -2.0 * w * weight * reference);
             }
@@ -346,7 +426,9 @@ impl Controller {
             let (a, bm) = jacobians_midpoint(&xb, &ub, dt);
             let f = nominal[t + 1];
             for r in 0..3 {
-                let c = f[r] - (0..3).map(|j| a[r][j] * xb[j]).sum::<f64>() - (0..2).map(|j| bm[r][j] * ub[j]).sum::<f64>();
+                let c = f[r]
+                    - (0..3).map(|j| a[r][j] * xb[j]).sum::<f64>()
+                    - (0..2).map(|j| bm[r][j] * ub[j]).sum::<f64>();
                 let mut terms = vec![(xi(t + 1, r), 1.0)];
                 terms.extend((0..3).map(|j| (xi(t, j), -a[r][j])));
                 terms.extend((0..2).map(|j| (ui(t, j), -bm[r][j])));
@@ -354,29 +436,53 @@ impl Controller {
             }
         }
 
-        // Inequalities: inputs, arena (never tighter than where the robot already is),
+        // Inequalities: inputs, heading trust region, arena (never tighter than where the robot already is),
         // terminal guiding box, slacks, collisions.
         for t in 0..t_len {
             b.bounds(ui(t, 0), s.v_min, s.v_max);
             b.bounds(ui(t, 1), -s.omega_max, s.omega_max);
         }
+        for t in 1..=t_len {
+            b.bounds(
+                xi(t, 2),
+                nominal[t][2] - s.trust_heading,
+                nominal[t][2] + s.trust_heading,
+            );
+        }
         let r = self.robot_radius;
         for t in 1..=t_len {
+            // A wall the robot cannot reach by step t needs no row (most rows, most of the time).
+            let reach = s.v_max.max(-s.v_min) * dt * t as f64 + 1e-9;
             for k in 0..2 {
                 let lo = (self.arena.min[k] + r).min(obs.pose[k]);
                 let hi = (self.arena.max[k] - r).max(obs.pose[k]);
-                b.bounds(xi(t, k), lo, hi);
+                if obs.pose[k] - reach < lo {
+                    b.at_most(&[(xi(t, k), -1.0)], -lo);
+                }
+                if obs.pose[k] + reach > hi {
+                    b.at_most(&[(xi(t, k), 1.0)], hi);
+                }
             }
         }
         let (sub, eps) = self.terminal_box(obs.pose, target);
         for k in 0..2 {
-            b.at_most(&[(xi(t_len, k), 1.0), (layout.s_terminal, -1.0)], sub[k] + eps);
-            b.at_most(&[(xi(t_len, k), -1.0), (layout.s_terminal, -1.0)], -(sub[k] - eps));
+            b.at_most(
+                &[(xi(t_len, k), 1.0), (layout.s_terminal, -1.0)],
+                sub[k] + eps,
+            );
+            b.at_most(
+                &[(xi(t_len, k), -1.0), (layout.s_terminal, -1.0)],
+                -(sub[k] - eps),
+            );
         }
         b.at_most(&[(layout.s_terminal, -1.0)], 0.0);
         add_collision_rows(&mut b, s, &layout, &nominal, &obs.pose, &pairs);
 
-        LocalQp { active: pairs.iter().map(|p| p.id).collect(), qp: b.finish(), target }
+        LocalQp {
+            active: pairs.iter().map(|p| p.id).collect(),
+            qp: b.finish(),
+            target,
+        }
     }
 
     /// Subgoal `x + alpha (goal - x)`, clamped to what the robot can reach within the horizon,
@@ -387,7 +493,10 @@ impl Controller {
         let reach = s.reach_fraction * s.v_max * s.horizon as f64 * self.dt;
         let step = (s.alpha * d).min(reach);
         let sub = if d > 1e-12 {
-            [pose[0] + step * (goal[0] - pose[0]) / d, pose[1] + step * (goal[1] - pose[1]) / d]
+            [
+                pose[0] + step * (goal[0] - pose[0]) / d,
+                pose[1] + step * (goal[1] - pose[1]) / d,
+            ]
         } else {
             goal
         };
@@ -396,7 +505,10 @@ impl Controller {
 
     /// Accepts a solution only if Clarabel says solved and our own check agrees.
     fn accept(&self, qp: &QpProblem, sol: &QpSolution) -> Option<(Vec<Input>, f64)> {
-        if !matches!(sol.status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
+        if !matches!(
+            sol.status,
+            SolverStatus::Solved | SolverStatus::AlmostSolved
+        ) {
             return None;
         }
         let violation = qp.max_violation(&sol.z);
@@ -404,14 +516,25 @@ impl Controller {
             return None;
         }
         let u = &qp.layout.u;
-        let inputs: Vec<Input> = sol.z[u.clone()].chunks(2).map(|c| self.clamp_input([c[0], c[1]])).collect();
+        let inputs: Vec<Input> = sol.z[u.clone()]
+            .chunks(2)
+            .map(|c| self.clamp_input([c[0], c[1]]))
+            .collect();
         Some((inputs, violation))
     }
 
     fn clamp_input(&self, u: Input) -> Input {
         let s = &self.settings;
-        let v = if u[0].is_finite() { u[0].clamp(s.v_min, s.v_max) } else { 0.0f64.clamp(s.v_min, s.v_max) };
-        let w = if u[1].is_finite() { u[1].clamp(-s.omega_max, s.omega_max) } else { 0.0 };
+        let v = if u[0].is_finite() {
+            u[0].clamp(s.v_min, s.v_max)
+        } else {
+            0.0f64.clamp(s.v_min, s.v_max)
+        };
+        let w = if u[1].is_finite() {
+            u[1].clamp(-s.omega_max, s.omega_max)
+        } else {
+            0.0
+        };
         [v, w]
     }
 
@@ -419,10 +542,17 @@ impl Controller {
     fn fallback_inputs(&self, obs: &Observation) -> (Vec<Input>, ControlStatus) {
         match &self.previous {
             Some(p) if obs.tick.saturating_sub(p.tick) < self.settings.horizon as u64 => {
-                let inputs = self.nominal_inputs(obs.tick).into_iter().map(|u| self.clamp_input(u)).collect();
+                let inputs = self
+                    .nominal_inputs(obs.tick)
+                    .into_iter()
+                    .map(|u| self.clamp_input(u))
+                    .collect();
                 (inputs, ControlStatus::FallbackShifted)
             }
-            _ => (vec![self.clamp_input([0.0, 0.0]); self.settings.horizon], ControlStatus::FallbackBrake),
+            _ => (
+                vec![self.clamp_input([0.0, 0.0]); self.settings.horizon],
+                ControlStatus::FallbackBrake,
+            ),
         }
     }
 
@@ -438,9 +568,18 @@ impl Controller {
         iterations: u32,
     ) -> StepOutput {
         let inputs: Vec<Input> = inputs.into_iter().map(|u| self.clamp_input(u)).collect();
-        let pose = if obs.pose.iter().all(|v| v.is_finite()) { obs.pose } else { [0.0, 0.0, 0.0] };
+        let pose = if obs.pose.iter().all(|v| v.is_finite()) {
+            obs.pose
+        } else {
+            [0.0, 0.0, 0.0]
+        };
         let poses = rollout_midpoint(&pose, &inputs, self.dt);
-        let cmd = CmdMsg { id: self.id, tick: obs.tick, v: inputs[0][0], omega: inputs[0][1] };
+        let cmd = CmdMsg {
+            id: self.id,
+            tick: obs.tick,
+            v: inputs[0][0],
+            omega: inputs[0][1],
+        };
         let plan = PlanMsg {
             id: self.id,
             cycle: self.cycle,
@@ -452,8 +591,16 @@ impl Controller {
             solve_us: started.elapsed().as_micros() as u64,
             status,
         };
-        self.previous = Some(PreviousPlan { tick: obs.tick, inputs });
+        self.previous = Some(PreviousPlan {
+            tick: obs.tick,
+            inputs,
+        });
         self.cycle += 1;
-        StepOutput { cmd, plan, violation, iterations }
+        StepOutput {
+            cmd,
+            plan,
+            violation,
+            iterations,
+        }
     }
 }

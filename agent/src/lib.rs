@@ -7,6 +7,9 @@
 //!
 //! The Zenoh node that drives the controller over the network sits apart from the maths.
 
+// The QP is written with the maths' indices (x_t, u_t, row r); iterator chains would hide them.
+#![allow(clippy::needless_range_loop)]
+
 pub mod collision;
 pub mod controller;
 pub mod neighbours;

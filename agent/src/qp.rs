@@ -8,7 +8,9 @@
 //! [`QpProblem::max_violation`], and exported (DESIGN.md's JSON) by [`QpProblem::export_json`].
 
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
 use serde::Serialize;
 use serde_json::json;
 use std::ops::Range;
@@ -65,7 +67,15 @@ impl QpBuilder {
     pub fn new(layout: VarLayout) -> Self {
         let n = layout.n;
         QpBuilder {
-            qp: QpProblem { n, p: Vec::new(), q: vec![0.0; n], a: Vec::new(), b: Vec::new(), n_eq: 0, layout },
+            qp: QpProblem {
+                n,
+                p: Vec::new(),
+                q: vec![0.0; n],
+                a: Vec::new(),
+                b: Vec::new(),
+                n_eq: 0,
+                layout,
+            },
             rows: 0,
             in_inequalities: false,
         }
@@ -85,7 +95,10 @@ impl QpBuilder {
 
     /// `sum coef_k z_k == rhs`.
     pub fn equal(&mut self, terms: &[(usize, f64)], rhs: f64) {
-        assert!(!self.in_inequalities, "equalities must precede inequalities");
+        assert!(
+            !self.in_inequalities,
+            "equalities must precede inequalities"
+        );
         self.row(terms, rhs);
         self.qp.n_eq += 1;
     }
@@ -118,12 +131,14 @@ impl QpBuilder {
 }
 
 fn csc(m: usize, n: usize, triplets: &[(usize, usize, f64)]) -> CscMatrix<f64> {
-    let (i, j, v) = triplets.iter().fold((vec![], vec![], vec![]), |(mut i, mut j, mut v), t| {
-        i.push(t.0);
-        j.push(t.1);
-        v.push(t.2);
-        (i, j, v)
-    });
+    let (i, j, v) = triplets
+        .iter()
+        .fold((vec![], vec![], vec![]), |(mut i, mut j, mut v), t| {
+            i.push(t.0);
+            j.push(t.1);
+            v.push(t.2);
+            (i, j, v)
+        });
     CscMatrix::new_from_triplets(m, n, i, j, v)
 }
 
@@ -151,17 +166,42 @@ impl QpProblem {
         csc(self.m(), self.n, &self.a)
     }
 
-    /// Solves with Clarabel (quiet, default tolerances). `None` if Clarabel refused the data.
+    /// Solves with Clarabel (quiet, default tolerances, no iterative refinement: it costs ~40 % of
+    /// the time on these small, well-scaled problems). `None` if Clarabel refused the data.
     pub fn solve(&self) -> Option<QpSolution> {
+        self.solve_with(false)
+    }
+
+    /// As [`QpProblem::solve`], with Clarabel's iterative refinement on (its default): the retry
+    /// when the fast solve is not accepted.
+    pub fn solve_refined(&self) -> Option<QpSolution> {
+        self.solve_with(true)
+    }
+
+    fn solve_with(&self, refine: bool) -> Option<QpSolution> {
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
             .max_iter(100)
+            .iterative_refinement_enable(refine)
             .build()
             .ok()?;
-        let mut solver = DefaultSolver::new(&self.p_csc(), &self.q, &self.a_csc(), &self.b, &self.cones(), settings).ok()?;
+        let mut solver = DefaultSolver::new(
+            &self.p_csc(),
+            &self.q,
+            &self.a_csc(),
+            &self.b,
+            &self.cones(),
+            settings,
+        )
+        .ok()?;
         solver.solve();
         let sol = &solver.solution;
-        Some(QpSolution { z: sol.x.clone(), status: sol.status, objective: sol.obj_val, iterations: sol.iterations })
+        Some(QpSolution {
+            z: sol.x.clone(),
+            status: sol.status,
+            objective: sol.obj_val,
+            iterations: sol.iterations,
+        })
     }
 
     /// The largest violation of any constraint by `z` (equalities in absolute value,
@@ -177,7 +217,13 @@ impl QpProblem {
         az.iter()
             .zip(&self.b)
             .enumerate()
-            .map(|(r, (lhs, rhs))| if r < self.n_eq { (lhs - rhs).abs() } else { (lhs - rhs).max(0.0) })
+            .map(|(r, (lhs, rhs))| {
+                if r < self.n_eq {
+                    (lhs - rhs).abs()
+                } else {
+                    (lhs - rhs).max(0.0)
+                }
+            })
             .fold(0.0, f64::max)
     }
 
@@ -185,16 +231,18 @@ impl QpProblem {
     pub fn objective(&self, z: &[f64]) -> f64 {
         let mut quad = 0.0;
         for &(r, c, v) in &self.p {
-            quad += if r == c { 0.5 * v * z[r] * z[c] } else { v * z[r] * z[c] };
+            quad += if r == c {
+                0.5 * v * z[r] * z[c]
+            } else {
+                v * z[r] * z[c]
+            };
         }
         quad + self.q.iter().zip(z).map(|(a, b)| a * b).sum::<f64>()
     }
 
     /// DESIGN.md's export format (Clarabel's CSC field names), with the optimum Clarabel found.
     pub fn export_json(&self, solution: Option<&QpSolution>) -> serde_json::Value {
-        let mat = |m: &CscMatrix<f64>| {
-            json!({"m": m.m, "n": m.n, "colptr": m.colptr, "rowval": m.rowval, "nzval": m.nzval})
-        };
+        let mat = |m: &CscMatrix<f64>| json!({"m": m.m, "n": m.n, "colptr": m.colptr, "rowval": m.rowval, "nzval": m.nzval});
         let cones: Vec<_> = self
             .cones()
             .iter()
@@ -234,7 +282,10 @@ mod tests {
     /// min (z0-1)^2 + (z1-2)^2  s.t.  z0 + z1 = 1, z1 <= 0.2
     #[test]
     fn tiny_qp_solves_and_checks() {
-        let layout = VarLayout { n: 2, ..Default::default() };
+        let layout = VarLayout {
+            n: 2,
+            ..Default::default()
+        };
         let mut b = QpBuilder::new(layout);
         b.quadratic(0, 1.0);
         b.quadratic(1, 1.0);
@@ -245,7 +296,11 @@ mod tests {
         let qp = b.finish();
         let sol = qp.solve().unwrap();
         assert_eq!(sol.status, SolverStatus::Solved);
-        assert!((sol.z[0] - 0.8).abs() < 1e-6 && (sol.z[1] - 0.2).abs() < 1e-6, "{:?}", sol.z);
+        assert!(
+            (sol.z[0] - 0.8).abs() < 1e-6 && (sol.z[1] - 0.2).abs() < 1e-6,
+            "{:?}",
+            sol.z
+        );
         assert!(qp.max_violation(&sol.z) < 1e-7);
         assert!((qp.objective(&sol.z) - sol.objective).abs() < 1e-6);
         assert!(qp.max_violation(&[0.0, 0.0]) > 0.9);

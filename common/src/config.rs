@@ -58,7 +58,9 @@ impl fmt::Display for NeighbourMode {
 pub struct MpcSettings {
     /// Prediction horizon (steps).
     pub horizon: usize,
-    /// Speed bounds (TurtleBot3 Burger: 0.22 m/s; forward only by default).
+    /// Speed bounds (TurtleBot3 Burger: |v| <= 0.22 m/s). Reversing is allowed: without it a
+    /// robot that stops 8 cm past its goal, facing away, parks there for good (the turn costs
+    /// more than the remaining error), measured on two parallel lane swaps.
     pub v_min: f64,
     pub v_max: f64,
     /// Turn-rate bound (TurtleBot3 Burger: 2.84 rad/s).
@@ -85,6 +87,11 @@ pub struct MpcSettings {
     pub d_min: f64,
     /// A neighbour's constraint is switched on when its predicted distance falls below this.
     pub d_activate: f64,
+    /// Trust region of the linearisation: `|theta_t - nominal theta_t| <= trust_heading` (rad).
+    /// Without it the QP uses the `-v dt sin(theta) dtheta` coupling as a lever and plans
+    /// physically impossible trajectories (measured: 0.7 m off the unicycle within 2 s); the
+    /// nominal itself always satisfies it, so it never makes the QP infeasible.
+    pub trust_heading: f64,
     /// Collision slack: penalty (`lambda_s >> 1`) and upper bound.
     pub lambda_s: f64,
     pub s_max: f64,
@@ -112,7 +119,7 @@ impl Default for MpcSettings {
     fn default() -> Self {
         MpcSettings {
             horizon: 20,
-            v_min: 0.0,
+            v_min: -0.22,
             v_max: 0.22,
             omega_max: 2.84,
             q: [10.0, 10.0, 0.5],
@@ -125,6 +132,7 @@ impl Default for MpcSettings {
             eps_max: 0.3,
             reach_fraction: 0.9,
             lambda_terminal: 1e3,
+            trust_heading: 0.2,
             d_min: 0.3,
             d_activate: 1.0,
             lambda_s: 1e4,
@@ -155,7 +163,7 @@ impl MpcSettings {
     /// Checks every field; the first problem found is returned.
     pub fn validate(&self) -> Result<(), SettingsError> {
         let err = |field: &'static str, problem: String| Err(SettingsError { field, problem });
-        let finite: [(&'static str, f64); 22] = [
+        let finite: [(&'static str, f64); 23] = [
             ("v_min", self.v_min),
             ("v_max", self.v_max),
             ("omega_max", self.omega_max),
@@ -170,6 +178,7 @@ impl MpcSettings {
             ("reach_fraction", self.reach_fraction),
             ("lambda_terminal", self.lambda_terminal),
             ("d_min", self.d_min),
+            ("trust_heading", self.trust_heading),
             ("d_activate", self.d_activate),
             ("lambda_s", self.lambda_s),
             ("s_max", self.s_max),
@@ -188,16 +197,29 @@ impl MpcSettings {
             return err("goal_tolerance", "must be > 0".into());
         }
         if !(1..=200).contains(&self.horizon) {
-            return err("horizon", format!("must be in 1..=200, got {}", self.horizon));
+            return err(
+                "horizon",
+                format!("must be in 1..=200, got {}", self.horizon),
+            );
         }
         if self.v_max <= 0.0 || self.v_min > self.v_max {
-            return err("v_max", format!("need v_min <= v_max and v_max > 0, got [{}, {}]", self.v_min, self.v_max));
+            return err(
+                "v_max",
+                format!(
+                    "need v_min <= v_max and v_max > 0, got [{}, {}]",
+                    self.v_min, self.v_max
+                ),
+            );
         }
         if self.omega_max <= 0.0 {
             return err("omega_max", "must be > 0".into());
         }
-        if self.q.iter().chain(self.r.iter()).any(|w| *w < 0.0) || self.r.iter().any(|w| *w <= 0.0) {
-            return err("r", "weights must be >= 0 and r > 0 (R positive definite)".into());
+        if self.q.iter().chain(self.r.iter()).any(|w| *w < 0.0) || self.r.iter().any(|w| *w <= 0.0)
+        {
+            return err(
+                "r",
+                "weights must be >= 0 and r > 0 (R positive definite)".into(),
+            );
         }
         if !(0.0..=1.0).contains(&self.alpha) {
             return err("alpha", format!("must be in [0, 1], got {}", self.alpha));
@@ -210,6 +232,9 @@ impl MpcSettings {
         }
         if self.lambda_s <= 0.0 || self.s_max < 0.0 || self.lambda_terminal <= 0.0 {
             return err("lambda_s", "penalties must be > 0 and s_max >= 0".into());
+        }
+        if self.trust_heading <= 0.0 {
+            return err("trust_heading", "must be > 0".into());
         }
         if self.stall_window == 0 {
             return err("stall_window", "must be >= 1".into());
@@ -229,7 +254,10 @@ mod tests {
 
     #[test]
     fn nan_is_named() {
-        let s = MpcSettings { d_min: f64::NAN, ..Default::default() };
+        let s = MpcSettings {
+            d_min: f64::NAN,
+            ..Default::default()
+        };
         assert_eq!(s.validate().unwrap_err().field, "d_min");
     }
 }

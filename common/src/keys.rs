@@ -9,7 +9,9 @@ pub struct Keys {
 
 impl Keys {
     pub fn new(fleet: &str) -> Self {
-        Keys { prefix: format!("dmpc/{fleet}") }
+        Keys {
+            prefix: format!("dmpc/{fleet}"),
+        }
     }
     pub fn prefix(&self) -> &str {
         &self.prefix

@@ -154,10 +154,21 @@ impl Summary {
             self.ticks, self.wall_s, self.barrier_timeouts, self.fallbacks, self.detours,
             self.solve_us.p50, self.solve_us.p99, self.solve_us.max
         );
-        let _ = writeln!(s, "{:>4} {:>8} {:>9} {:>8} {:>9}", "id", "arrived", "time_s", "path_m", "min_dist");
+        let _ = writeln!(
+            s,
+            "{:>4} {:>8} {:>9} {:>8} {:>9}",
+            "id", "arrived", "time_s", "path_m", "min_dist"
+        );
         for a in &self.per_agent {
-            let t = a.time_s.map(|t| format!("{t:.1}")).unwrap_or_else(|| "-".into());
-            let _ = writeln!(s, "{:>4} {:>8} {:>9} {:>8.2} {:>9.3}", a.id, a.arrived, t, a.path_m, a.min_distance);
+            let t = a
+                .time_s
+                .map(|t| format!("{t:.1}"))
+                .unwrap_or_else(|| "-".into());
+            let _ = writeln!(
+                s,
+                "{:>4} {:>8} {:>9} {:>8.2} {:>9.3}",
+                a.id, a.arrived, t, a.path_m, a.min_distance
+            );
         }
         s
     }

@@ -20,7 +20,9 @@ pub fn pairs_closer_than(positions: &[[f64; 2]], threshold: f64) -> Vec<(usize, 
     let mut out = Vec::new();
     for i in 0..positions.len() {
         for j in i + 1..positions.len() {
-            if (positions[i][0] - positions[j][0]).hypot(positions[i][1] - positions[j][1]) < threshold {
+            if (positions[i][0] - positions[j][0]).hypot(positions[i][1] - positions[j][1])
+                < threshold
+            {
                 out.push((i, j));
             }
         }

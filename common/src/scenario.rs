@@ -165,9 +165,18 @@ impl Scenario {
             // toml names the unknown or mistyped key in its message; keep its span as a line.
             let line = e
                 .span()
-                .map(|s| format!("line {}", text[..s.start.min(text.len())].lines().count().max(1)))
+                .map(|s| {
+                    format!(
+                        "line {}",
+                        text[..s.start.min(text.len())].lines().count().max(1)
+                    )
+                })
                 .unwrap_or_else(|| "(syntax)".into());
-            ScenarioError { file: file.into(), field: line, problem: msg }
+            ScenarioError {
+                file: file.into(),
+                field: line,
+                problem: msg,
+            }
         })?;
         raw.validate(file, default_name)
     }
@@ -207,16 +216,31 @@ impl ScenarioFile {
         if max_time / dt > 1e7 {
             return Err(err("max_time", "more than 10^7 ticks".into()));
         }
-        let arena_raw = self.arena.ok_or_else(|| err("arena", "missing (need arena = { min = [x, y], max = [x, y] })".into()))?;
-        let amin = arena_raw.min.ok_or_else(|| err("arena.min", "missing".into()))?;
-        let amax = arena_raw.max.ok_or_else(|| err("arena.max", "missing".into()))?;
+        let arena_raw = self.arena.ok_or_else(|| {
+            err(
+                "arena",
+                "missing (need arena = { min = [x, y], max = [x, y] })".into(),
+            )
+        })?;
+        let amin = arena_raw
+            .min
+            .ok_or_else(|| err("arena.min", "missing".into()))?;
+        let amax = arena_raw
+            .max
+            .ok_or_else(|| err("arena.max", "missing".into()))?;
         if amin.iter().chain(amax.iter()).any(|v| !v.is_finite()) {
             return Err(err("arena", "coordinates must be finite".into()));
         }
         if amin[0] >= amax[0] || amin[1] >= amax[1] {
-            return Err(err("arena", format!("min {amin:?} must be below max {amax:?}")));
+            return Err(err(
+                "arena",
+                format!("min {amin:?} must be below max {amax:?}"),
+            ));
         }
-        let arena = Arena { min: amin, max: amax };
+        let arena = Arena {
+            min: amin,
+            max: amax,
+        };
 
         let mut controller = MpcSettings::default();
         if let Some(table) = self.controller {
@@ -232,25 +256,57 @@ impl ScenarioFile {
                 .try_into()
                 .map_err(|e: toml::de::Error| err("controller", e.message().to_string()))?;
         }
-        controller.validate().map_err(|e| err(&format!("controller.{}", e.field), e.problem))?;
+        controller
+            .validate()
+            .map_err(|e| err(&format!("controller.{}", e.field), e.problem))?;
 
         let mut agents = Vec::new();
         for (i, a) in self.agents.iter().enumerate() {
             let f = |name: &str| format!("agents[{i}].{name}");
             let id = a.id.unwrap_or(i as u32);
-            let start = a.start.as_ref().ok_or_else(|| err(&f("start"), "missing (need [x, y, theta])".into()))?;
-            let start = point3(start).ok_or_else(|| err(&f("start"), format!("need three finite numbers [x, y, theta], got {start:?}")))?;
+            let start = a
+                .start
+                .as_ref()
+                .ok_or_else(|| err(&f("start"), "missing (need [x, y, theta])".into()))?;
+            let start = point3(start).ok_or_else(|| {
+                err(
+                    &f("start"),
+                    format!("need three finite numbers [x, y, theta], got {start:?}"),
+                )
+            })?;
             let route = match (&a.goal, &a.waypoints) {
-                (Some(_), Some(_)) => return Err(err(&f("goal"), "give either goal or waypoints, not both".into())),
-                (None, None) => return Err(err(&f("goal"), "missing (need goal = [x, y] or waypoints = [[x, y], ...])".into())),
-                (Some(g), None) => vec![point2(g).ok_or_else(|| err(&f("goal"), format!("need two finite numbers [x, y], got {g:?}")))?],
+                (Some(_), Some(_)) => {
+                    return Err(err(
+                        &f("goal"),
+                        "give either goal or waypoints, not both".into(),
+                    ))
+                }
+                (None, None) => {
+                    return Err(err(
+                        &f("goal"),
+                        "missing (need goal = [x, y] or waypoints = [[x, y], ...])".into(),
+                    ))
+                }
+                (Some(g), None) => vec![point2(g).ok_or_else(|| {
+                    err(
+                        &f("goal"),
+                        format!("need two finite numbers [x, y], got {g:?}"),
+                    )
+                })?],
                 (None, Some(w)) => {
                     if w.is_empty() {
                         return Err(err(&f("waypoints"), "empty route".into()));
                     }
                     w.iter()
                         .enumerate()
-                        .map(|(k, p)| point2(p).ok_or_else(|| err(&format!("agents[{i}].waypoints[{k}]"), format!("need two finite numbers [x, y], got {p:?}"))))
+                        .map(|(k, p)| {
+                            point2(p).ok_or_else(|| {
+                                err(
+                                    &format!("agents[{i}].waypoints[{k}]"),
+                                    format!("need two finite numbers [x, y], got {p:?}"),
+                                )
+                            })
+                        })
                         .collect::<Result<Vec<_>, _>>()?
                 }
             };
@@ -258,21 +314,50 @@ impl ScenarioFile {
         }
         let mut next_id = agents.iter().map(|(_, a)| a.id + 1).max().unwrap_or(0);
         if let Some(c) = &self.circle {
-            if c.n == 0 || c.n > 1000 || !c.radius.is_finite() || c.radius <= 0.0 || !c.phase_deg.is_finite() || c.center.iter().any(|v| !v.is_finite()) {
-                return Err(err("circle", "need 1 <= n <= 1000, a finite radius > 0 and finite center/phase".into()));
+            if c.n == 0
+                || c.n > 1000
+                || !c.radius.is_finite()
+                || c.radius <= 0.0
+                || !c.phase_deg.is_finite()
+                || c.center.iter().any(|v| !v.is_finite())
+            {
+                return Err(err(
+                    "circle",
+                    "need 1 <= n <= 1000, a finite radius > 0 and finite center/phase".into(),
+                ));
             }
             for k in 0..c.n {
-                let a = c.phase_deg.to_radians() + 2.0 * std::f64::consts::PI * k as f64 / c.n as f64;
+                let a =
+                    c.phase_deg.to_radians() + 2.0 * std::f64::consts::PI * k as f64 / c.n as f64;
                 let (s, co) = a.sin_cos();
-                let start = [c.center[0] + c.radius * co, c.center[1] + c.radius * s, wrap_angle(a + std::f64::consts::PI)];
+                let start = [
+                    c.center[0] + c.radius * co,
+                    c.center[1] + c.radius * s,
+                    wrap_angle(a + std::f64::consts::PI),
+                ];
                 let goal = [c.center[0] - c.radius * co, c.center[1] - c.radius * s];
-                agents.push((format!("circle[{k}]"), AgentSpec { id: next_id, start, route: vec![goal] }));
+                agents.push((
+                    format!("circle[{k}]"),
+                    AgentSpec {
+                        id: next_id,
+                        start,
+                        route: vec![goal],
+                    },
+                ));
                 next_id += 1;
             }
         }
         if let Some(r) = &self.random {
-            if r.n == 0 || r.n > 1000 || !r.min_separation.is_finite() || r.min_separation < 0.0 || !r.margin.is_finite() {
-                return Err(err("random", "need 1 <= n <= 1000 and finite min_separation >= 0, margin".into()));
+            if r.n == 0
+                || r.n > 1000
+                || !r.min_separation.is_finite()
+                || r.min_separation < 0.0
+                || !r.margin.is_finite()
+            {
+                return Err(err(
+                    "random",
+                    "need 1 <= n <= 1000 and finite min_separation >= 0, margin".into(),
+                ));
             }
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(r.seed);
             let lo = [arena.min[0] + r.margin, arena.min[1] + r.margin];
@@ -283,37 +368,80 @@ impl ScenarioFile {
             let mut draw = |taken: &mut Vec<[f64; 2]>| -> Option<[f64; 2]> {
                 for _ in 0..10_000 {
                     let p = [rng.gen_range(lo[0]..hi[0]), rng.gen_range(lo[1]..hi[1])];
-                    if taken.iter().all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= r.min_separation) {
+                    if taken
+                        .iter()
+                        .all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= r.min_separation)
+                    {
                         taken.push(p);
                         return Some(p);
                     }
                 }
                 None
             };
-            let (mut starts, mut goals) = (Vec::new(), Vec::new());
+            // Keep clear of the robots already placed (explicit agents, circle).
+            let mut starts: Vec<[f64; 2]> = agents
+                .iter()
+                .map(|(_, a)| [a.start[0], a.start[1]])
+                .collect();
+            let mut goals: Vec<[f64; 2]> = agents
+                .iter()
+                .map(|(_, a)| *a.route.last().unwrap())
+                .collect();
             for k in 0..r.n {
-                let s = draw(&mut starts).ok_or_else(|| err("random.n", "cannot place that many robots at min_separation".into()))?;
-                let g = draw(&mut goals).ok_or_else(|| err("random.n", "cannot place that many goals at min_separation".into()))?;
+                let s = draw(&mut starts).ok_or_else(|| {
+                    err(
+                        "random.n",
+                        "cannot place that many robots at min_separation".into(),
+                    )
+                })?;
+                let g = draw(&mut goals).ok_or_else(|| {
+                    err(
+                        "random.n",
+                        "cannot place that many goals at min_separation".into(),
+                    )
+                })?;
                 let heading = (g[1] - s[1]).atan2(g[0] - s[0]);
-                agents.push((format!("random[{k}]"), AgentSpec { id: next_id, start: [s[0], s[1], heading], route: vec![g] }));
+                agents.push((
+                    format!("random[{k}]"),
+                    AgentSpec {
+                        id: next_id,
+                        start: [s[0], s[1], heading],
+                        route: vec![g],
+                    },
+                ));
                 next_id += 1;
             }
         }
         if agents.is_empty() {
-            return Err(err("agents", "no robots: give [[agents]], [circle] or [random]".into()));
+            return Err(err(
+                "agents",
+                "no robots: give [[agents]], [circle] or [random]".into(),
+            ));
         }
         let mut seen = BTreeSet::new();
         for (place, a) in &agents {
             let place = place.trim_end_matches('.');
             if !seen.insert(a.id) {
-                return Err(err(&format!("{place}.id"), format!("duplicate id {}", a.id)));
+                return Err(err(
+                    &format!("{place}.id"),
+                    format!("duplicate id {}", a.id),
+                ));
             }
             if !arena.contains([a.start[0], a.start[1]]) {
-                return Err(err(&format!("{place}.start"), format!("({}, {}) is outside the arena {:?}..{:?}", a.start[0], a.start[1], arena.min, arena.max)));
+                return Err(err(
+                    &format!("{place}.start"),
+                    format!(
+                        "({}, {}) is outside the arena {:?}..{:?}",
+                        a.start[0], a.start[1], arena.min, arena.max
+                    ),
+                ));
             }
             for (k, w) in a.route.iter().enumerate() {
                 if !arena.contains(*w) {
-                    return Err(err(&format!("{place}.goal"), format!("waypoint {k} ({}, {}) is outside the arena", w[0], w[1])));
+                    return Err(err(
+                        &format!("{place}.goal"),
+                        format!("waypoint {k} ({}, {}) is outside the arena", w[0], w[1]),
+                    ));
                 }
             }
         }
@@ -321,7 +449,13 @@ impl ScenarioFile {
             for (pb, b) in agents.iter().skip(i + 1) {
                 let d = (a.start[0] - b.start[0]).hypot(a.start[1] - b.start[1]);
                 if d < d_safe {
-                    return Err(err(&format!("{}.start", pb.trim_end_matches('.')), format!("{d:.3} m from {} (closer than d_safe)", pa.trim_end_matches('.'))));
+                    return Err(err(
+                        &format!("{}.start", pb.trim_end_matches('.')),
+                        format!(
+                            "{d:.3} m from {} (closer than d_safe)",
+                            pa.trim_end_matches('.')
+                        ),
+                    ));
                 }
             }
         }
@@ -380,7 +514,10 @@ waypoints = [[0, 1], [-1, 0]]
     #[test]
     fn missing_field_is_named() {
         let e = bad(&GOOD.replace("start = [-1, 0, 0]\n", ""));
-        assert_eq!((e.file.as_str(), e.field.as_str()), ("bad.toml", "agents[0].start"));
+        assert_eq!(
+            (e.file.as_str(), e.field.as_str()),
+            ("bad.toml", "agents[0].start")
+        );
         assert!(e.to_string().contains("missing"), "{e}");
     }
 
@@ -414,7 +551,12 @@ waypoints = [[0, 1], [-1, 0]]
 
     #[test]
     fn controller_override_applies() {
-        let s = Scenario::parse(&format!("{GOOD}\n[controller]\nhorizon = 12\ncollision = \"manhattan\"\n"), "t", "t").unwrap();
+        let s = Scenario::parse(
+            &format!("{GOOD}\n[controller]\nhorizon = 12\ncollision = \"manhattan\"\n"),
+            "t",
+            "t",
+        )
+        .unwrap();
         assert_eq!(s.controller.horizon, 12);
         assert_eq!(s.controller.collision, crate::CollisionMode::Manhattan);
     }

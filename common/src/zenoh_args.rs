@@ -51,10 +51,18 @@ impl ZenohArgs {
             set(&mut config, "mode", format!("{mode:?}"))?;
         }
         if !self.connect.is_empty() {
-            set(&mut config, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+            set(
+                &mut config,
+                "connect/endpoints",
+                serde_json::to_string(&self.connect)?,
+            )?;
         }
         if !self.listen.is_empty() {
-            set(&mut config, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+            set(
+                &mut config,
+                "listen/endpoints",
+                serde_json::to_string(&self.listen)?,
+            )?;
         }
         if self.no_multicast_scouting {
             set(&mut config, "scouting/multicast/enabled", "false".into())?;

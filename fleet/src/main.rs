@@ -9,7 +9,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "fleet", version, about = "Sequential distributed MPC fleet on Zenoh")]
+#[command(
+    name = "fleet",
+    version,
+    about = "Sequential distributed MPC fleet on Zenoh"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -75,38 +79,58 @@ fn load(args: &ScenarioArgs) -> anyhow::Result<Scenario> {
     Ok(s)
 }
 
-fn write_summary(path: &Option<PathBuf>, summary: &common::messages::Summary) -> anyhow::Result<()> {
+fn write_summary(
+    path: &Option<PathBuf>,
+    summary: &common::messages::Summary,
+) -> anyhow::Result<()> {
     if let Some(p) = path {
-        std::fs::write(p, serde_json::to_string_pretty(summary)?).with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(summary)?)
+            .with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
 }
 
 fn run(cli: Cli) -> anyhow::Result<bool> {
     match cli.command {
-        Command::Reference { scenario, summary, trace } => {
+        Command::Reference {
+            scenario,
+            summary,
+            trace,
+        } => {
             let s = load(&scenario)?;
             let mut reference = ReferenceLoop::new(&s);
             let result = reference.run();
             print!("{}", result.table());
             write_summary(&summary, &result)?;
             if let Some(path) = trace {
-                std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory)).with_context(|| format!("writing {}", path.display()))?;
+                std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory))
+                    .with_context(|| format!("writing {}", path.display()))?;
             }
             Ok(result.success)
         }
-        Command::QpExport { scenario, agent, cycle, out } => {
+        Command::QpExport {
+            scenario,
+            agent,
+            cycle,
+            out,
+        } => {
             let s = load(&scenario)?;
-            let index = s
-                .agents
-                .iter()
-                .position(|a| a.id == agent)
-                .ok_or_else(|| BadInput(format!("--agent {agent}: no such agent in {} (ids {:?})", scenario.scenario.display(), s.ids())))?;
+            let index = s.agents.iter().position(|a| a.id == agent).ok_or_else(|| {
+                BadInput(format!(
+                    "--agent {agent}: no such agent in {} (ids {:?})",
+                    scenario.scenario.display(),
+                    s.ids()
+                ))
+            })?;
             let mut r = ReferenceLoop::new(&s);
             r.controllers[index].keep_last_qp(true);
             while r.controllers[index].cycle() <= cycle {
                 if r.world.done() {
-                    return Err(BadInput(format!("--cycle {cycle}: the run ends after {} cycles", r.controllers[index].cycle())).into());
+                    return Err(BadInput(format!(
+                        "--cycle {cycle}: the run ends after {} cycles",
+                        r.controllers[index].cycle()
+                    ))
+                    .into());
                 }
                 r.step();
             }
@@ -115,13 +139,15 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             json["agent"] = agent.into();
             json["cycle"] = cycle.into();
             json["active_neighbours"] = serde_json::to_value(&local.active)?;
-            std::fs::write(&out, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", out.display()))?;
+            std::fs::write(&out, serde_json::to_string_pretty(&json)?)
+                .with_context(|| format!("writing {}", out.display()))?;
             println!(
                 "agent {agent} cycle {cycle}: {} variables, {} rows ({} equalities), objective {}",
                 local.qp.n,
                 local.qp.m(),
                 local.qp.n_eq,
-                sol.as_ref().map_or("none".into(), |s| format!("{:.9}", s.objective))
+                sol.as_ref()
+                    .map_or("none".into(), |s| format!("{:.9}", s.objective))
             );
             Ok(true)
         }
@@ -129,12 +155,19 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
             let _ = e.print();
-            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS
+            };
         }
     };
     match run(cli) {

@@ -28,10 +28,25 @@ impl ReferenceLoop {
         let controllers = scenario
             .agents
             .iter()
-            .map(|a| Controller::new(a, scenario.controller.clone(), scenario.dt, scenario.arena, scenario.robot_radius))
+            .map(|a| {
+                Controller::new(
+                    a,
+                    scenario.controller.clone(),
+                    scenario.dt,
+                    scenario.arena,
+                    scenario.robot_radius,
+                )
+            })
             .collect();
         let trajectory = vec![world.states().iter().map(|s| s.pose).collect()];
-        ReferenceLoop { world, controllers, plans: BTreeMap::new(), trajectory, solve_us: Vec::new(), started: Instant::now() }
+        ReferenceLoop {
+            world,
+            controllers,
+            plans: BTreeMap::new(),
+            trajectory,
+            solve_us: Vec::new(),
+            started: Instant::now(),
+        }
     }
 
     /// What agent `index` (in id order) observes at the current tick, given the plans so far.
@@ -39,15 +54,33 @@ impl ReferenceLoop {
         let ctrl = &self.controllers[index];
         let s = ctrl.settings();
         let order: Vec<u32> = self.controllers.iter().map(|c| c.id()).collect();
-        let positions: Vec<(u32, [f64; 2])> = states.iter().map(|st| (st.id, [st.pose[0], st.pose[1]])).collect();
+        let positions: Vec<(u32, [f64; 2])> = states
+            .iter()
+            .map(|st| (st.id, [st.pose[0], st.pose[1]]))
+            .collect();
         let tick = self.world.tick();
-        neighbours::select(s.neighbours, ctrl.id(), &order, &positions, s.neighbour_radius)
-            .into_iter()
-            .filter_map(|id| {
-                let st = states.iter().find(|st| st.id == id)?;
-                Some(Neighbour { id, poses: neighbours::predict(self.plans.get(&id), st, tick, s.horizon, self.world.scenario().dt) })
+        neighbours::select(
+            s.neighbours,
+            ctrl.id(),
+            &order,
+            &positions,
+            s.neighbour_radius,
+        )
+        .into_iter()
+        .filter_map(|id| {
+            let st = states.iter().find(|st| st.id == id)?;
+            Some(Neighbour {
+                id,
+                poses: neighbours::predict(
+                    self.plans.get(&id),
+                    st,
+                    tick,
+                    s.horizon,
+                    self.world.scenario().dt,
+                ),
             })
-            .collect()
+        })
+        .collect()
     }
 
     /// One tick: every agent solves in id order, then the world integrates.
@@ -58,14 +91,22 @@ impl ReferenceLoop {
         for i in 0..self.controllers.len() {
             let nbrs = self.observation_neighbours(i, &states);
             let pose = states[i].pose;
-            let out = self.controllers[i].step(&Observation { tick, pose, neighbours: &nbrs });
+            let out = self.controllers[i].step(&Observation {
+                tick,
+                pose,
+                neighbours: &nbrs,
+            });
             self.solve_us.push(out.plan.solve_us);
             self.plans.insert(out.plan.id, out.plan.clone());
             outputs.push(out);
         }
-        let cmds: Vec<(u32, [f64; 2])> = outputs.iter().map(|o| (o.cmd.id, [o.cmd.v, o.cmd.omega])).collect();
+        let cmds: Vec<(u32, [f64; 2])> = outputs
+            .iter()
+            .map(|o| (o.cmd.id, [o.cmd.v, o.cmd.omega]))
+            .collect();
         self.world.step(&cmds);
-        self.trajectory.push(self.world.states().iter().map(|s| s.pose).collect());
+        self.trajectory
+            .push(self.world.states().iter().map(|s| s.pose).collect());
         outputs
     }
 
@@ -80,6 +121,12 @@ impl ReferenceLoop {
     pub fn summary(&self) -> Summary {
         let fallbacks = self.controllers.iter().map(|c| c.fallbacks()).sum();
         let detours = self.controllers.iter().map(|c| c.detours()).sum();
-        self.world.summary(self.started.elapsed().as_secs_f64(), &self.solve_us, 0, fallbacks, detours)
+        self.world.summary(
+            self.started.elapsed().as_secs_f64(),
+            &self.solve_us,
+            0,
+            fallbacks,
+            detours,
+        )
     }
 }

@@ -6,7 +6,12 @@ use fleet::reference::ReferenceLoop;
 use std::path::Path;
 
 fn shipped(name: &str) -> Scenario {
-    Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios").join(name)).unwrap()
+    Scenario::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../scenarios")
+            .join(name),
+    )
+    .unwrap()
 }
 
 fn check(mut s: Scenario, mode: CollisionMode) {
@@ -16,8 +21,17 @@ fn check(mut s: Scenario, mode: CollisionMode) {
     let series = r.world.min_distance_series();
     let worst = series.iter().cloned().fold(f64::INFINITY, f64::min);
     println!("{}", sum.table());
-    assert!(sum.success, "{} in {mode} mode did not succeed:\n{}", s.name, sum.table());
-    assert!(worst >= s.d_safe, "{} {mode}: min distance {worst} < d_safe", s.name);
+    assert!(
+        sum.success,
+        "{} in {mode} mode did not succeed:\n{}",
+        s.name,
+        sum.table()
+    );
+    assert!(
+        worst >= s.d_safe,
+        "{} {mode}: min distance {worst} < d_safe",
+        s.name
+    );
     assert_eq!(series.len() as u64, sum.ticks + 1);
 }
 
@@ -105,7 +119,12 @@ fn reference_loop_is_deterministic() {
     let (sa, sb) = (a.run(), b.run());
     assert_eq!(sa.deterministic_part(), sb.deterministic_part());
     assert_eq!(a.trajectory.len(), b.trajectory.len());
-    for (x, y) in a.trajectory.iter().flatten().zip(b.trajectory.iter().flatten()) {
+    for (x, y) in a
+        .trajectory
+        .iter()
+        .flatten()
+        .zip(b.trajectory.iter().flatten())
+    {
         assert_eq!(x.map(f64::to_bits), y.map(f64::to_bits));
     }
 }
@@ -120,8 +139,16 @@ fn paper_mode_runs_and_reports() {
         let mut r = ReferenceLoop::new(&s);
         let sum = r.run();
         println!("{}", sum.table());
-        let worst = r.world.min_distance_series().iter().cloned().fold(f64::INFINITY, f64::min);
+        let worst = r
+            .world
+            .min_distance_series()
+            .iter()
+            .cloned()
+            .fold(f64::INFINITY, f64::min);
         assert_eq!(sum.min_distance, worst);
-        assert_eq!(sum.success, sum.arrived == sum.agents && sum.collisions == 0);
+        assert_eq!(
+            sum.success,
+            sum.arrived == sum.agents && sum.collisions == 0
+        );
     }
 }

@@ -85,7 +85,10 @@ impl World {
         self.robots.iter().find(|r| r.id == id).map(|r| r.pose)
     }
     pub fn positions(&self) -> Vec<(u32, [f64; 2])> {
-        self.robots.iter().map(|r| (r.id, [r.pose[0], r.pose[1]])).collect()
+        self.robots
+            .iter()
+            .map(|r| (r.id, [r.pose[0], r.pose[1]]))
+            .collect()
     }
     /// Minimum pairwise distance at every tick so far (index = tick).
     pub fn min_distance_series(&self) -> &[f64] {
@@ -100,7 +103,13 @@ impl World {
     pub fn states(&self) -> Vec<StateMsg> {
         self.robots
             .iter()
-            .map(|r| StateMsg { id: r.id, tick: self.tick, t: self.time(), pose: r.pose, vel: r.vel })
+            .map(|r| StateMsg {
+                id: r.id,
+                tick: self.tick,
+                t: self.time(),
+                pose: r.pose,
+                vel: r.vel,
+            })
             .collect()
     }
 
@@ -110,9 +119,16 @@ impl World {
         let s = &self.scenario.controller;
         let dt = self.scenario.dt;
         for r in &mut self.robots {
-            let u = commands.iter().find(|(id, _)| *id == r.id).map(|(_, u)| *u).unwrap_or([0.0, 0.0]);
+            let u = commands
+                .iter()
+                .find(|(id, _)| *id == r.id)
+                .map(|(_, u)| *u)
+                .unwrap_or([0.0, 0.0]);
             let u = if u.iter().all(|v| v.is_finite()) {
-                [u[0].clamp(s.v_min.min(0.0), s.v_max), u[1].clamp(-s.omega_max, s.omega_max)]
+                [
+                    u[0].clamp(s.v_min.min(0.0), s.v_max),
+                    u[1].clamp(-s.omega_max, s.omega_max),
+                ]
             } else {
                 self.rejected_commands += 1;
                 [0.0, 0.0]
@@ -132,7 +148,8 @@ impl World {
         self.min_distance = self.min_distance.min(d);
         self.min_distance_series.push(d);
         for (i, j) in pairs_closer_than(&pos, self.scenario.d_safe) {
-            self.collision_pairs.insert((self.robots[i].id, self.robots[j].id));
+            self.collision_pairs
+                .insert((self.robots[i].id, self.robots[j].id));
         }
         for i in 0..self.robots.len() {
             for j in 0..self.robots.len() {
@@ -166,7 +183,14 @@ impl World {
     }
 
     /// The end-of-run summary. `solve_us` are all solve times seen; the rest is from the world.
-    pub fn summary(&self, wall_s: f64, solve_us: &[u64], barrier_timeouts: u64, fallbacks: u64, detours: u64) -> Summary {
+    pub fn summary(
+        &self,
+        wall_s: f64,
+        solve_us: &[u64],
+        barrier_timeouts: u64,
+        fallbacks: u64,
+        detours: u64,
+    ) -> Summary {
         let dt = self.scenario.dt;
         let per_agent: Vec<AgentSummary> = self
             .robots

@@ -1,0 +1,201 @@
+//! The `fleet` binary as a user runs it: exit statuses, messages, the summary and QP export files.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn fleet() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_fleet"))
+}
+
+fn scenario(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scenarios")
+        .join(name)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("fleet-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn reference_writes_summary_and_exits_zero() {
+    let out = tmp("crossing2.json");
+    let r = fleet()
+        .arg("reference")
+        .arg(scenario("crossing2.toml"))
+        .arg("--summary")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(
+        r.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&r.stdout);
+    assert!(stdout.contains("success true"), "{stdout}");
+    let s: common::messages::Summary =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert!(s.success && s.agents == 2 && s.collisions == 0);
+}
+
+#[test]
+fn paper_mode_failure_exits_three() {
+    let r = fleet()
+        .args(["reference"])
+        .arg(scenario("intersection4.toml"))
+        .args(["--collision", "paper"])
+        .output()
+        .unwrap();
+    // The paper's constraint lets robots pass within centimetres: a collision, so exit 3.
+    assert_eq!(
+        r.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&r.stdout)
+    );
+}
+
+#[test]
+fn bad_scenarios_exit_two_naming_file_and_field() {
+    let cases = [
+        ("missing.toml", "arena = { min = [-2, -2], max = [2, 2] }\n[[agents]]\ngoal = [1, 0]\n", "agents[0].start"),
+        ("nan.toml", "arena = { min = [-2, -2], max = [2, 2] }\n[[agents]]\nstart = [0, nan, 0]\ngoal = [1, 0]\n", "agents[0].start"),
+        ("outside.toml", "arena = { min = [-2, -2], max = [2, 2] }\n[[agents]]\nstart = [5, 0, 0]\ngoal = [1, 0]\n", "outside the arena"),
+        ("dup.toml", "arena = { min = [-2, -2], max = [2, 2] }\n[[agents]]\nid = 1\nstart = [0, 0, 0]\ngoal = [1, 0]\n[[agents]]\nid = 1\nstart = [1, 1, 0]\ngoal = [0, 0]\n", "duplicate id 1"),
+        ("syntax.toml", "arena = { min = [-2, -2], max = [2, 2 }\n", "syntax.toml"),
+    ];
+    for (name, text, expect) in cases {
+        let p = tmp(name);
+        std::fs::write(&p, text).unwrap();
+        let r = fleet().arg("reference").arg(&p).output().unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(2), "{name}: {err}");
+        assert!(
+            err.contains(name) && err.contains(expect),
+            "{name}: message {err:?} should name the file and {expect:?}"
+        );
+    }
+    let r = fleet()
+        .arg("reference")
+        .arg("/nonexistent/x.toml")
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(2));
+    let r = fleet().arg("frobnicate").output().unwrap();
+    assert_eq!(r.status.code(), Some(2));
+}
+
+/// The exported QP is complete: rebuilt from the JSON alone and solved by Clarabel again, it gives
+/// the objective recorded in the file, and its recorded solution satisfies `A z + s = b, s ∈ K`.
+#[test]
+fn qp_export_is_self_contained() {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT};
+    let out = tmp("qp.json");
+    let r = fleet()
+        .args(["qp-export"])
+        .arg(scenario("intersection4.toml"))
+        .args(["--agent", "2", "--cycle", "60", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(
+        r.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let mat = |v: &serde_json::Value| {
+        let u = |k: &str| {
+            v[k].as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_u64().unwrap() as usize)
+                .collect::<Vec<_>>()
+        };
+        CscMatrix::new(
+            v["m"].as_u64().unwrap() as usize,
+            v["n"].as_u64().unwrap() as usize,
+            u("colptr"),
+            u("rowval"),
+            v["nzval"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect(),
+        )
+    };
+    let f = |k: &str| {
+        j[k].as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect::<Vec<f64>>()
+    };
+    let (p, a, q, b) = (mat(&j["P"]), mat(&j["A"]), f("q"), f("b"));
+    let cones: Vec<SupportedConeT<f64>> = j["cones"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            let d = c["dim"].as_u64().unwrap() as usize;
+            match c["type"].as_str().unwrap() {
+                "zero" => SupportedConeT::ZeroConeT(d),
+                "nonnegative" => SupportedConeT::NonnegativeConeT(d),
+                t => panic!("unexpected cone {t}"),
+            }
+        })
+        .collect();
+    assert!(
+        !j["active_neighbours"].as_array().unwrap().is_empty(),
+        "cycle 60 of the intersection should have active neighbours"
+    );
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .build()
+        .unwrap();
+    let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings).unwrap();
+    solver.solve();
+    let recorded = j["objective"].as_f64().unwrap();
+    assert!(
+        (solver.solution.obj_val - recorded).abs() <= 1e-6 * recorded.abs().max(1.0),
+        "{} vs {recorded}",
+        solver.solution.obj_val
+    );
+    // The recorded solution is feasible for the exported data.
+    let z = f("solution");
+    let n_eq = match cones[0] {
+        SupportedConeT::ZeroConeT(d) => d,
+        _ => 0,
+    };
+    let mut az = vec![0.0; b.len()];
+    for (col, zc) in z.iter().enumerate().take(a.n) {
+        for k in a.colptr[col]..a.colptr[col + 1] {
+            az[a.rowval[k]] += a.nzval[k] * zc;
+        }
+    }
+    for (r, (lhs, rhs)) in az.iter().zip(&b).enumerate() {
+        let slack = rhs - lhs;
+        if r < n_eq {
+            assert!(slack.abs() < 1e-6, "equality row {r}: {slack}");
+        } else {
+            assert!(slack > -1e-6, "inequality row {r}: {slack}");
+        }
+    }
+    let r = fleet()
+        .args(["qp-export"])
+        .arg(scenario("intersection4.toml"))
+        .args(["--agent", "9", "--cycle", "1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("--agent 9"));
+}
