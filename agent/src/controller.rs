@@ -582,7 +582,8 @@ impl Controller {
         };
         let plan = PlanMsg {
             id: self.id,
-            cycle: self.cycle,
+            // Cycle k is the plan made at tick k: the key the sequence barrier is queried by.
+            cycle: obs.tick,
             tick: obs.tick,
             dt: self.dt,
             poses,
@@ -590,6 +591,10 @@ impl Controller {
             active,
             solve_us: started.elapsed().as_micros() as u64,
             status,
+            barrier_wait_us: 0,
+            barrier_timeouts: 0,
+            fallbacks: self.fallbacks,
+            detours: self.detours,
         };
         self.previous = Some(PreviousPlan {
             tick: obs.tick,

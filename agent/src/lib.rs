@@ -5,7 +5,7 @@
 //! * [`collision`]: the on-demand collision rows in the modes `paper`, `manhattan`, `hyperplane`;
 //! * [`neighbours`]: who counts as a neighbour (ring or proximity);
 //!
-//! The Zenoh node that drives the controller over the network sits apart from the maths.
+//! * [`node`]: the Zenoh glue (sequence barrier, plans by cycle), apart from the maths.
 
 // The QP is written with the maths' indices (x_t, u_t, row r); iterator chains would hide them.
 #![allow(clippy::needless_range_loop)]
@@ -13,6 +13,7 @@
 pub mod collision;
 pub mod controller;
 pub mod neighbours;
+pub mod node;
 pub mod qp;
 
 pub use controller::{Controller, LocalQp, Neighbour, Observation, StepOutput};

@@ -13,5 +13,5 @@ pub mod scenario;
 pub mod zenoh_args;
 
 pub use config::{CollisionMode, MpcSettings, NeighbourMode};
-pub use messages::{CmdMsg, ControlStatus, PlanMsg, Pose, StateMsg};
+pub use messages::{CmdMsg, ControlStatus, MetricsMsg, PlanMsg, Pose, StateMsg, Summary, TickMsg};
 pub use scenario::Scenario;

@@ -56,6 +56,40 @@ pub struct PlanMsg {
     /// Wall time of the QP build + solve, microseconds (not part of the deterministic result).
     pub solve_us: u64,
     pub status: ControlStatus,
+    /// Wall time spent waiting for the predecessor's plan (the sequence barrier), microseconds.
+    #[serde(default)]
+    pub barrier_wait_us: u64,
+    /// This agent's running totals: barrier waits that timed out, fallback plans, detours.
+    #[serde(default)]
+    pub barrier_timeouts: u64,
+    #[serde(default)]
+    pub fallbacks: u64,
+    #[serde(default)]
+    pub detours: u64,
+}
+
+/// `dmpc/{fleet}/sim/tick`: the clock of the fleet. Carries every robot's state at `tick`, so
+/// that an agent sees one consistent snapshot (and the per-robot `state` keys are for observers).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TickMsg {
+    pub tick: u64,
+    pub t: f64,
+    pub states: Vec<StateMsg>,
+    /// The run is over: agents stop.
+    #[serde(default)]
+    pub done: bool,
+}
+
+/// `dmpc/{fleet}/sim/metrics`, once per tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsMsg {
+    pub tick: u64,
+    pub t: f64,
+    pub min_distance: f64,
+    /// Distinct pairs that came closer than d_safe so far.
+    pub collisions: usize,
+    pub arrived: usize,
+    pub d_safe: f64,
 }
 
 impl PlanMsg {
@@ -190,6 +224,10 @@ mod tests {
             active: vec![],
             solve_us: 0,
             status: ControlStatus::Solved,
+            barrier_wait_us: 0,
+            barrier_timeouts: 0,
+            fallbacks: 0,
+            detours: 0,
         };
         let s = plan.shifted_poses(4, 3);
         assert_eq!(s.len(), 3);

@@ -72,6 +72,12 @@ impl ZenohArgs {
     }
 }
 
+/// Opens a session from the flags.
+pub async fn open(args: &ZenohArgs) -> anyhow::Result<zenoh::Session> {
+    let config = args.to_config()?;
+    zenoh::open(config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -45,6 +45,32 @@ enum Command {
         #[arg(long)]
         trace: Option<PathBuf>,
     },
+    /// The whole system on Zenoh: simulator and agents, embedded (one process, one Zenoh session
+    /// per role) or as child processes.
+    Run {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        /// Start simulator and agents as child processes instead of tasks.
+        #[arg(long)]
+        processes: bool,
+        /// Step on the wall clock instead of lockstep.
+        #[arg(long)]
+        realtime: bool,
+        /// Write the summary JSON here.
+        #[arg(long)]
+        summary: Option<PathBuf>,
+        /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
+        #[arg(long)]
+        trace: Option<PathBuf>,
+        /// Key prefix: dmpc/<fleet>/...
+        #[arg(long, default_value = "demo")]
+        fleet: String,
+        /// Scenario agents not to start (to see the fleet carry on without them).
+        #[arg(long, value_name = "ID")]
+        skip_agent: Vec<u32>,
+        #[command(flatten)]
+        zenoh: common::zenoh_args::ZenohArgs,
+    },
     /// Write the QP that agent I solves at cycle K, in standard conic form, as JSON.
     QpExport {
         #[command(flatten)]
@@ -108,12 +134,31 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             }
             Ok(result.success)
         }
-        Command::QpExport {
-            scenario,
-            agent,
-            cycle,
-            out,
-        } => {
+        Command::Run { scenario, processes, realtime, summary, trace, fleet, skip_agent, zenoh } => {
+            let s = load(&scenario)?;
+            if processes && (scenario.collision.is_some() || scenario.neighbours.is_some()) {
+                return Err(BadInput("--collision/--neighbours with --processes: put them in the scenario's [controller] table".into()).into());
+            }
+            let mut opts = fleet::launcher::RunOptions::new(&fleet, zenoh);
+            opts.realtime = realtime;
+            opts.skip_agents = skip_agent;
+            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let result = rt.block_on(async {
+                if processes {
+                    fleet::launcher::run_processes(&scenario.scenario, &s, &opts, trace.as_deref()).await
+                } else {
+                    let (summary, trajectory) = fleet::launcher::run_embedded(&s, &opts).await?;
+                    if let Some(path) = &trace {
+                        std::fs::write(path, fleet::trace_csv(&s.ids(), &trajectory)).with_context(|| format!("writing {}", path.display()))?;
+                    }
+                    Ok(summary)
+                }
+            })?;
+            print!("{}", result.table());
+            write_summary(&summary, &result)?;
+            Ok(result.success)
+        }
+        Command::QpExport { scenario, agent, cycle, out } => {
             let s = load(&scenario)?;
             let index = s.agents.iter().position(|a| a.id == agent).ok_or_else(|| {
                 BadInput(format!(

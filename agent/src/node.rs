@@ -1,0 +1,326 @@
+//! The agent on Zenoh: one robot's controller taking part in the sequence barrier.
+//!
+//! Per tick k (DESIGN.md, "The sequence barrier"):
+//! 1. `sim/tick` delivers every robot's state at tick k;
+//! 2. the order is the alive agents (liveliness) sorted by id; unless we are the head we
+//!    `get(agent/{pred}/plan?cycle=k)`, which the predecessor's queryable holds until its cycle-k
+//!    plan exists (bounded by `barrier_timeout`; a predecessor whose token is gone is skipped);
+//! 3. every neighbour's plan is fetched *by cycle* (k before us in the order, k−1 after us), from the
+//!    local cache or the neighbour's queryable, exactly as the reference loop would hand it over;
+//!    a neighbour without one is predicted from its state;
+//! 4. solve, put `cmd`, put `plan`, answer the barrier queries waiting for this cycle.
+
+use crate::{neighbours, Controller, Neighbour, Observation};
+use anyhow::{anyhow, bail, Context};
+use common::keys::{cycle_param, Keys};
+use common::messages::{PlanMsg, TickMsg};
+use common::Scenario;
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::Notify;
+use zenoh::bytes::Encoding;
+use zenoh::query::{ConsolidationMode, Query};
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+/// How an agent node behaves; the defaults suit lockstep runs.
+#[derive(Debug, Clone)]
+pub struct AgentOptions {
+    pub id: u32,
+    pub fleet: String,
+    /// Longest wait for the predecessor's plan. In lockstep the simulator's clock waits for us, so
+    /// this only guards against a hung predecessor; in real time use a fraction of dt.
+    pub barrier_timeout: Duration,
+    /// Longest wait for the simulator to serve the scenario at start-up.
+    pub startup_timeout: Duration,
+}
+
+impl AgentOptions {
+    pub fn new(id: u32, fleet: &str) -> Self {
+        AgentOptions { id, fleet: fleet.into(), barrier_timeout: Duration::from_secs(2), startup_timeout: Duration::from_secs(30) }
+    }
+}
+
+/// What an agent did, for its exit report.
+#[derive(Debug, Clone, Default)]
+pub struct AgentReport {
+    pub cycles: u64,
+    pub barrier_timeouts: u64,
+    pub fallbacks: u64,
+}
+
+/// Plans this agent has published, and barrier queries waiting for a future cycle.
+#[derive(Default)]
+struct PlanStore {
+    plans: BTreeMap<u64, PlanMsg>,
+    pending: Vec<(u64, Query)>,
+}
+
+impl PlanStore {
+    /// The oldest stored plan with `cycle >= wanted` (a skipped cycle is answered by the next).
+    fn answer_for(&self, wanted: u64) -> Option<&PlanMsg> {
+        self.plans.range(wanted..).next().map(|(_, p)| p)
+    }
+}
+
+const PLANS_KEPT: usize = 16;
+
+/// Asks the simulator for the scenario (retrying until it answers or `timeout`).
+pub async fn fetch_scenario(session: &Session, keys: &Keys, timeout: Duration) -> anyhow::Result<Scenario> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let replies = session.get(keys.sim_scenario()).timeout(Duration::from_secs(1)).await.map_err(|e| anyhow!("get scenario: {e}"))?;
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                return serde_json::from_slice(&sample.payload().to_bytes()).context("the simulator's scenario is not valid JSON");
+            }
+        }
+        if Instant::now() > deadline {
+            bail!("no simulator answered on {} within {:?}", keys.sim_scenario(), timeout);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` on
+/// timeout or when no such agent answers.
+async fn get_plan(session: &Session, keys: &Keys, id: u32, cycle: u64, timeout: Duration) -> Option<PlanMsg> {
+    let replies = session
+        .get(keys.plan_at_cycle(id, cycle))
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .ok()?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            if let Ok(plan) = serde_json::from_slice::<PlanMsg>(&sample.payload().to_bytes()) {
+                if plan.id == id && plan.cycle >= cycle {
+                    return Some(plan);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Runs one agent until the simulator says the run is over (or disappears).
+pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<AgentReport> {
+    let keys = Keys::new(&opts.fleet);
+    let id = opts.id;
+    let scenario = fetch_scenario(&session, &keys, opts.startup_timeout).await?;
+    let spec = scenario
+        .agent(id)
+        .ok_or_else(|| anyhow!("--id {id}: not an agent of scenario {} (ids {:?})", scenario.name, scenario.ids()))?;
+    let mut controller = Controller::new(spec, scenario.controller.clone(), scenario.dt, scenario.arena, scenario.robot_radius);
+    let settings = scenario.controller.clone();
+
+    // Barrier queryable: answer at once if the cycle exists, else hold the query.
+    let store = Arc::new(Mutex::new(PlanStore::default()));
+    let queryable = session.declare_queryable(keys.plan(id)).await.map_err(|e| anyhow!("declare queryable: {e}"))?;
+    let plan_key = keys.plan(id);
+    let q_store = store.clone();
+    let queryable_task = tokio::spawn(async move {
+        while let Ok(query) = queryable.recv_async().await {
+            let wanted = cycle_param(query.parameters().as_str());
+            let reply = {
+                let mut st = q_store.lock().unwrap();
+                let found = match wanted {
+                    Some(c) => st.answer_for(c).cloned(),
+                    None => st.plans.values().next_back().cloned(),
+                };
+                match (found, wanted) {
+                    (Some(p), _) => Some(p),
+                    (None, Some(c)) => {
+                        st.pending.push((c, query.clone()));
+                        None
+                    }
+                    (None, None) => None,
+                }
+            };
+            if let Some(p) = reply {
+                let _ = query.reply(&plan_key, serde_json::to_vec(&p).unwrap()).encoding(Encoding::APPLICATION_JSON).await;
+            }
+        }
+    });
+
+    // Membership: alive agents, by liveliness.
+    let alive = Arc::new(Mutex::new(BTreeSet::<u32>::new()));
+    let alive_cb = alive.clone();
+    let sim_alive = Arc::new(Mutex::new(true));
+    let keys_cb = keys.clone();
+    let _alive_sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive_role("agent"))
+        .history(true)
+        .callback(move |s| {
+            if let Some(i) = keys_cb.alive_id_of(s.key_expr().as_str()) {
+                let mut a = alive_cb.lock().unwrap();
+                match s.kind() {
+                    SampleKind::Put => a.insert(i),
+                    SampleKind::Delete => a.remove(&i),
+                };
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("liveliness subscriber: {e}"))?;
+    let sim_gone = Arc::new(Notify::new());
+    let (sim_alive_cb, sim_gone_cb) = (sim_alive.clone(), sim_gone.clone());
+    let _sim_sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive("simulator", "*"))
+        .callback(move |s| {
+            if s.kind() == SampleKind::Delete {
+                *sim_alive_cb.lock().unwrap() = false;
+                sim_gone_cb.notify_one();
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("liveliness subscriber: {e}"))?;
+
+    // Plans from the subscription are cached by (id, cycle); they are used only when the cycle is
+    // exactly the one the reference loop would use.
+    let cache = Arc::new(Mutex::new(BTreeMap::<(u32, u64), PlanMsg>::new()));
+    let cache_cb = cache.clone();
+    let _plan_sub = session
+        .declare_subscriber(keys.plans())
+        .callback(move |s| {
+            if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                let mut c = cache_cb.lock().unwrap();
+                c.insert((p.id, p.cycle), p);
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("plan subscriber: {e}"))?;
+    let ticks = session.declare_subscriber(keys.sim_tick()).await.map_err(|e| anyhow!("tick subscriber: {e}"))?;
+    let cmd_pub = session.declare_publisher(keys.cmd(id)).encoding(Encoding::APPLICATION_JSON).await.map_err(|e| anyhow!("{e}"))?;
+    let plan_pub = session.declare_publisher(keys.plan(id)).encoding(Encoding::APPLICATION_JSON).await.map_err(|e| anyhow!("{e}"))?;
+    // Declared last: whoever sees our token can rely on everything above.
+    let _token = session.liveliness().declare_token(keys.alive("agent", &id.to_string())).await.map_err(|e| anyhow!("{e}"))?;
+    tracing::info!(id, scenario = %scenario.name, "agent ready");
+
+    let mut report = AgentReport::default();
+    let mut last_tick: Option<u64> = None;
+    loop {
+        let sample = tokio::select! {
+            s = ticks.recv_async() => match s { Ok(s) => s, Err(_) => break },
+            _ = sim_gone.notified() => break,
+            _ = tokio::time::sleep(Duration::from_secs(30)) => {
+                if !*sim_alive.lock().unwrap() { break }
+                continue;
+            }
+        };
+        let Ok(tick) = serde_json::from_slice::<TickMsg>(&sample.payload().to_bytes()) else {
+            tracing::warn!("ignoring a malformed sim/tick message");
+            continue;
+        };
+        if tick.done {
+            break;
+        }
+        if last_tick.is_some_and(|t| tick.tick <= t) {
+            continue; // a duplicate or stale tick
+        }
+        last_tick = Some(tick.tick);
+        let k = tick.tick;
+        let Some(me) = tick.states.iter().find(|s| s.id == id) else { continue };
+        let mut order: Vec<u32> = alive.lock().unwrap().iter().copied().collect();
+        if !order.contains(&id) {
+            order.push(id);
+            order.sort_unstable();
+        }
+
+        // The sequence barrier.
+        let wait_started = Instant::now();
+        let pred = order.iter().copied().filter(|&o| o < id).next_back();
+        let mut timed_out = false;
+        if let Some(p) = pred {
+            match get_plan(&session, &keys, p, k, opts.barrier_timeout).await {
+                Some(plan) => {
+                    cache.lock().unwrap().insert((plan.id, plan.cycle), plan);
+                }
+                None => {
+                    timed_out = true;
+                    report.barrier_timeouts += 1;
+                    tracing::warn!(id, pred = p, tick = k, "barrier timeout");
+                }
+            }
+        }
+        let barrier_wait_us = wait_started.elapsed().as_micros() as u64;
+
+        // Neighbours and exactly the plans the reference loop would use.
+        let positions: Vec<(u32, [f64; 2])> = tick.states.iter().map(|s| (s.id, [s.pose[0], s.pose[1]])).collect();
+        let world_order: Vec<u32> = tick.states.iter().map(|s| s.id).filter(|i| order.contains(i)).collect();
+        let ids = neighbours::select(settings.neighbours, id, &world_order, &positions, settings.neighbour_radius);
+        let wanted: Vec<(u32, Option<u64>)> = ids
+            .iter()
+            .map(|&j| {
+                let before_us = order.contains(&j) && j < id;
+                (j, if before_us { Some(k) } else { k.checked_sub(1) })
+            })
+            .collect();
+        let missing: Vec<(u32, u64)> = {
+            let c = cache.lock().unwrap();
+            wanted.iter().filter_map(|&(j, c_)| c_.filter(|cy| order.contains(&j) && !c.contains_key(&(j, *cy))).map(|cy| (j, cy))).collect()
+        };
+        let fetched = futures_join(&session, &keys, &missing, opts.barrier_timeout.min(Duration::from_millis(500))).await;
+        let neighbours: Vec<Neighbour> = {
+            let mut c = cache.lock().unwrap();
+            for p in fetched.into_iter().flatten() {
+                c.insert((p.id, p.cycle), p);
+            }
+            let out = wanted
+                .iter()
+                .filter_map(|&(j, cy)| {
+                    let state = tick.states.iter().find(|s| s.id == j)?;
+                    let plan = cy.and_then(|cy| c.get(&(j, cy)));
+                    Some(Neighbour { id: j, poses: neighbours::predict(plan, state, k, settings.horizon, scenario.dt) })
+                })
+                .collect();
+            // Keep the cache small: nothing older than k−1 is ever needed again.
+            c.retain(|&(_, cy), _| cy + 1 >= k);
+            out
+        };
+
+        let mut out = controller.step(&Observation { tick: k, pose: me.pose, neighbours: &neighbours });
+        out.plan.barrier_wait_us = barrier_wait_us;
+        out.plan.barrier_timeouts = report.barrier_timeouts;
+        let _ = timed_out;
+        report.cycles += 1;
+        report.fallbacks = controller.fallbacks();
+        cmd_pub.put(serde_json::to_vec(&out.cmd)?).await.map_err(|e| anyhow!("put cmd: {e}"))?;
+        let plan_json = serde_json::to_vec(&out.plan)?;
+        plan_pub.put(plan_json.clone()).await.map_err(|e| anyhow!("put plan: {e}"))?;
+        // Release the successors waiting on this cycle.
+        let due: Vec<Query> = {
+            let mut st = store.lock().unwrap();
+            st.plans.insert(out.plan.cycle, out.plan.clone());
+            while st.plans.len() > PLANS_KEPT {
+                let first = *st.plans.keys().next().unwrap();
+                st.plans.remove(&first);
+            }
+            let (due, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut st.pending).into_iter().partition(|(c, _)| *c <= out.plan.cycle);
+            st.pending = keep;
+            due.into_iter().map(|(_, q)| q).collect()
+        };
+        for q in due {
+            let _ = q.reply(keys.plan(id), plan_json.clone()).encoding(Encoding::APPLICATION_JSON).await;
+        }
+    }
+    queryable_task.abort();
+    tracing::info!(id, cycles = report.cycles, barrier_timeouts = report.barrier_timeouts, "agent done");
+    Ok(report)
+}
+
+/// Fetches several plans concurrently.
+async fn futures_join(session: &Session, keys: &Keys, wanted: &[(u32, u64)], timeout: Duration) -> Vec<Option<PlanMsg>> {
+    let mut set = tokio::task::JoinSet::new();
+    for (i, &(j, cy)) in wanted.iter().enumerate() {
+        let (s, k) = (session.clone(), keys.clone());
+        set.spawn(async move { (i, get_plan(&s, &k, j, cy, timeout).await) });
+    }
+    let mut out = vec![None; wanted.len()];
+    while let Some(Ok((i, p))) = set.join_next().await {
+        out[i] = p;
+    }
+    out
+}

@@ -1,0 +1,157 @@
+//! `fleet run`: the whole system on Zenoh. Embedded (default): simulator and agents as tasks of
+//! one process, each with its own Zenoh session, so every message is real Zenoh traffic.
+//! `--processes`: the `simulator` and `agent` binaries as child processes.
+//!
+//! Wiring: with no `-e/-l` the simulator listens on a free loopback port and every agent connects
+//! to it (multicast off); `-l ENDPOINT` makes the simulator listen there instead (reachable by
+//! outside clients); `-e ENDPOINT` (e.g. a zenohd router, with `-m client`) is passed to every role.
+
+use agent::node::{run_agent, AgentOptions};
+use anyhow::{anyhow, bail, Context};
+use common::messages::Summary;
+use common::zenoh_args::{open, ZenohArgs};
+use common::Scenario;
+use simulator::node::{run_simulator, SimOptions};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+/// What `fleet run` was asked to do.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub fleet: String,
+    pub zenoh: ZenohArgs,
+    pub realtime: bool,
+    /// Agents of the scenario not to start (tests of a robot that never comes up).
+    pub skip_agents: Vec<u32>,
+    pub startup_timeout: Duration,
+}
+
+impl RunOptions {
+    pub fn new(fleet: &str, zenoh: ZenohArgs) -> Self {
+        RunOptions { fleet: fleet.into(), zenoh, realtime: false, skip_agents: vec![], startup_timeout: Duration::from_secs(20) }
+    }
+}
+
+/// A free loopback TCP port (bound, read, released).
+pub fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// The session flags of the simulator and of the agents, from the user's flags.
+pub fn wiring(user: &ZenohArgs) -> anyhow::Result<(ZenohArgs, ZenohArgs)> {
+    if !user.connect.is_empty() || user.config.is_some() {
+        return Ok((user.clone(), user.clone()));
+    }
+    let listen = if user.listen.is_empty() { vec![format!("tcp/127.0.0.1:{}", free_port()?)] } else { user.listen.clone() };
+    let sim = ZenohArgs { listen: listen.clone(), no_multicast_scouting: true, mode: user.mode.clone().or(Some("peer".into())), ..user.clone() };
+    let connect = listen.iter().map(|l| l.replace("0.0.0.0", "127.0.0.1")).collect();
+    let agents = ZenohArgs { listen: vec![], connect, no_multicast_scouting: true, mode: user.mode.clone().or(Some("peer".into())), ..user.clone() };
+    Ok((sim, agents))
+}
+
+/// Runs the fleet in this process; returns the summary and the world's trajectory.
+pub async fn run_embedded(scenario: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
+    let (sim_args, agent_args) = wiring(&opts.zenoh)?;
+    let sim_session = open(&sim_args).await?;
+    let mut sim_opts = SimOptions::new(&opts.fleet);
+    sim_opts.realtime = opts.realtime;
+    sim_opts.startup_timeout = opts.startup_timeout;
+    let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
+    let mut agents = tokio::task::JoinSet::new();
+    for id in scenario.ids() {
+        if opts.skip_agents.contains(&id) {
+            continue;
+        }
+        let session = open(&agent_args).await?;
+        let mut a = AgentOptions::new(id, &opts.fleet);
+        if opts.realtime {
+            a.barrier_timeout = Duration::from_secs_f64(scenario.dt * 0.5);
+        }
+        agents.spawn(async move { run_agent(session, a).await.with_context(|| format!("agent {id}")) });
+    }
+    let result = sim.await.map_err(|e| anyhow!("simulator task: {e}"))??;
+    // Agents stop on the final tick; give them a moment, then leave.
+    let _ = tokio::time::timeout(Duration::from_secs(5), async {
+        while let Some(r) = agents.join_next().await {
+            if let Ok(Err(e)) = r {
+                tracing::warn!("{e:#}");
+            }
+        }
+    })
+    .await;
+    agents.abort_all();
+    Ok(result)
+}
+
+fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let dir = exe.parent().ok_or_else(|| anyhow!("no parent directory of {}", exe.display()))?;
+    let p = dir.join(name);
+    if !p.exists() {
+        bail!("{} not found next to {} (build the workspace: cargo build)", name, exe.display());
+    }
+    Ok(p)
+}
+
+fn zenoh_flags(a: &ZenohArgs) -> Vec<String> {
+    let mut v = Vec::new();
+    if let Some(c) = &a.config {
+        v.extend(["-c".into(), c.clone()]);
+    }
+    if let Some(m) = &a.mode {
+        v.extend(["-m".into(), m.clone()]);
+    }
+    for e in &a.connect {
+        v.extend(["-e".into(), e.clone()]);
+    }
+    for l in &a.listen {
+        v.extend(["-l".into(), l.clone()]);
+    }
+    if a.no_multicast_scouting {
+        v.push("--no-multicast-scouting".into());
+    }
+    v
+}
+
+/// Runs the fleet as child processes (`simulator`, one `agent` per robot).
+pub async fn run_processes(scenario_path: &Path, scenario: &Scenario, opts: &RunOptions, trace: Option<&Path>) -> anyhow::Result<Summary> {
+    let (sim_args, agent_args) = wiring(&opts.zenoh)?;
+    let summary_path = std::env::temp_dir().join(format!("fleet-run-{}-{}.json", std::process::id(), free_port()?));
+    let mut sim = tokio::process::Command::new(sibling_binary("simulator")?);
+    sim.arg("--scenario").arg(scenario_path).args(["--fleet", &opts.fleet]).arg("--summary").arg(&summary_path);
+    sim.args(["--startup-timeout-s", &opts.startup_timeout.as_secs_f64().to_string()]);
+    if let Some(t) = trace {
+        sim.arg("--trace").arg(t);
+    }
+    if opts.realtime {
+        sim.arg("--realtime");
+    }
+    sim.args(zenoh_flags(&sim_args)).stdout(Stdio::null()).kill_on_drop(true);
+    let mut sim = sim.spawn().context("starting simulator")?;
+    let mut agents = Vec::new();
+    for id in scenario.ids() {
+        if opts.skip_agents.contains(&id) {
+            continue;
+        }
+        let mut a = tokio::process::Command::new(sibling_binary("agent")?);
+        a.args(["--id", &id.to_string(), "--fleet", &opts.fleet]);
+        if opts.realtime {
+            a.args(["--barrier-timeout-ms", &((scenario.dt * 500.0) as u64).to_string()]);
+        }
+        a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
+        agents.push(a.spawn().with_context(|| format!("starting agent {id}"))?);
+    }
+    let status = sim.wait().await?;
+    for mut a in agents {
+        if tokio::time::timeout(Duration::from_secs(5), a.wait()).await.is_err() {
+            let _ = a.kill().await;
+        }
+    }
+    if !matches!(status.code(), Some(0) | Some(3)) {
+        bail!("simulator exited with {status}");
+    }
+    let text = std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
+    let _ = std::fs::remove_file(&summary_path);
+    Ok(serde_json::from_str(&text)?)
+}

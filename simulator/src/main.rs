@@ -1,0 +1,77 @@
+//! `simulator --scenario FILE`: the world and the clock of a fleet on the Zenoh mesh.
+//! Exit status: 0 = the run succeeded, 3 = it did not, 2 = bad input.
+
+use clap::Parser;
+use common::zenoh_args::{open, ZenohArgs};
+use common::Scenario;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(name = "simulator", version, about = "Kinematic world of the DMPC fleet on Zenoh")]
+struct Args {
+    /// Scenario file (TOML).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Key prefix: dmpc/<fleet>/...
+    #[arg(long, default_value = "demo")]
+    fleet: String,
+    /// Step on the wall clock instead of lockstep.
+    #[arg(long)]
+    realtime: bool,
+    /// Write the summary JSON here.
+    #[arg(long)]
+    summary: Option<PathBuf>,
+    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
+    #[arg(long)]
+    trace: Option<PathBuf>,
+    /// Longest wait for the scenario's agents at start-up, seconds.
+    #[arg(long, default_value_t = 20.0)]
+    startup_timeout_s: f64,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[tokio::main(flavor = "multi_thread")]
+async fn main() -> ExitCode {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
+    let args = Args::parse();
+    let scenario = match Scenario::load(&args.scenario) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("simulator: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let mut opts = simulator::node::SimOptions::new(&args.fleet);
+    opts.realtime = args.realtime;
+    opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
+    let result = async {
+        let session = open(&args.zenoh).await?;
+        let ids = scenario.ids();
+        let (summary, trajectory) = simulator::node::run_simulator(session, scenario, opts).await?;
+        if let Some(p) = &args.trace {
+            std::fs::write(p, simulator::trace_csv(&ids, &trajectory))?;
+        }
+        if let Some(p) = &args.summary {
+            std::fs::write(p, serde_json::to_string_pretty(&summary)?)?;
+        }
+        anyhow::Ok(summary)
+    }
+    .await;
+    match result {
+        Ok(s) => {
+            print!("{}", s.table());
+            if s.success {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(3)
+            }
+        }
+        Err(e) => {
+            eprintln!("simulator: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,192 @@
+//! The simulator on Zenoh: owns time and the world, serves the scenario, scores the run.
+//!
+//! Lockstep (default): publish tick k (`sim/tick` with every state, and each `agent/{id}/state`),
+//! wait for every alive agent's command for tick k (bounded by `cmd_timeout`), integrate, repeat —
+//! deterministic and faster than real time. Real time: step on the wall clock every dt with the
+//! latest command of each robot; a late command lands on the next tick.
+
+use crate::World;
+use anyhow::anyhow;
+use common::keys::Keys;
+use common::messages::{CmdMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::Scenario;
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::bytes::Encoding;
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    pub fleet: String,
+    pub realtime: bool,
+    /// How long to wait for the scenario's agents to come alive before starting without the
+    /// missing ones.
+    pub startup_timeout: Duration,
+    /// Lockstep: the longest wait for one tick's commands.
+    pub cmd_timeout: Duration,
+}
+
+impl SimOptions {
+    pub fn new(fleet: &str) -> Self {
+        SimOptions { fleet: fleet.into(), realtime: false, startup_timeout: Duration::from_secs(20), cmd_timeout: Duration::from_secs(5) }
+    }
+}
+
+/// Statistics gathered from the agents' plans.
+#[derive(Default)]
+struct PlanStats {
+    solve_us: Vec<u64>,
+    /// Latest running totals per agent: (barrier_timeouts, fallbacks, detours).
+    totals: BTreeMap<u32, (u64, u64, u64)>,
+}
+
+/// The whole run: returns the summary (also put on `sim/summary`). Also the world's trajectory.
+pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOptions) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
+    let keys = Keys::new(&opts.fleet);
+    let z = |e: zenoh::Error| anyhow!("{e}");
+    let scenario_json = serde_json::to_vec(&scenario)?;
+    let queryable = session.declare_queryable(keys.sim_scenario()).await.map_err(z)?;
+    let scenario_key = keys.sim_scenario();
+    let serve = tokio::spawn(async move {
+        while let Ok(q) = queryable.recv_async().await {
+            let _ = q.reply(&scenario_key, scenario_json.clone()).encoding(Encoding::APPLICATION_JSON).await;
+        }
+    });
+
+    let ids: BTreeSet<u32> = scenario.ids().into_iter().collect();
+    let alive = Arc::new(Mutex::new(BTreeSet::<u32>::new()));
+    let (alive_cb, keys_cb) = (alive.clone(), keys.clone());
+    let _alive_sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive_role("agent"))
+        .history(true)
+        .callback(move |s| {
+            if let Some(i) = keys_cb.alive_id_of(s.key_expr().as_str()) {
+                let mut a = alive_cb.lock().unwrap();
+                match s.kind() {
+                    SampleKind::Put => a.insert(i),
+                    SampleKind::Delete => a.remove(&i),
+                };
+            }
+        })
+        .await
+        .map_err(z)?;
+    let stats = Arc::new(Mutex::new(PlanStats::default()));
+    let stats_cb = stats.clone();
+    let _plan_sub = session
+        .declare_subscriber(keys.plans())
+        .callback(move |s| {
+            if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                let mut st = stats_cb.lock().unwrap();
+                st.solve_us.push(p.solve_us);
+                st.totals.insert(p.id, (p.barrier_timeouts, p.fallbacks, p.detours));
+            }
+        })
+        .await
+        .map_err(z)?;
+    let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
+    let tick_pub = session.declare_publisher(keys.sim_tick()).encoding(Encoding::APPLICATION_JSON).await.map_err(z)?;
+    let metrics_pub = session.declare_publisher(keys.sim_metrics()).encoding(Encoding::APPLICATION_JSON).await.map_err(z)?;
+    let mut state_pubs = BTreeMap::new();
+    for &i in &ids {
+        state_pubs.insert(i, session.declare_publisher(keys.state(i)).encoding(Encoding::APPLICATION_JSON).await.map_err(z)?);
+    }
+    let _token = session.liveliness().declare_token(keys.alive("simulator", "0")).await.map_err(z)?;
+
+    // Start when every agent of the scenario is alive, or after the start-up timeout.
+    let deadline = Instant::now() + opts.startup_timeout;
+    loop {
+        let n = alive.lock().unwrap().intersection(&ids).count();
+        if n == ids.len() || Instant::now() > deadline {
+            tracing::info!(alive = n, expected = ids.len(), "simulator starting");
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+
+    let started = Instant::now();
+    let mut world = World::new(&scenario);
+    let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
+    let mut latest: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
+    let mut rogue = 0u64;
+    let dt = Duration::from_secs_f64(scenario.dt);
+    let mut next_wall = Instant::now();
+    while !world.done() {
+        let k = world.tick();
+        let states = world.states();
+        for st in &states {
+            state_pubs[&st.id].put(serde_json::to_vec(st)?).await.map_err(z)?;
+        }
+        tick_pub.put(serde_json::to_vec(&TickMsg { tick: k, t: world.time(), states, done: false })?).await.map_err(z)?;
+
+        // Gather commands: all alive agents' for tick k (lockstep), or whatever came in by the
+        // next wall-clock tick (real time).
+        let mut got: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
+        let wait_until = if opts.realtime {
+            next_wall += dt;
+            next_wall
+        } else {
+            Instant::now() + opts.cmd_timeout
+        };
+        loop {
+            if !opts.realtime {
+                let expected: BTreeSet<u32> = alive.lock().unwrap().intersection(&ids).copied().collect();
+                if expected.iter().all(|i| got.contains_key(i)) {
+                    break;
+                }
+            }
+            let remaining = wait_until.saturating_duration_since(Instant::now());
+            if remaining.is_zero() {
+                break;
+            }
+            match tokio::time::timeout(remaining, cmds.recv_async()).await {
+                Ok(Ok(sample)) => match serde_json::from_slice::<CmdMsg>(&sample.payload().to_bytes()) {
+                    Ok(c) if ids.contains(&c.id) && keys.agent_id_of(sample.key_expr().as_str()) == Some(c.id) => {
+                        if opts.realtime {
+                            latest.insert(c.id, [c.v, c.omega]);
+                        } else if c.tick == k {
+                            got.insert(c.id, [c.v, c.omega]);
+                        }
+                    }
+                    _ => rogue += 1, // malformed, unknown id, or an id that does not match its key
+                },
+                Ok(Err(_)) => break,
+                Err(_) => break,
+            }
+        }
+        let applied: Vec<(u32, [f64; 2])> = if opts.realtime { latest.iter().map(|(i, u)| (*i, *u)).collect() } else { got.into_iter().collect() };
+        world.step(&applied);
+        trajectory.push(world.states().iter().map(|s| s.pose).collect());
+        let summary_now = world.summary(0.0, &[], 0, 0, 0);
+        let m = MetricsMsg {
+            tick: world.tick(),
+            t: world.time(),
+            min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
+            collisions: summary_now.collisions,
+            arrived: summary_now.arrived,
+            d_safe: scenario.d_safe,
+        };
+        metrics_pub.put(serde_json::to_vec(&m)?).await.map_err(z)?;
+    }
+    if rogue > 0 {
+        tracing::warn!(rogue, "ignored malformed or rogue command messages");
+    }
+    // Let the last plans arrive, then tell the agents to stop.
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let done = TickMsg { tick: world.tick(), t: world.time(), states: world.states(), done: true };
+    tick_pub.put(serde_json::to_vec(&done)?).await.map_err(z)?;
+    let summary = {
+        let st = stats.lock().unwrap();
+        let (bt, fb, de) = st.totals.values().fold((0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
+        world.summary(started.elapsed().as_secs_f64(), &st.solve_us, bt, fb, de)
+    };
+    session
+        .put(keys.sim_summary(), serde_json::to_vec(&summary)?)
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+        .map_err(z)?;
+    serve.abort();
+    Ok((summary, trajectory))
+}
