@@ -595,6 +595,8 @@ impl Controller {
             barrier_timeouts: 0,
             fallbacks: self.fallbacks,
             detours: self.detours,
+            solve_started_unix_us: 0,
+            published_unix_us: 0,
         };
         self.previous = Some(PreviousPlan {
             tick: obs.tick,

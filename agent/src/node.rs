@@ -232,14 +232,12 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         // The sequence barrier.
         let wait_started = Instant::now();
         let pred = order.iter().copied().filter(|&o| o < id).next_back();
-        let mut timed_out = false;
         if let Some(p) = pred {
             match get_plan(&session, &keys, p, k, opts.barrier_timeout).await {
                 Some(plan) => {
                     cache.lock().unwrap().insert((plan.id, plan.cycle), plan);
                 }
                 None => {
-                    timed_out = true;
                     report.barrier_timeouts += 1;
                     tracing::warn!(id, pred = p, tick = k, "barrier timeout");
                 }
@@ -281,13 +279,15 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             out
         };
 
+        let solve_started = common::messages::unix_us();
         let mut out = controller.step(&Observation { tick: k, pose: me.pose, neighbours: &neighbours });
+        out.plan.solve_started_unix_us = solve_started;
         out.plan.barrier_wait_us = barrier_wait_us;
         out.plan.barrier_timeouts = report.barrier_timeouts;
-        let _ = timed_out;
         report.cycles += 1;
         report.fallbacks = controller.fallbacks();
         cmd_pub.put(serde_json::to_vec(&out.cmd)?).await.map_err(|e| anyhow!("put cmd: {e}"))?;
+        out.plan.published_unix_us = common::messages::unix_us();
         let plan_json = serde_json::to_vec(&out.plan)?;
         plan_pub.put(plan_json.clone()).await.map_err(|e| anyhow!("put plan: {e}"))?;
         // Release the successors waiting on this cycle.

@@ -66,6 +66,12 @@ pub struct PlanMsg {
     pub fallbacks: u64,
     #[serde(default)]
     pub detours: u64,
+    /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
+    /// for measuring the barrier hop across processes on one host.
+    #[serde(default)]
+    pub solve_started_unix_us: u64,
+    #[serde(default)]
+    pub published_unix_us: u64,
 }
 
 /// `dmpc/{fleet}/sim/tick`: the clock of the fleet. Carries every robot's state at `tick`, so
@@ -228,6 +234,8 @@ mod tests {
             barrier_timeouts: 0,
             fallbacks: 0,
             detours: 0,
+            solve_started_unix_us: 0,
+            published_unix_us: 0,
         };
         let s = plan.shifted_poses(4, 3);
         assert_eq!(s.len(), 3);
@@ -242,4 +250,9 @@ mod tests {
         let y: f64 = serde_json::from_str(&serde_json::to_string(&x).unwrap()).unwrap();
         assert_eq!(x.to_bits(), y.to_bits());
     }
+}
+
+/// Microseconds since the Unix epoch.
+pub fn unix_us() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
 }

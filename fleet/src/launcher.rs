@@ -25,11 +25,15 @@ pub struct RunOptions {
     /// Agents of the scenario not to start (tests of a robot that never comes up).
     pub skip_agents: Vec<u32>,
     pub startup_timeout: Duration,
+    /// Observers to wait for before the first tick (see `SimOptions::wait_observers`).
+    pub wait_observers: usize,
+    /// Lockstep: longest wait for one tick's commands.
+    pub cmd_timeout: Duration,
 }
 
 impl RunOptions {
     pub fn new(fleet: &str, zenoh: ZenohArgs) -> Self {
-        RunOptions { fleet: fleet.into(), zenoh, realtime: false, skip_agents: vec![], startup_timeout: Duration::from_secs(20) }
+        RunOptions { fleet: fleet.into(), zenoh, realtime: false, skip_agents: vec![], startup_timeout: Duration::from_secs(20), wait_observers: 0, cmd_timeout: Duration::from_secs(2) }
     }
 }
 
@@ -57,6 +61,8 @@ pub async fn run_embedded(scenario: &Scenario, opts: &RunOptions) -> anyhow::Res
     let mut sim_opts = SimOptions::new(&opts.fleet);
     sim_opts.realtime = opts.realtime;
     sim_opts.startup_timeout = opts.startup_timeout;
+    sim_opts.wait_observers = opts.wait_observers;
+    sim_opts.cmd_timeout = opts.cmd_timeout;
     let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
     let mut agents = tokio::task::JoinSet::new();
     for id in scenario.ids() {
@@ -121,6 +127,8 @@ pub async fn run_processes(scenario_path: &Path, scenario: &Scenario, opts: &Run
     let mut sim = tokio::process::Command::new(sibling_binary("simulator")?);
     sim.arg("--scenario").arg(scenario_path).args(["--fleet", &opts.fleet]).arg("--summary").arg(&summary_path);
     sim.args(["--startup-timeout-s", &opts.startup_timeout.as_secs_f64().to_string()]);
+    sim.args(["--wait-observers", &opts.wait_observers.to_string()]);
+    sim.args(["--cmd-timeout-ms", &opts.cmd_timeout.as_millis().to_string()]);
     if let Some(t) = trace {
         sim.arg("--trace").arg(t);
     }

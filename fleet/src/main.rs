@@ -68,6 +68,9 @@ enum Command {
         /// Scenario agents not to start (to see the fleet carry on without them).
         #[arg(long, value_name = "ID")]
         skip_agent: Vec<u32>,
+        /// Wait for this many observers (`alive/observer/*` liveliness tokens) before the first tick.
+        #[arg(long, default_value_t = 0)]
+        wait_observers: usize,
         #[command(flatten)]
         zenoh: common::zenoh_args::ZenohArgs,
     },
@@ -134,7 +137,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             }
             Ok(result.success)
         }
-        Command::Run { scenario, processes, realtime, summary, trace, fleet, skip_agent, zenoh } => {
+        Command::Run { scenario, processes, realtime, summary, trace, fleet, skip_agent, wait_observers, zenoh } => {
             let s = load(&scenario)?;
             if processes && (scenario.collision.is_some() || scenario.neighbours.is_some()) {
                 return Err(BadInput("--collision/--neighbours with --processes: put them in the scenario's [controller] table".into()).into());
@@ -142,6 +145,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             let mut opts = fleet::launcher::RunOptions::new(&fleet, zenoh);
             opts.realtime = realtime;
             opts.skip_agents = skip_agent;
+            opts.wait_observers = wait_observers;
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
             let result = rt.block_on(async {
                 if processes {

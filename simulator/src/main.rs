@@ -29,6 +29,13 @@ struct Args {
     /// Longest wait for the scenario's agents at start-up, seconds.
     #[arg(long, default_value_t = 20.0)]
     startup_timeout_s: f64,
+    /// Wait for this many observers (loggers, scripts holding an `alive/observer/*` token)
+    /// before the first tick.
+    #[arg(long, default_value_t = 0)]
+    wait_observers: usize,
+    /// Lockstep: longest wait for one tick's commands, milliseconds.
+    #[arg(long, default_value_t = 2000)]
+    cmd_timeout_ms: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -46,6 +53,8 @@ async fn main() -> ExitCode {
     };
     let mut opts = simulator::node::SimOptions::new(&args.fleet);
     opts.realtime = args.realtime;
+    opts.wait_observers = args.wait_observers;
+    opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
     let result = async {
         let session = open(&args.zenoh).await?;

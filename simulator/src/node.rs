@@ -26,11 +26,17 @@ pub struct SimOptions {
     pub startup_timeout: Duration,
     /// Lockstep: the longest wait for one tick's commands.
     pub cmd_timeout: Duration,
+    /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
+    /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
+    pub max_missed_ticks: u32,
+    /// Wait (within `startup_timeout`) for this many observers (`alive/observer/*` tokens:
+    /// loggers, scripts) before the first tick, so that they miss nothing.
+    pub wait_observers: usize,
 }
 
 impl SimOptions {
     pub fn new(fleet: &str) -> Self {
-        SimOptions { fleet: fleet.into(), realtime: false, startup_timeout: Duration::from_secs(20), cmd_timeout: Duration::from_secs(5) }
+        SimOptions { fleet: fleet.into(), realtime: false, startup_timeout: Duration::from_secs(20), cmd_timeout: Duration::from_secs(2), max_missed_ticks: 3, wait_observers: 0 }
     }
 }
 
@@ -73,6 +79,21 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
         })
         .await
         .map_err(z)?;
+    let observers = Arc::new(Mutex::new(BTreeSet::<String>::new()));
+    let observers_cb = observers.clone();
+    let _observer_sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive_role("observer"))
+        .history(true)
+        .callback(move |s| {
+            let mut o = observers_cb.lock().unwrap();
+            match s.kind() {
+                SampleKind::Put => o.insert(s.key_expr().to_string()),
+                SampleKind::Delete => o.remove(s.key_expr().as_str()),
+            };
+        })
+        .await
+        .map_err(z)?;
     let stats = Arc::new(Mutex::new(PlanStats::default()));
     let stats_cb = stats.clone();
     let _plan_sub = session
@@ -99,7 +120,8 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
     let deadline = Instant::now() + opts.startup_timeout;
     loop {
         let n = alive.lock().unwrap().intersection(&ids).count();
-        if n == ids.len() || Instant::now() > deadline {
+        let watching = observers.lock().unwrap().len();
+        if (n == ids.len() && watching >= opts.wait_observers) || Instant::now() > deadline {
             tracing::info!(alive = n, expected = ids.len(), "simulator starting");
             break;
         }
@@ -111,6 +133,7 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
     let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
     let mut latest: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
     let mut rogue = 0u64;
+    let mut missed: BTreeMap<u32, u32> = BTreeMap::new();
     let dt = Duration::from_secs_f64(scenario.dt);
     let mut next_wall = Instant::now();
     while !world.done() {
@@ -132,7 +155,13 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
         };
         loop {
             if !opts.realtime {
-                let expected: BTreeSet<u32> = alive.lock().unwrap().intersection(&ids).copied().collect();
+                let expected: BTreeSet<u32> = alive
+                    .lock()
+                    .unwrap()
+                    .intersection(&ids)
+                    .copied()
+                    .filter(|i| missed.get(i).copied().unwrap_or(0) < opts.max_missed_ticks)
+                    .collect();
                 if expected.iter().all(|i| got.contains_key(i)) {
                     break;
                 }
@@ -156,6 +185,19 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
                 Err(_) => break,
             }
         }
+        if !opts.realtime {
+            for &i in &ids {
+                if got.contains_key(&i) {
+                    missed.remove(&i);
+                } else if alive.lock().unwrap().contains(&i) {
+                    let m = missed.entry(i).or_insert(0);
+                    *m += 1;
+                    if *m == opts.max_missed_ticks {
+                        tracing::warn!(id = i, tick = k, "agent misses its commands; no longer waited for");
+                    }
+                }
+            }
+        }
         let applied: Vec<(u32, [f64; 2])> = if opts.realtime { latest.iter().map(|(i, u)| (*i, *u)).collect() } else { got.into_iter().collect() };
         world.step(&applied);
         trajectory.push(world.states().iter().map(|s| s.pose).collect());
@@ -172,6 +214,9 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
     }
     if rogue > 0 {
         tracing::warn!(rogue, "ignored malformed or rogue command messages");
+    }
+    for st in world.states() {
+        state_pubs[&st.id].put(serde_json::to_vec(&st)?).await.map_err(z)?;
     }
     // Let the last plans arrive, then tell the agents to stop.
     tokio::time::sleep(Duration::from_millis(50)).await;

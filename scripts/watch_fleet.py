@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""Watch a running fleet from outside, with nothing but eclipse-zenoh.
+
+Subscribes to dmpc/<fleet>/**, holds an observer liveliness token (so that a simulator started
+with --wait-observers waits for it), and computes its own figures from the robots' published
+states: ticks seen per robot, plans seen per robot, and the minimum pairwise distance. Stops when
+the simulator puts sim/summary.
+
+    python3 scripts/watch_fleet.py --connect tcp/127.0.0.1:7447 --fleet demo --json-out watch.json
+"""
+import argparse
+import itertools
+import json
+import math
+import os
+import sys
+import threading
+import time
+
+import zenoh
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--connect", "-e", action="append", default=[], help="endpoint to connect to")
+    ap.add_argument("--mode", "-m", default="peer", choices=["peer", "client"])
+    ap.add_argument("--fleet", default="demo")
+    ap.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds")
+    ap.add_argument("--json-out", help="write the figures here as JSON")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args()
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(args.mode))
+    if args.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+
+    prefix = f"dmpc/{args.fleet}"
+    states = {}  # id -> {tick: (x, y)}
+    plans = {}  # id -> count
+    bad = 0
+    summary = {}
+    done = threading.Event()
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        nonlocal bad
+        key = str(sample.key_expr)
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            with lock:
+                bad += 1
+            return
+        parts = key.split("/")
+        with lock:
+            if len(parts) == 5 and parts[2] == "agent" and parts[4] == "state":
+                states.setdefault(msg["id"], {})[msg["tick"]] = (msg["pose"][0], msg["pose"][1])
+            elif len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
+                plans[msg["id"]] = plans.get(msg["id"], 0) + 1
+            elif key == f"{prefix}/sim/summary":
+                summary.update(msg)
+                done.set()
+
+    with zenoh.open(conf) as session:
+        sub = session.declare_subscriber(f"{prefix}/**", on_sample)
+        token = session.liveliness().declare_token(f"{prefix}/alive/observer/py-{os.getpid()}")
+        if not done.wait(args.timeout):
+            print("watch_fleet: no summary before the timeout", file=sys.stderr)
+            return 1
+        time.sleep(0.2)  # let the last states arrive
+        token.undeclare()
+        sub.undeclare()
+
+    with lock:
+        ticks = sorted(set().union(*[set(t) for t in states.values()])) if states else []
+        min_d = math.inf
+        for k in ticks:
+            pts = [s[k] for s in states.values() if k in s]
+            for a, b in itertools.combinations(pts, 2):
+                min_d = min(min_d, math.dist(a, b))
+        result = {
+            "robots": sorted(states),
+            "ticks_per_robot": {str(i): len(t) for i, t in states.items()},
+            "plans_per_robot": {str(i): n for i, n in plans.items()},
+            "last_tick": ticks[-1] if ticks else None,
+            "min_distance": min_d,
+            "summary_min_distance": summary.get("min_distance"),
+            "summary_ticks": summary.get("ticks"),
+            "malformed": bad,
+        }
+    if not args.quiet:
+        print(json.dumps(result, indent=2))
+    if args.json_out:
+        with open(args.json_out, "w") as f:
+            json.dump(result, f)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

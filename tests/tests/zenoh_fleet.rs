@@ -1,0 +1,209 @@
+//! The fleet on a real Zenoh mesh: embedded, as processes, through a real `zenohd`, watched by an
+//! outside Python client, and with a robot whose agent never starts.
+//!
+//! Every test uses its own fleet name and loopback ports, multicast scouting off.
+
+use common::messages::Summary;
+use common::zenoh_args::ZenohArgs;
+use common::Scenario;
+use fleet::launcher::{free_port, run_embedded, RunOptions};
+use fleet::reference::ReferenceLoop;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn scenario(name: &str) -> (PathBuf, Scenario) {
+    let p = repo().join("scenarios").join(name);
+    let s = Scenario::load(&p).unwrap();
+    (p, s)
+}
+
+/// The workspace binaries sit next to this test's `deps/` directory.
+fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let p = exe.parent().unwrap().parent().unwrap().join(name);
+    assert!(p.exists(), "{} not built (cargo build --workspace)", p.display());
+    p
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fleet-it-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+/// Kills a child process when dropped (a failing test must not leave zenohd behind).
+struct Guard(Child);
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn reference(s: &Scenario) -> (Summary, String) {
+    let mut r = ReferenceLoop::new(s);
+    let sum = r.run();
+    (sum, fleet::trace_csv(&s.ids(), &r.trajectory))
+}
+
+fn same_result(a: &Summary, b: &Summary) {
+    assert_eq!(a.deterministic_part(), b.deterministic_part(), "summaries differ:\n{}\n{}", a.table(), b.table());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn embedded_run_equals_reference_loop_bit_for_bit() {
+    let (_, s) = scenario("intersection4.toml");
+    let (ref_sum, ref_trace) = reference(&s);
+    let opts = RunOptions::new("it-embedded", ZenohArgs::default());
+    let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
+    assert!(sum.success, "{}", sum.table());
+    same_result(&sum, &ref_sum);
+    assert_eq!(fleet::trace_csv(&s.ids(), &traj), ref_trace, "trajectories differ");
+    assert_eq!(sum.barrier_timeouts, 0);
+}
+
+#[test]
+fn processes_run_equals_reference_loop() {
+    let (path, s) = scenario("intersection4.toml");
+    let (ref_sum, ref_trace) = reference(&s);
+    let (summary, trace) = (tmp("proc.json"), tmp("proc.csv"));
+    let out = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(&path)
+        .args(["--processes", "--fleet", "it-processes", "--summary"])
+        .arg(&summary)
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    same_result(&sum, &ref_sum);
+    assert_eq!(std::fs::read_to_string(&trace).unwrap(), ref_trace, "trajectories differ");
+}
+
+/// Every process in client mode, through a real zenohd started here.
+#[test]
+fn run_through_zenohd_router_equals_reference() {
+    let (path, s) = scenario("intersection4.toml");
+    let (ref_sum, _) = reference(&s);
+    let port = free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let zenohd = std::env::var("ZENOHD").unwrap_or_else(|_| "zenohd".into());
+    let router = Command::new(&zenohd)
+        .args(["-l", &endpoint, "--no-multicast-scouting"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {zenohd} ({e}): .ci/run installs it with cargo install zenohd --version 1.10.2 --locked"));
+    let _router = Guard(router);
+    // Wait for the router's port.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "zenohd did not listen on {endpoint}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let summary = tmp("router.json");
+    let out = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(&path)
+        .args(["--processes", "--fleet", "it-router", "-m", "client", "-e", &endpoint, "--no-multicast-scouting", "--summary"])
+        .arg(&summary)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    same_result(&sum, &ref_sum);
+}
+
+/// An outside Python client (eclipse-zenoh, no project code) sees every robot's state for every
+/// tick and every plan, as JSON, and its own minimum distance equals the summary's.
+#[test]
+fn python_subscriber_sees_states_plans_and_min_distance() {
+    let (path, s) = scenario("intersection4.toml");
+    let port = free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let (summary, watch) = (tmp("py.json"), tmp("watch.json"));
+    let fleet = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(&path)
+        .args(["--fleet", "it-python", "-l", &endpoint, "--wait-observers", "1", "--summary"])
+        .arg(&summary)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut fleet = Guard(fleet);
+    let py = Command::new("python3")
+        .arg(repo().join("scripts/watch_fleet.py"))
+        .args(["-e", &endpoint, "--fleet", "it-python", "--timeout", "120", "--quiet", "--json-out"])
+        .arg(&watch)
+        .output()
+        .unwrap();
+    assert!(py.status.success(), "watch_fleet.py failed: {}", String::from_utf8_lossy(&py.stderr));
+    let status = fleet.0.wait().unwrap();
+    assert_eq!(status.code(), Some(0));
+    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let w: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&watch).unwrap()).unwrap();
+    for id in s.ids() {
+        assert_eq!(w["ticks_per_robot"][id.to_string()].as_u64(), Some(sum.ticks + 1), "robot {id}: states of ticks 0..={}", sum.ticks);
+        assert_eq!(w["plans_per_robot"][id.to_string()].as_u64(), Some(sum.ticks), "robot {id}: one plan per cycle");
+    }
+    let mine = w["min_distance"].as_f64().unwrap();
+    assert!((mine - sum.min_distance).abs() < 1e-12, "python {mine} vs summary {}", sum.min_distance);
+    assert_eq!(w["malformed"].as_u64(), Some(0));
+}
+
+/// One robot's agent never starts: the others do not wait for it, avoid its robot, and arrive.
+#[tokio::test(flavor = "multi_thread")]
+async fn missing_agent_does_not_stop_the_others() {
+    let text = "name = 'missing'\nmax_time = 40\narena = { min = [-2, -2], max = [2, 2] }\n\
+        [[agents]]\nid = 0\nstart = [-1.5, -1.0, 0]\ngoal = [1.5, -1.0]\n\
+        [[agents]]\nid = 1\nstart = [0, 0.3, 0]\ngoal = [1.5, 1.5]\n\
+        [[agents]]\nid = 2\nstart = [1.5, 1.0, 3.14159]\ngoal = [-1.5, 1.0]\n";
+    let s = Scenario::parse(text, "missing", "missing").unwrap();
+    let mut opts = RunOptions::new("it-missing", ZenohArgs::default());
+    opts.skip_agents = vec![1];
+    opts.startup_timeout = Duration::from_secs(2);
+    let started = Instant::now();
+    let (sum, _) = run_embedded(&s, &opts).await.unwrap();
+    assert!(started.elapsed() < Duration::from_secs(60), "took {:?}", started.elapsed());
+    let arrived: Vec<u32> = sum.per_agent.iter().filter(|a| a.arrived).map(|a| a.id).collect();
+    assert_eq!(arrived, vec![0, 2], "{}", sum.table());
+    assert_eq!(sum.collisions, 0);
+    assert!(!sum.success, "robot 1 never moved: the run cannot succeed");
+}
+
+/// A predecessor that holds a liveliness token but never answers (no queryable, no commands):
+/// its successor times out on the barrier and solves anyway; the simulator stops waiting for the
+/// silent agent after a few ticks; everyone else arrives.
+#[tokio::test(flavor = "multi_thread")]
+async fn silent_predecessor_times_out_without_blocking() {
+    let text = "name = 'silent'\nmax_time = 40\narena = { min = [-2, -2], max = [2, 2] }\n\
+        [[agents]]\nid = 0\nstart = [-1.5, -1.0, 0]\ngoal = [1.5, -1.0]\n\
+        [[agents]]\nid = 1\nstart = [0, 0.3, 0]\ngoal = [1.5, 1.5]\n\
+        [[agents]]\nid = 2\nstart = [1.5, 1.0, 3.14159]\ngoal = [-1.5, 1.0]\n";
+    let s = Scenario::parse(text, "silent", "silent").unwrap();
+    let port = free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut opts = RunOptions::new("it-silent", ZenohArgs::loopback(vec![endpoint.clone()], vec![]));
+    opts.skip_agents = vec![1];
+    opts.startup_timeout = Duration::from_secs(10);
+    opts.cmd_timeout = Duration::from_millis(300);
+    // The impostor: a token for agent 1, nothing else. It connects once the simulator listens.
+    let impostor = tokio::spawn(async move {
+        let z = common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint])).await.unwrap();
+        let _t = z.liveliness().declare_token("dmpc/it-silent/alive/agent/1").await.unwrap();
+        tokio::time::sleep(Duration::from_secs(120)).await;
+    });
+    let (sum, _) = run_embedded(&s, &opts).await.unwrap();
+    impostor.abort();
+    let arrived: Vec<u32> = sum.per_agent.iter().filter(|a| a.arrived).map(|a| a.id).collect();
+    assert_eq!(arrived, vec![0, 2], "{}", sum.table());
+    assert!(sum.barrier_timeouts > 0, "agent 2 should have timed out on agent 1: {}", sum.table());
+    assert_eq!(sum.collisions, 0);
+}
