@@ -7,7 +7,11 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 #[derive(Parser)]
-#[command(name = "agent", version, about = "One robot's sequential-DMPC controller on Zenoh")]
+#[command(
+    name = "agent",
+    version,
+    about = "One robot's sequential-DMPC controller on Zenoh"
+)]
 struct Args {
     /// The robot's id in the scenario.
     #[arg(long)]
@@ -27,7 +31,12 @@ struct Args {
 
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let args = Args::parse();
     let mut opts = agent::node::AgentOptions::new(args.id, &args.fleet);
     opts.barrier_timeout = Duration::from_millis(args.barrier_timeout_ms);

@@ -8,7 +8,7 @@
 //! 3. every neighbour's plan is fetched *by cycle* (k before us in the order, k−1 after us), from the
 //!    local cache or the neighbour's queryable, exactly as the reference loop would hand it over;
 //!    a neighbour without one is predicted from its state;
-//! 4. solve, put `cmd`, put `plan`, answer the barrier queries waiting for this cycle.
+//! 4. solve, answer the barrier queries waiting for this cycle, put `plan`, put `cmd`.
 
 use crate::{neighbours, Controller, Neighbour, Observation};
 use anyhow::{anyhow, bail, Context};
@@ -38,7 +38,12 @@ pub struct AgentOptions {
 
 impl AgentOptions {
     pub fn new(id: u32, fleet: &str) -> Self {
-        AgentOptions { id, fleet: fleet.into(), barrier_timeout: Duration::from_secs(2), startup_timeout: Duration::from_secs(30) }
+        AgentOptions {
+            id,
+            fleet: fleet.into(),
+            barrier_timeout: Duration::from_secs(2),
+            startup_timeout: Duration::from_secs(30),
+        }
     }
 }
 
@@ -67,17 +72,30 @@ impl PlanStore {
 const PLANS_KEPT: usize = 16;
 
 /// Asks the simulator for the scenario (retrying until it answers or `timeout`).
-pub async fn fetch_scenario(session: &Session, keys: &Keys, timeout: Duration) -> anyhow::Result<Scenario> {
+pub async fn fetch_scenario(
+    session: &Session,
+    keys: &Keys,
+    timeout: Duration,
+) -> anyhow::Result<Scenario> {
     let deadline = Instant::now() + timeout;
     loop {
-        let replies = session.get(keys.sim_scenario()).timeout(Duration::from_secs(1)).await.map_err(|e| anyhow!("get scenario: {e}"))?;
+        let replies = session
+            .get(keys.sim_scenario())
+            .timeout(Duration::from_secs(1))
+            .await
+            .map_err(|e| anyhow!("get scenario: {e}"))?;
         while let Ok(reply) = replies.recv_async().await {
             if let Ok(sample) = reply.result() {
-                return serde_json::from_slice(&sample.payload().to_bytes()).context("the simulator's scenario is not valid JSON");
+                return serde_json::from_slice(&sample.payload().to_bytes())
+                    .context("the simulator's scenario is not valid JSON");
             }
         }
         if Instant::now() > deadline {
-            bail!("no simulator answered on {} within {:?}", keys.sim_scenario(), timeout);
+            bail!(
+                "no simulator answered on {} within {:?}",
+                keys.sim_scenario(),
+                timeout
+            );
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
@@ -85,7 +103,13 @@ pub async fn fetch_scenario(session: &Session, keys: &Keys, timeout: Duration) -
 
 /// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` on
 /// timeout or when no such agent answers.
-async fn get_plan(session: &Session, keys: &Keys, id: u32, cycle: u64, timeout: Duration) -> Option<PlanMsg> {
+async fn get_plan(
+    session: &Session,
+    keys: &Keys,
+    id: u32,
+    cycle: u64,
+    timeout: Duration,
+) -> Option<PlanMsg> {
     let replies = session
         .get(keys.plan_at_cycle(id, cycle))
         .consolidation(ConsolidationMode::None)
@@ -109,15 +133,28 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     let keys = Keys::new(&opts.fleet);
     let id = opts.id;
     let scenario = fetch_scenario(&session, &keys, opts.startup_timeout).await?;
-    let spec = scenario
-        .agent(id)
-        .ok_or_else(|| anyhow!("--id {id}: not an agent of scenario {} (ids {:?})", scenario.name, scenario.ids()))?;
-    let mut controller = Controller::new(spec, scenario.controller.clone(), scenario.dt, scenario.arena, scenario.robot_radius);
+    let spec = scenario.agent(id).ok_or_else(|| {
+        anyhow!(
+            "--id {id}: not an agent of scenario {} (ids {:?})",
+            scenario.name,
+            scenario.ids()
+        )
+    })?;
+    let mut controller = Controller::new(
+        spec,
+        scenario.controller.clone(),
+        scenario.dt,
+        scenario.arena,
+        scenario.robot_radius,
+    );
     let settings = scenario.controller.clone();
 
     // Barrier queryable: answer at once if the cycle exists, else hold the query.
     let store = Arc::new(Mutex::new(PlanStore::default()));
-    let queryable = session.declare_queryable(keys.plan(id)).await.map_err(|e| anyhow!("declare queryable: {e}"))?;
+    let queryable = session
+        .declare_queryable(keys.plan(id))
+        .await
+        .map_err(|e| anyhow!("declare queryable: {e}"))?;
     let plan_key = keys.plan(id);
     let q_store = store.clone();
     let queryable_task = tokio::spawn(async move {
@@ -139,7 +176,10 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 }
             };
             if let Some(p) = reply {
-                let _ = query.reply(&plan_key, serde_json::to_vec(&p).unwrap()).encoding(Encoding::APPLICATION_JSON).await;
+                let _ = query
+                    .reply(&plan_key, serde_json::to_vec(&p).unwrap())
+                    .encoding(Encoding::APPLICATION_JSON)
+                    .await;
             }
         }
     });
@@ -192,11 +232,26 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         })
         .await
         .map_err(|e| anyhow!("plan subscriber: {e}"))?;
-    let ticks = session.declare_subscriber(keys.sim_tick()).await.map_err(|e| anyhow!("tick subscriber: {e}"))?;
-    let cmd_pub = session.declare_publisher(keys.cmd(id)).encoding(Encoding::APPLICATION_JSON).await.map_err(|e| anyhow!("{e}"))?;
-    let plan_pub = session.declare_publisher(keys.plan(id)).encoding(Encoding::APPLICATION_JSON).await.map_err(|e| anyhow!("{e}"))?;
+    let ticks = session
+        .declare_subscriber(keys.sim_tick())
+        .await
+        .map_err(|e| anyhow!("tick subscriber: {e}"))?;
+    let cmd_pub = session
+        .declare_publisher(keys.cmd(id))
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
+    let plan_pub = session
+        .declare_publisher(keys.plan(id))
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
     // Declared last: whoever sees our token can rely on everything above.
-    let _token = session.liveliness().declare_token(keys.alive("agent", &id.to_string())).await.map_err(|e| anyhow!("{e}"))?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive("agent", &id.to_string()))
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
     tracing::info!(id, scenario = %scenario.name, "agent ready");
 
     let mut report = AgentReport::default();
@@ -222,7 +277,9 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         }
         last_tick = Some(tick.tick);
         let k = tick.tick;
-        let Some(me) = tick.states.iter().find(|s| s.id == id) else { continue };
+        let Some(me) = tick.states.iter().find(|s| s.id == id) else {
+            continue;
+        };
         let mut order: Vec<u32> = alive.lock().unwrap().iter().copied().collect();
         if !order.contains(&id) {
             order.push(id);
@@ -231,7 +288,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
 
         // The sequence barrier.
         let wait_started = Instant::now();
-        let pred = order.iter().copied().filter(|&o| o < id).next_back();
+        let pred = order.iter().copied().rfind(|&o| o < id);
         if let Some(p) = pred {
             match get_plan(&session, &keys, p, k, opts.barrier_timeout).await {
                 Some(plan) => {
@@ -246,9 +303,24 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         let barrier_wait_us = wait_started.elapsed().as_micros() as u64;
 
         // Neighbours and exactly the plans the reference loop would use.
-        let positions: Vec<(u32, [f64; 2])> = tick.states.iter().map(|s| (s.id, [s.pose[0], s.pose[1]])).collect();
-        let world_order: Vec<u32> = tick.states.iter().map(|s| s.id).filter(|i| order.contains(i)).collect();
-        let ids = neighbours::select(settings.neighbours, id, &world_order, &positions, settings.neighbour_radius);
+        let positions: Vec<(u32, [f64; 2])> = tick
+            .states
+            .iter()
+            .map(|s| (s.id, [s.pose[0], s.pose[1]]))
+            .collect();
+        let world_order: Vec<u32> = tick
+            .states
+            .iter()
+            .map(|s| s.id)
+            .filter(|i| order.contains(i))
+            .collect();
+        let ids = neighbours::select(
+            settings.neighbours,
+            id,
+            &world_order,
+            &positions,
+            settings.neighbour_radius,
+        );
         let wanted: Vec<(u32, Option<u64>)> = ids
             .iter()
             .map(|&j| {
@@ -258,9 +330,21 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             .collect();
         let missing: Vec<(u32, u64)> = {
             let c = cache.lock().unwrap();
-            wanted.iter().filter_map(|&(j, c_)| c_.filter(|cy| order.contains(&j) && !c.contains_key(&(j, *cy))).map(|cy| (j, cy))).collect()
+            wanted
+                .iter()
+                .filter_map(|&(j, c_)| {
+                    c_.filter(|cy| order.contains(&j) && !c.contains_key(&(j, *cy)))
+                        .map(|cy| (j, cy))
+                })
+                .collect()
         };
-        let fetched = futures_join(&session, &keys, &missing, opts.barrier_timeout.min(Duration::from_millis(500))).await;
+        let fetched = futures_join(
+            &session,
+            &keys,
+            &missing,
+            opts.barrier_timeout.min(Duration::from_millis(500)),
+        )
+        .await;
         let neighbours: Vec<Neighbour> = {
             let mut c = cache.lock().unwrap();
             for p in fetched.into_iter().flatten() {
@@ -271,7 +355,10 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 .filter_map(|&(j, cy)| {
                     let state = tick.states.iter().find(|s| s.id == j)?;
                     let plan = cy.and_then(|cy| c.get(&(j, cy)));
-                    Some(Neighbour { id: j, poses: neighbours::predict(plan, state, k, settings.horizon, scenario.dt) })
+                    Some(Neighbour {
+                        id: j,
+                        poses: neighbours::predict(plan, state, k, settings.horizon, scenario.dt),
+                    })
                 })
                 .collect();
             // Keep the cache small: nothing older than k−1 is ever needed again.
@@ -280,17 +367,20 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         };
 
         let solve_started = common::messages::unix_us();
-        let mut out = controller.step(&Observation { tick: k, pose: me.pose, neighbours: &neighbours });
+        let mut out = controller.step(&Observation {
+            tick: k,
+            pose: me.pose,
+            neighbours: &neighbours,
+        });
         out.plan.solve_started_unix_us = solve_started;
         out.plan.barrier_wait_us = barrier_wait_us;
         out.plan.barrier_timeouts = report.barrier_timeouts;
         report.cycles += 1;
         report.fallbacks = controller.fallbacks();
-        cmd_pub.put(serde_json::to_vec(&out.cmd)?).await.map_err(|e| anyhow!("put cmd: {e}"))?;
+        // Release the successors waiting on this cycle first (they are the critical path), then
+        // publish the plan and the command.
         out.plan.published_unix_us = common::messages::unix_us();
         let plan_json = serde_json::to_vec(&out.plan)?;
-        plan_pub.put(plan_json.clone()).await.map_err(|e| anyhow!("put plan: {e}"))?;
-        // Release the successors waiting on this cycle.
         let due: Vec<Query> = {
             let mut st = store.lock().unwrap();
             st.plans.insert(out.plan.cycle, out.plan.clone());
@@ -298,21 +388,44 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 let first = *st.plans.keys().next().unwrap();
                 st.plans.remove(&first);
             }
-            let (due, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut st.pending).into_iter().partition(|(c, _)| *c <= out.plan.cycle);
+            let (due, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut st.pending)
+                .into_iter()
+                .partition(|(c, _)| *c <= out.plan.cycle);
             st.pending = keep;
             due.into_iter().map(|(_, q)| q).collect()
         };
         for q in due {
-            let _ = q.reply(keys.plan(id), plan_json.clone()).encoding(Encoding::APPLICATION_JSON).await;
+            let _ = q
+                .reply(keys.plan(id), plan_json.clone())
+                .encoding(Encoding::APPLICATION_JSON)
+                .await;
         }
+        plan_pub
+            .put(plan_json)
+            .await
+            .map_err(|e| anyhow!("put plan: {e}"))?;
+        cmd_pub
+            .put(serde_json::to_vec(&out.cmd)?)
+            .await
+            .map_err(|e| anyhow!("put cmd: {e}"))?;
     }
     queryable_task.abort();
-    tracing::info!(id, cycles = report.cycles, barrier_timeouts = report.barrier_timeouts, "agent done");
+    tracing::info!(
+        id,
+        cycles = report.cycles,
+        barrier_timeouts = report.barrier_timeouts,
+        "agent done"
+    );
     Ok(report)
 }
 
 /// Fetches several plans concurrently.
-async fn futures_join(session: &Session, keys: &Keys, wanted: &[(u32, u64)], timeout: Duration) -> Vec<Option<PlanMsg>> {
+async fn futures_join(
+    session: &Session,
+    keys: &Keys,
+    wanted: &[(u32, u64)],
+    timeout: Duration,
+) -> Vec<Option<PlanMsg>> {
     let mut set = tokio::task::JoinSet::new();
     for (i, &(j, cy)) in wanted.iter().enumerate() {
         let (s, k) = (session.clone(), keys.clone());

@@ -75,7 +75,9 @@ impl ZenohArgs {
 /// Opens a session from the flags.
 pub async fn open(args: &ZenohArgs) -> anyhow::Result<zenoh::Session> {
     let config = args.to_config()?;
-    zenoh::open(config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
+    zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
 }
 
 #[cfg(test)]

@@ -33,13 +33,23 @@ pub struct RunOptions {
 
 impl RunOptions {
     pub fn new(fleet: &str, zenoh: ZenohArgs) -> Self {
-        RunOptions { fleet: fleet.into(), zenoh, realtime: false, skip_agents: vec![], startup_timeout: Duration::from_secs(20), wait_observers: 0, cmd_timeout: Duration::from_secs(2) }
+        RunOptions {
+            fleet: fleet.into(),
+            zenoh,
+            realtime: false,
+            skip_agents: vec![],
+            startup_timeout: Duration::from_secs(20),
+            wait_observers: 0,
+            cmd_timeout: Duration::from_secs(2),
+        }
     }
 }
 
 /// A free loopback TCP port (bound, read, released).
 pub fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
 }
 
 /// The session flags of the simulator and of the agents, from the user's flags.
@@ -47,15 +57,36 @@ pub fn wiring(user: &ZenohArgs) -> anyhow::Result<(ZenohArgs, ZenohArgs)> {
     if !user.connect.is_empty() || user.config.is_some() {
         return Ok((user.clone(), user.clone()));
     }
-    let listen = if user.listen.is_empty() { vec![format!("tcp/127.0.0.1:{}", free_port()?)] } else { user.listen.clone() };
-    let sim = ZenohArgs { listen: listen.clone(), no_multicast_scouting: true, mode: user.mode.clone().or(Some("peer".into())), ..user.clone() };
-    let connect = listen.iter().map(|l| l.replace("0.0.0.0", "127.0.0.1")).collect();
-    let agents = ZenohArgs { listen: vec![], connect, no_multicast_scouting: true, mode: user.mode.clone().or(Some("peer".into())), ..user.clone() };
+    let listen = if user.listen.is_empty() {
+        vec![format!("tcp/127.0.0.1:{}", free_port()?)]
+    } else {
+        user.listen.clone()
+    };
+    let sim = ZenohArgs {
+        listen: listen.clone(),
+        no_multicast_scouting: true,
+        mode: user.mode.clone().or(Some("peer".into())),
+        ..user.clone()
+    };
+    let connect = listen
+        .iter()
+        .map(|l| l.replace("0.0.0.0", "127.0.0.1"))
+        .collect();
+    let agents = ZenohArgs {
+        listen: vec![],
+        connect,
+        no_multicast_scouting: true,
+        mode: user.mode.clone().or(Some("peer".into())),
+        ..user.clone()
+    };
     Ok((sim, agents))
 }
 
 /// Runs the fleet in this process; returns the summary and the world's trajectory.
-pub async fn run_embedded(scenario: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
+pub async fn run_embedded(
+    scenario: &Scenario,
+    opts: &RunOptions,
+) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
     let (sim_args, agent_args) = wiring(&opts.zenoh)?;
     let sim_session = open(&sim_args).await?;
     let mut sim_opts = SimOptions::new(&opts.fleet);
@@ -74,7 +105,11 @@ pub async fn run_embedded(scenario: &Scenario, opts: &RunOptions) -> anyhow::Res
         if opts.realtime {
             a.barrier_timeout = Duration::from_secs_f64(scenario.dt * 0.5);
         }
-        agents.spawn(async move { run_agent(session, a).await.with_context(|| format!("agent {id}")) });
+        agents.spawn(async move {
+            run_agent(session, a)
+                .await
+                .with_context(|| format!("agent {id}"))
+        });
     }
     let result = sim.await.map_err(|e| anyhow!("simulator task: {e}"))??;
     // Agents stop on the final tick; give them a moment, then leave.
@@ -92,10 +127,16 @@ pub async fn run_embedded(scenario: &Scenario, opts: &RunOptions) -> anyhow::Res
 
 fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe()?;
-    let dir = exe.parent().ok_or_else(|| anyhow!("no parent directory of {}", exe.display()))?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow!("no parent directory of {}", exe.display()))?;
     let p = dir.join(name);
     if !p.exists() {
-        bail!("{} not found next to {} (build the workspace: cargo build)", name, exe.display());
+        bail!(
+            "{} not found next to {} (build the workspace: cargo build)",
+            name,
+            exe.display()
+        );
     }
     Ok(p)
 }
@@ -121,21 +162,42 @@ fn zenoh_flags(a: &ZenohArgs) -> Vec<String> {
 }
 
 /// Runs the fleet as child processes (`simulator`, one `agent` per robot).
-pub async fn run_processes(scenario_path: &Path, scenario: &Scenario, opts: &RunOptions, trace: Option<&Path>) -> anyhow::Result<Summary> {
+pub async fn run_processes(
+    scenario_path: &Path,
+    scenario: &Scenario,
+    opts: &RunOptions,
+    trace: Option<&Path>,
+) -> anyhow::Result<Summary> {
     let (sim_args, agent_args) = wiring(&opts.zenoh)?;
-    let summary_path = std::env::temp_dir().join(format!("fleet-run-{}-{}.json", std::process::id(), free_port()?));
+    let summary_path = std::env::temp_dir().join(format!(
+        "fleet-run-{}-{}.json",
+        std::process::id(),
+        free_port()?
+    ));
     let mut sim = tokio::process::Command::new(sibling_binary("simulator")?);
-    sim.arg("--scenario").arg(scenario_path).args(["--fleet", &opts.fleet]).arg("--summary").arg(&summary_path);
-    sim.args(["--startup-timeout-s", &opts.startup_timeout.as_secs_f64().to_string()]);
+    sim.arg("--scenario")
+        .arg(scenario_path)
+        .args(["--fleet", &opts.fleet])
+        .arg("--summary")
+        .arg(&summary_path);
+    sim.args([
+        "--startup-timeout-s",
+        &opts.startup_timeout.as_secs_f64().to_string(),
+    ]);
     sim.args(["--wait-observers", &opts.wait_observers.to_string()]);
-    sim.args(["--cmd-timeout-ms", &opts.cmd_timeout.as_millis().to_string()]);
+    sim.args([
+        "--cmd-timeout-ms",
+        &opts.cmd_timeout.as_millis().to_string(),
+    ]);
     if let Some(t) = trace {
         sim.arg("--trace").arg(t);
     }
     if opts.realtime {
         sim.arg("--realtime");
     }
-    sim.args(zenoh_flags(&sim_args)).stdout(Stdio::null()).kill_on_drop(true);
+    sim.args(zenoh_flags(&sim_args))
+        .stdout(Stdio::null())
+        .kill_on_drop(true);
     let mut sim = sim.spawn().context("starting simulator")?;
     let mut agents = Vec::new();
     for id in scenario.ids() {
@@ -145,21 +207,28 @@ pub async fn run_processes(scenario_path: &Path, scenario: &Scenario, opts: &Run
         let mut a = tokio::process::Command::new(sibling_binary("agent")?);
         a.args(["--id", &id.to_string(), "--fleet", &opts.fleet]);
         if opts.realtime {
-            a.args(["--barrier-timeout-ms", &((scenario.dt * 500.0) as u64).to_string()]);
+            a.args([
+                "--barrier-timeout-ms",
+                &((scenario.dt * 500.0) as u64).to_string(),
+            ]);
         }
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         agents.push(a.spawn().with_context(|| format!("starting agent {id}"))?);
     }
     let status = sim.wait().await?;
     for mut a in agents {
-        if tokio::time::timeout(Duration::from_secs(5), a.wait()).await.is_err() {
+        if tokio::time::timeout(Duration::from_secs(5), a.wait())
+            .await
+            .is_err()
+        {
             let _ = a.kill().await;
         }
     }
     if !matches!(status.code(), Some(0) | Some(3)) {
         bail!("simulator exited with {status}");
     }
-    let text = std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
+    let text = std::fs::read_to_string(&summary_path)
+        .with_context(|| format!("reading {}", summary_path.display()))?;
     let _ = std::fs::remove_file(&summary_path);
     Ok(serde_json::from_str(&text)?)
 }

@@ -137,7 +137,17 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             }
             Ok(result.success)
         }
-        Command::Run { scenario, processes, realtime, summary, trace, fleet, skip_agent, wait_observers, zenoh } => {
+        Command::Run {
+            scenario,
+            processes,
+            realtime,
+            summary,
+            trace,
+            fleet,
+            skip_agent,
+            wait_observers,
+            zenoh,
+        } => {
             let s = load(&scenario)?;
             if processes && (scenario.collision.is_some() || scenario.neighbours.is_some()) {
                 return Err(BadInput("--collision/--neighbours with --processes: put them in the scenario's [controller] table".into()).into());
@@ -146,14 +156,18 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             opts.realtime = realtime;
             opts.skip_agents = skip_agent;
             opts.wait_observers = wait_observers;
-            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?;
             let result = rt.block_on(async {
                 if processes {
-                    fleet::launcher::run_processes(&scenario.scenario, &s, &opts, trace.as_deref()).await
+                    fleet::launcher::run_processes(&scenario.scenario, &s, &opts, trace.as_deref())
+                        .await
                 } else {
                     let (summary, trajectory) = fleet::launcher::run_embedded(&s, &opts).await?;
                     if let Some(path) = &trace {
-                        std::fs::write(path, fleet::trace_csv(&s.ids(), &trajectory)).with_context(|| format!("writing {}", path.display()))?;
+                        std::fs::write(path, fleet::trace_csv(&s.ids(), &trajectory))
+                            .with_context(|| format!("writing {}", path.display()))?;
                     }
                     Ok(summary)
                 }
@@ -162,7 +176,12 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             write_summary(&summary, &result)?;
             Ok(result.success)
         }
-        Command::QpExport { scenario, agent, cycle, out } => {
+        Command::QpExport {
+            scenario,
+            agent,
+            cycle,
+            out,
+        } => {
             let s = load(&scenario)?;
             let index = s.agents.iter().position(|a| a.id == agent).ok_or_else(|| {
                 BadInput(format!(

@@ -9,7 +9,11 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 #[derive(Parser)]
-#[command(name = "simulator", version, about = "Kinematic world of the DMPC fleet on Zenoh")]
+#[command(
+    name = "simulator",
+    version,
+    about = "Kinematic world of the DMPC fleet on Zenoh"
+)]
 struct Args {
     /// Scenario file (TOML).
     #[arg(long)]
@@ -42,7 +46,12 @@ struct Args {
 
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let args = Args::parse();
     let scenario = match Scenario::load(&args.scenario) {
         Ok(s) => s,

@@ -36,7 +36,14 @@ pub struct SimOptions {
 
 impl SimOptions {
     pub fn new(fleet: &str) -> Self {
-        SimOptions { fleet: fleet.into(), realtime: false, startup_timeout: Duration::from_secs(20), cmd_timeout: Duration::from_secs(2), max_missed_ticks: 3, wait_observers: 0 }
+        SimOptions {
+            fleet: fleet.into(),
+            realtime: false,
+            startup_timeout: Duration::from_secs(20),
+            cmd_timeout: Duration::from_secs(2),
+            max_missed_ticks: 3,
+            wait_observers: 0,
+        }
     }
 }
 
@@ -49,15 +56,25 @@ struct PlanStats {
 }
 
 /// The whole run: returns the summary (also put on `sim/summary`). Also the world's trajectory.
-pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOptions) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
+pub async fn run_simulator(
+    session: Session,
+    scenario: Scenario,
+    opts: SimOptions,
+) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
     let keys = Keys::new(&opts.fleet);
     let z = |e: zenoh::Error| anyhow!("{e}");
     let scenario_json = serde_json::to_vec(&scenario)?;
-    let queryable = session.declare_queryable(keys.sim_scenario()).await.map_err(z)?;
+    let queryable = session
+        .declare_queryable(keys.sim_scenario())
+        .await
+        .map_err(z)?;
     let scenario_key = keys.sim_scenario();
     let serve = tokio::spawn(async move {
         while let Ok(q) = queryable.recv_async().await {
-            let _ = q.reply(&scenario_key, scenario_json.clone()).encoding(Encoding::APPLICATION_JSON).await;
+            let _ = q
+                .reply(&scenario_key, scenario_json.clone())
+                .encoding(Encoding::APPLICATION_JSON)
+                .await;
         }
     });
 
@@ -102,19 +119,39 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
             if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
                 let mut st = stats_cb.lock().unwrap();
                 st.solve_us.push(p.solve_us);
-                st.totals.insert(p.id, (p.barrier_timeouts, p.fallbacks, p.detours));
+                st.totals
+                    .insert(p.id, (p.barrier_timeouts, p.fallbacks, p.detours));
             }
         })
         .await
         .map_err(z)?;
     let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
-    let tick_pub = session.declare_publisher(keys.sim_tick()).encoding(Encoding::APPLICATION_JSON).await.map_err(z)?;
-    let metrics_pub = session.declare_publisher(keys.sim_metrics()).encoding(Encoding::APPLICATION_JSON).await.map_err(z)?;
+    let tick_pub = session
+        .declare_publisher(keys.sim_tick())
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+        .map_err(z)?;
+    let metrics_pub = session
+        .declare_publisher(keys.sim_metrics())
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+        .map_err(z)?;
     let mut state_pubs = BTreeMap::new();
     for &i in &ids {
-        state_pubs.insert(i, session.declare_publisher(keys.state(i)).encoding(Encoding::APPLICATION_JSON).await.map_err(z)?);
+        state_pubs.insert(
+            i,
+            session
+                .declare_publisher(keys.state(i))
+                .encoding(Encoding::APPLICATION_JSON)
+                .await
+                .map_err(z)?,
+        );
     }
-    let _token = session.liveliness().declare_token(keys.alive("simulator", "0")).await.map_err(z)?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive("simulator", "0"))
+        .await
+        .map_err(z)?;
 
     // Start when every agent of the scenario is alive, or after the start-up timeout.
     let deadline = Instant::now() + opts.startup_timeout;
@@ -140,9 +177,20 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
         let k = world.tick();
         let states = world.states();
         for st in &states {
-            state_pubs[&st.id].put(serde_json::to_vec(st)?).await.map_err(z)?;
+            state_pubs[&st.id]
+                .put(serde_json::to_vec(st)?)
+                .await
+                .map_err(z)?;
         }
-        tick_pub.put(serde_json::to_vec(&TickMsg { tick: k, t: world.time(), states, done: false })?).await.map_err(z)?;
+        tick_pub
+            .put(serde_json::to_vec(&TickMsg {
+                tick: k,
+                t: world.time(),
+                states,
+                done: false,
+            })?)
+            .await
+            .map_err(z)?;
 
         // Gather commands: all alive agents' for tick k (lockstep), or whatever came in by the
         // next wall-clock tick (real time).
@@ -171,16 +219,21 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
                 break;
             }
             match tokio::time::timeout(remaining, cmds.recv_async()).await {
-                Ok(Ok(sample)) => match serde_json::from_slice::<CmdMsg>(&sample.payload().to_bytes()) {
-                    Ok(c) if ids.contains(&c.id) && keys.agent_id_of(sample.key_expr().as_str()) == Some(c.id) => {
-                        if opts.realtime {
-                            latest.insert(c.id, [c.v, c.omega]);
-                        } else if c.tick == k {
-                            got.insert(c.id, [c.v, c.omega]);
+                Ok(Ok(sample)) => {
+                    match serde_json::from_slice::<CmdMsg>(&sample.payload().to_bytes()) {
+                        Ok(c)
+                            if ids.contains(&c.id)
+                                && keys.agent_id_of(sample.key_expr().as_str()) == Some(c.id) =>
+                        {
+                            if opts.realtime {
+                                latest.insert(c.id, [c.v, c.omega]);
+                            } else if c.tick == k {
+                                got.insert(c.id, [c.v, c.omega]);
+                            }
                         }
+                        _ => rogue += 1, // malformed, unknown id, or an id that does not match its key
                     }
-                    _ => rogue += 1, // malformed, unknown id, or an id that does not match its key
-                },
+                }
                 Ok(Err(_)) => break,
                 Err(_) => break,
             }
@@ -193,12 +246,20 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
                     let m = missed.entry(i).or_insert(0);
                     *m += 1;
                     if *m == opts.max_missed_ticks {
-                        tracing::warn!(id = i, tick = k, "agent misses its commands; no longer waited for");
+                        tracing::warn!(
+                            id = i,
+                            tick = k,
+                            "agent misses its commands; no longer waited for"
+                        );
                     }
                 }
             }
         }
-        let applied: Vec<(u32, [f64; 2])> = if opts.realtime { latest.iter().map(|(i, u)| (*i, *u)).collect() } else { got.into_iter().collect() };
+        let applied: Vec<(u32, [f64; 2])> = if opts.realtime {
+            latest.iter().map(|(i, u)| (*i, *u)).collect()
+        } else {
+            got.into_iter().collect()
+        };
         world.step(&applied);
         trajectory.push(world.states().iter().map(|s| s.pose).collect());
         let summary_now = world.summary(0.0, &[], 0, 0, 0);
@@ -216,15 +277,26 @@ pub async fn run_simulator(session: Session, scenario: Scenario, opts: SimOption
         tracing::warn!(rogue, "ignored malformed or rogue command messages");
     }
     for st in world.states() {
-        state_pubs[&st.id].put(serde_json::to_vec(&st)?).await.map_err(z)?;
+        state_pubs[&st.id]
+            .put(serde_json::to_vec(&st)?)
+            .await
+            .map_err(z)?;
     }
     // Let the last plans arrive, then tell the agents to stop.
     tokio::time::sleep(Duration::from_millis(50)).await;
-    let done = TickMsg { tick: world.tick(), t: world.time(), states: world.states(), done: true };
+    let done = TickMsg {
+        tick: world.tick(),
+        t: world.time(),
+        states: world.states(),
+        done: true,
+    };
     tick_pub.put(serde_json::to_vec(&done)?).await.map_err(z)?;
     let summary = {
         let st = stats.lock().unwrap();
-        let (bt, fb, de) = st.totals.values().fold((0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
+        let (bt, fb, de) = st
+            .totals
+            .values()
+            .fold((0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
         world.summary(started.elapsed().as_secs_f64(), &st.solve_us, bt, fb, de)
     };
     session

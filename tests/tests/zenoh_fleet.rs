@@ -26,7 +26,11 @@ fn scenario(name: &str) -> (PathBuf, Scenario) {
 fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let p = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(p.exists(), "{} not built (cargo build --workspace)", p.display());
+    assert!(
+        p.exists(),
+        "{} not built (cargo build --workspace)",
+        p.display()
+    );
     p
 }
 
@@ -52,7 +56,13 @@ fn reference(s: &Scenario) -> (Summary, String) {
 }
 
 fn same_result(a: &Summary, b: &Summary) {
-    assert_eq!(a.deterministic_part(), b.deterministic_part(), "summaries differ:\n{}\n{}", a.table(), b.table());
+    assert_eq!(
+        a.deterministic_part(),
+        b.deterministic_part(),
+        "summaries differ:\n{}\n{}",
+        a.table(),
+        b.table()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -63,7 +73,11 @@ async fn embedded_run_equals_reference_loop_bit_for_bit() {
     let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
     assert!(sum.success, "{}", sum.table());
     same_result(&sum, &ref_sum);
-    assert_eq!(fleet::trace_csv(&s.ids(), &traj), ref_trace, "trajectories differ");
+    assert_eq!(
+        fleet::trace_csv(&s.ids(), &traj),
+        ref_trace,
+        "trajectories differ"
+    );
     assert_eq!(sum.barrier_timeouts, 0);
 }
 
@@ -81,10 +95,20 @@ fn processes_run_equals_reference_loop() {
         .arg(&trace)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     same_result(&sum, &ref_sum);
-    assert_eq!(std::fs::read_to_string(&trace).unwrap(), ref_trace, "trajectories differ");
+    assert_eq!(
+        std::fs::read_to_string(&trace).unwrap(),
+        ref_trace,
+        "trajectories differ"
+    );
 }
 
 /// Every process in client mode, through a real zenohd started here.
@@ -105,18 +129,37 @@ fn run_through_zenohd_router_equals_reference() {
     // Wait for the router's port.
     let deadline = Instant::now() + Duration::from_secs(20);
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "zenohd did not listen on {endpoint}");
+        assert!(
+            Instant::now() < deadline,
+            "zenohd did not listen on {endpoint}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let summary = tmp("router.json");
     let out = Command::new(binary("fleet"))
         .arg("run")
         .arg(&path)
-        .args(["--processes", "--fleet", "it-router", "-m", "client", "-e", &endpoint, "--no-multicast-scouting", "--summary"])
+        .args([
+            "--processes",
+            "--fleet",
+            "it-router",
+            "-m",
+            "client",
+            "-e",
+            &endpoint,
+            "--no-multicast-scouting",
+            "--summary",
+        ])
         .arg(&summary)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(0), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     same_result(&sum, &ref_sum);
 }
@@ -132,7 +175,15 @@ fn python_subscriber_sees_states_plans_and_min_distance() {
     let fleet = Command::new(binary("fleet"))
         .arg("run")
         .arg(&path)
-        .args(["--fleet", "it-python", "-l", &endpoint, "--wait-observers", "1", "--summary"])
+        .args([
+            "--fleet",
+            "it-python",
+            "-l",
+            &endpoint,
+            "--wait-observers",
+            "1",
+            "--summary",
+        ])
         .arg(&summary)
         .stdout(Stdio::null())
         .spawn()
@@ -140,21 +191,48 @@ fn python_subscriber_sees_states_plans_and_min_distance() {
     let mut fleet = Guard(fleet);
     let py = Command::new("python3")
         .arg(repo().join("scripts/watch_fleet.py"))
-        .args(["-e", &endpoint, "--fleet", "it-python", "--timeout", "120", "--quiet", "--json-out"])
+        .args([
+            "-e",
+            &endpoint,
+            "--fleet",
+            "it-python",
+            "--timeout",
+            "120",
+            "--quiet",
+            "--json-out",
+        ])
         .arg(&watch)
         .output()
         .unwrap();
-    assert!(py.status.success(), "watch_fleet.py failed: {}", String::from_utf8_lossy(&py.stderr));
+    assert!(
+        py.status.success(),
+        "watch_fleet.py failed: {}",
+        String::from_utf8_lossy(&py.stderr)
+    );
     let status = fleet.0.wait().unwrap();
     assert_eq!(status.code(), Some(0));
     let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    let w: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&watch).unwrap()).unwrap();
+    let w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&watch).unwrap()).unwrap();
     for id in s.ids() {
-        assert_eq!(w["ticks_per_robot"][id.to_string()].as_u64(), Some(sum.ticks + 1), "robot {id}: states of ticks 0..={}", sum.ticks);
-        assert_eq!(w["plans_per_robot"][id.to_string()].as_u64(), Some(sum.ticks), "robot {id}: one plan per cycle");
+        assert_eq!(
+            w["ticks_per_robot"][id.to_string()].as_u64(),
+            Some(sum.ticks + 1),
+            "robot {id}: states of ticks 0..={}",
+            sum.ticks
+        );
+        assert_eq!(
+            w["plans_per_robot"][id.to_string()].as_u64(),
+            Some(sum.ticks),
+            "robot {id}: one plan per cycle"
+        );
     }
     let mine = w["min_distance"].as_f64().unwrap();
-    assert!((mine - sum.min_distance).abs() < 1e-12, "python {mine} vs summary {}", sum.min_distance);
+    assert!(
+        (mine - sum.min_distance).abs() < 1e-12,
+        "python {mine} vs summary {}",
+        sum.min_distance
+    );
     assert_eq!(w["malformed"].as_u64(), Some(0));
 }
 
@@ -171,8 +249,17 @@ async fn missing_agent_does_not_stop_the_others() {
     opts.startup_timeout = Duration::from_secs(2);
     let started = Instant::now();
     let (sum, _) = run_embedded(&s, &opts).await.unwrap();
-    assert!(started.elapsed() < Duration::from_secs(60), "took {:?}", started.elapsed());
-    let arrived: Vec<u32> = sum.per_agent.iter().filter(|a| a.arrived).map(|a| a.id).collect();
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "took {:?}",
+        started.elapsed()
+    );
+    let arrived: Vec<u32> = sum
+        .per_agent
+        .iter()
+        .filter(|a| a.arrived)
+        .map(|a| a.id)
+        .collect();
     assert_eq!(arrived, vec![0, 2], "{}", sum.table());
     assert_eq!(sum.collisions, 0);
     assert!(!sum.success, "robot 1 never moved: the run cannot succeed");
@@ -190,20 +277,38 @@ async fn silent_predecessor_times_out_without_blocking() {
     let s = Scenario::parse(text, "silent", "silent").unwrap();
     let port = free_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut opts = RunOptions::new("it-silent", ZenohArgs::loopback(vec![endpoint.clone()], vec![]));
+    let mut opts = RunOptions::new(
+        "it-silent",
+        ZenohArgs::loopback(vec![endpoint.clone()], vec![]),
+    );
     opts.skip_agents = vec![1];
     opts.startup_timeout = Duration::from_secs(10);
     opts.cmd_timeout = Duration::from_millis(300);
     // The impostor: a token for agent 1, nothing else. It connects once the simulator listens.
     let impostor = tokio::spawn(async move {
-        let z = common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint])).await.unwrap();
-        let _t = z.liveliness().declare_token("dmpc/it-silent/alive/agent/1").await.unwrap();
+        let z = common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint]))
+            .await
+            .unwrap();
+        let _t = z
+            .liveliness()
+            .declare_token("dmpc/it-silent/alive/agent/1")
+            .await
+            .unwrap();
         tokio::time::sleep(Duration::from_secs(120)).await;
     });
     let (sum, _) = run_embedded(&s, &opts).await.unwrap();
     impostor.abort();
-    let arrived: Vec<u32> = sum.per_agent.iter().filter(|a| a.arrived).map(|a| a.id).collect();
+    let arrived: Vec<u32> = sum
+        .per_agent
+        .iter()
+        .filter(|a| a.arrived)
+        .map(|a| a.id)
+        .collect();
     assert_eq!(arrived, vec![0, 2], "{}", sum.table());
-    assert!(sum.barrier_timeouts > 0, "agent 2 should have timed out on agent 1: {}", sum.table());
+    assert!(
+        sum.barrier_timeouts > 0,
+        "agent 2 should have timed out on agent 1: {}",
+        sum.table()
+    );
     assert_eq!(sum.collisions, 0);
 }
