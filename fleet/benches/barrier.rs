@@ -15,6 +15,9 @@ use fleet::launcher::{free_port, run_embedded, RunOptions};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
+/// `(tick, id) -> (solve_started_us, published_us, barrier_wait_us)`.
+type PlanTimes = BTreeMap<(u64, u32), (u64, u64, u64)>;
+
 fn circle(n: usize, radius: f64, max_time: f64) -> Scenario {
     let text = format!("name = 'circle{n}'\nmax_time = {max_time}\narena = {{ min = [-4, -4], max = [4, 4] }}\n[circle]\nn = {n}\nradius = {radius}\n");
     Scenario::parse(&text, "bench", "bench").unwrap()
@@ -25,7 +28,7 @@ async fn measure(s: &Scenario) -> (Vec<u64>, Vec<u64>, f64, f64) {
     let fleet = format!("bench-{}", s.agents.len());
     let mut opts = RunOptions::new(&fleet, ZenohArgs::loopback(vec![endpoint.clone()], vec![]));
     opts.wait_observers = 1;
-    let plans: Arc<Mutex<BTreeMap<(u64, u32), (u64, u64, u64)>>> = Arc::default();
+    let plans: Arc<Mutex<PlanTimes>> = Arc::default();
     let p2 = plans.clone();
     let (fleet2, ep2) = (fleet.clone(), endpoint.clone());
     let observer = tokio::spawn(async move {
