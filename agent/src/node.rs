@@ -11,11 +11,11 @@
 //! 4. solve, answer the barrier queries waiting for this cycle, put `plan`, put `cmd`.
 
 use crate::{neighbours, Controller, Neighbour, Observation};
-use anyhow::{anyhow, bail, Context};
+use anyhow::anyhow;
 use common::keys::{cycle_param, Keys};
 use common::messages::{PlanMsg, TickMsg};
-use common::Scenario;
-use std::collections::{BTreeMap, BTreeSet};
+use common::zenoh_args::fetch_scenario;
+use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::Notify;
@@ -70,36 +70,6 @@ impl PlanStore {
 }
 
 const PLANS_KEPT: usize = 16;
-
-/// Asks the simulator for the scenario (retrying until it answers or `timeout`).
-pub async fn fetch_scenario(
-    session: &Session,
-    keys: &Keys,
-    timeout: Duration,
-) -> anyhow::Result<Scenario> {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let replies = session
-            .get(keys.sim_scenario())
-            .timeout(Duration::from_secs(1))
-            .await
-            .map_err(|e| anyhow!("get scenario: {e}"))?;
-        while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                return serde_json::from_slice(&sample.payload().to_bytes())
-                    .context("the simulator's scenario is not valid JSON");
-            }
-        }
-        if Instant::now() > deadline {
-            bail!(
-                "no simulator answered on {} within {:?}",
-                keys.sim_scenario(),
-                timeout
-            );
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
 
 /// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` on
 /// timeout or when no such agent answers.
@@ -185,25 +155,8 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     });
 
     // Membership: alive agents, by liveliness.
-    let alive = Arc::new(Mutex::new(BTreeSet::<u32>::new()));
-    let alive_cb = alive.clone();
+    let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
     let sim_alive = Arc::new(Mutex::new(true));
-    let keys_cb = keys.clone();
-    let _alive_sub = session
-        .liveliness()
-        .declare_subscriber(keys.alive_role("agent"))
-        .history(true)
-        .callback(move |s| {
-            if let Some(i) = keys_cb.alive_id_of(s.key_expr().as_str()) {
-                let mut a = alive_cb.lock().unwrap();
-                match s.kind() {
-                    SampleKind::Put => a.insert(i),
-                    SampleKind::Delete => a.remove(&i),
-                };
-            }
-        })
-        .await
-        .map_err(|e| anyhow!("liveliness subscriber: {e}"))?;
     let sim_gone = Arc::new(Notify::new());
     let (sim_alive_cb, sim_gone_cb) = (sim_alive.clone(), sim_gone.clone());
     let _sim_sub = session

@@ -80,6 +80,76 @@ pub async fn open(args: &ZenohArgs) -> anyhow::Result<zenoh::Session> {
         .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
 }
 
+/// Asks the simulator for the scenario on `sim/scenario`, retrying until it answers or `timeout`.
+pub async fn fetch_scenario(
+    session: &zenoh::Session,
+    keys: &crate::keys::Keys,
+    timeout: std::time::Duration,
+) -> anyhow::Result<crate::Scenario> {
+    use anyhow::Context;
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let replies = session
+            .get(keys.sim_scenario())
+            .timeout(std::time::Duration::from_secs(1))
+            .await
+            .map_err(|e| anyhow::anyhow!("get scenario: {e}"))?;
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                return serde_json::from_slice(&sample.payload().to_bytes())
+                    .context("the simulator's scenario is not valid JSON");
+            }
+        }
+        if std::time::Instant::now() > deadline {
+            anyhow::bail!(
+                "no simulator answered on {} within {:?}",
+                keys.sim_scenario(),
+                timeout
+            );
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+}
+
+/// The ids holding an `alive/{role}/{id}` liveliness token, kept up to date by a subscriber
+/// (with history, so tokens declared before us count). Keep the returned subscriber alive.
+pub type AliveSet = std::sync::Arc<std::sync::Mutex<std::collections::BTreeSet<u32>>>;
+
+pub async fn alive_set(
+    session: &zenoh::Session,
+    keys: &crate::keys::Keys,
+    role: &str,
+) -> anyhow::Result<(zenoh::pubsub::Subscriber<()>, AliveSet)> {
+    let set = AliveSet::default();
+    let (set_cb, keys_cb) = (set.clone(), keys.clone());
+    let sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive_role(role))
+        .history(true)
+        .callback(move |s| {
+            if let Some(i) = keys_cb.alive_id_of(s.key_expr().as_str()) {
+                let mut a = set_cb.lock().unwrap();
+                match s.kind() {
+                    zenoh::sample::SampleKind::Put => a.insert(i),
+                    zenoh::sample::SampleKind::Delete => a.remove(&i),
+                };
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness subscriber on {}: {e}", keys.alive_role(role)))?;
+    Ok((sub, set))
+}
+
+/// Logging for every binary: `RUST_LOG` if set, else warnings, to stderr.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

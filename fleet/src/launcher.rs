@@ -29,6 +29,8 @@ pub struct RunOptions {
     pub wait_observers: usize,
     /// Lockstep: longest wait for one tick's commands.
     pub cmd_timeout: Duration,
+    /// Record the run to this `.rrd` file (starts the Rerun logger, waited for before tick 0).
+    pub record: Option<PathBuf>,
 }
 
 impl RunOptions {
@@ -41,6 +43,7 @@ impl RunOptions {
             startup_timeout: Duration::from_secs(20),
             wait_observers: 0,
             cmd_timeout: Duration::from_secs(2),
+            record: None,
         }
     }
 }
@@ -92,9 +95,22 @@ pub async fn run_embedded(
     let mut sim_opts = SimOptions::new(&opts.fleet);
     sim_opts.realtime = opts.realtime;
     sim_opts.startup_timeout = opts.startup_timeout;
-    sim_opts.wait_observers = opts.wait_observers;
+    sim_opts.wait_observers = opts.wait_observers + usize::from(opts.record.is_some());
     sim_opts.cmd_timeout = opts.cmd_timeout;
     let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
+    let logger = match &opts.record {
+        Some(path) => {
+            let session = open(&agent_args).await?;
+            let v = viewer::ViewerOptions {
+                fleet: opts.fleet.clone(),
+                save: Some(path.clone()),
+                connect: None,
+                startup_timeout: Duration::from_secs(30),
+            };
+            Some(tokio::spawn(viewer::run_viewer(session, v)))
+        }
+        None => None,
+    };
     let mut agents = tokio::task::JoinSet::new();
     for id in scenario.ids() {
         if opts.skip_agents.contains(&id) {
@@ -122,6 +138,15 @@ pub async fn run_embedded(
     })
     .await;
     agents.abort_all();
+    if let Some(l) = logger {
+        // The logger closes the file when the summary arrives.
+        match tokio::time::timeout(Duration::from_secs(30), l).await {
+            Ok(Ok(Ok(_))) => {}
+            Ok(Ok(Err(e))) => bail!("recording: {e:#}"),
+            Ok(Err(e)) => bail!("recording task: {e}"),
+            Err(_) => bail!("recording: the logger did not finish within 30 s"),
+        }
+    }
     Ok(result)
 }
 
@@ -184,7 +209,10 @@ pub async fn run_processes(
         "--startup-timeout-s",
         &opts.startup_timeout.as_secs_f64().to_string(),
     ]);
-    sim.args(["--wait-observers", &opts.wait_observers.to_string()]);
+    sim.args([
+        "--wait-observers",
+        &(opts.wait_observers + usize::from(opts.record.is_some())).to_string(),
+    ]);
     sim.args([
         "--cmd-timeout-ms",
         &opts.cmd_timeout.as_millis().to_string(),
@@ -215,7 +243,26 @@ pub async fn run_processes(
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         agents.push(a.spawn().with_context(|| format!("starting agent {id}"))?);
     }
+    let logger = match &opts.record {
+        Some(path) => {
+            let mut v = tokio::process::Command::new(sibling_binary("viewer")?);
+            v.arg("--save")
+                .arg(path)
+                .args(["--fleet", &opts.fleet])
+                .args(zenoh_flags(&agent_args))
+                .kill_on_drop(true);
+            Some(v.spawn().context("starting viewer")?)
+        }
+        None => None,
+    };
     let status = sim.wait().await?;
+    if let Some(mut v) = logger {
+        match tokio::time::timeout(Duration::from_secs(30), v.wait()).await {
+            Ok(Ok(s)) if s.success() => {}
+            Ok(Ok(s)) => bail!("viewer exited with {s}"),
+            _ => bail!("the viewer did not finish within 30 s"),
+        }
+    }
     for mut a in agents {
         if tokio::time::timeout(Duration::from_secs(5), a.wait())
             .await

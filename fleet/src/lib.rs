@@ -2,6 +2,7 @@
 //! the whole fleet on Zenoh ([`launcher`]).
 
 pub mod launcher;
+pub mod plot;
 pub mod reference;
 
 pub use simulator::trace_csv;

@@ -68,6 +68,12 @@ enum Command {
         /// Scenario agents not to start (to see the fleet carry on without them).
         #[arg(long, value_name = "ID")]
         skip_agent: Vec<u32>,
+        /// Draw the trajectories and the minimum-distance curve into this PNG.
+        #[arg(long, value_name = "FILE.png")]
+        plot: Option<PathBuf>,
+        /// Record the run as a Rerun session file (starts the logger; open it with `rerun FILE.rrd`).
+        #[arg(long, value_name = "FILE.rrd")]
+        record: Option<PathBuf>,
         /// Wait for this many observers (`alive/observer/*` liveliness tokens) before the first tick.
         #[arg(long, default_value_t = 0)]
         wait_observers: usize,
@@ -145,6 +151,8 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             trace,
             fleet,
             skip_agent,
+            plot,
+            record,
             wait_observers,
             zenoh,
         } => {
@@ -156,18 +164,40 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             opts.realtime = realtime;
             opts.skip_agents = skip_agent;
             opts.wait_observers = wait_observers;
+            opts.record = record;
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()?;
             let result = rt.block_on(async {
                 if processes {
-                    fleet::launcher::run_processes(&scenario.scenario, &s, &opts, trace.as_deref())
-                        .await
+                    // The simulator process writes the trace; a plot is drawn from it.
+                    let tmp_trace = std::env::temp_dir()
+                        .join(format!("fleet-trace-{}.csv", std::process::id()));
+                    let trace_path = trace
+                        .clone()
+                        .or_else(|| plot.as_ref().map(|_| tmp_trace.clone()));
+                    let summary = fleet::launcher::run_processes(
+                        &scenario.scenario,
+                        &s,
+                        &opts,
+                        trace_path.as_deref(),
+                    )
+                    .await?;
+                    if let (Some(png), Some(t)) = (&plot, &trace_path) {
+                        let trajectory =
+                            fleet::plot::trajectory_from_csv(&std::fs::read_to_string(t)?)?;
+                        fleet::plot::plot_run(png, &s, &trajectory)?;
+                    }
+                    let _ = std::fs::remove_file(&tmp_trace);
+                    anyhow::Ok(summary)
                 } else {
                     let (summary, trajectory) = fleet::launcher::run_embedded(&s, &opts).await?;
                     if let Some(path) = &trace {
                         std::fs::write(path, fleet::trace_csv(&s.ids(), &trajectory))
                             .with_context(|| format!("writing {}", path.display()))?;
+                    }
+                    if let Some(png) = &plot {
+                        fleet::plot::plot_run(png, &s, &trajectory)?;
                     }
                     Ok(summary)
                 }
@@ -223,10 +253,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
-        .with_writer(std::io::stderr)
-        .init();
+    common::zenoh_args::init_logging();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {

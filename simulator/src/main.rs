@@ -46,12 +46,7 @@ struct Args {
 
 #[tokio::main(flavor = "multi_thread")]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    common::zenoh_args::init_logging();
     let args = Args::parse();
     let scenario = match Scenario::load(&args.scenario) {
         Ok(s) => s,

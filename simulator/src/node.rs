@@ -79,23 +79,7 @@ pub async fn run_simulator(
     });
 
     let ids: BTreeSet<u32> = scenario.ids().into_iter().collect();
-    let alive = Arc::new(Mutex::new(BTreeSet::<u32>::new()));
-    let (alive_cb, keys_cb) = (alive.clone(), keys.clone());
-    let _alive_sub = session
-        .liveliness()
-        .declare_subscriber(keys.alive_role("agent"))
-        .history(true)
-        .callback(move |s| {
-            if let Some(i) = keys_cb.alive_id_of(s.key_expr().as_str()) {
-                let mut a = alive_cb.lock().unwrap();
-                match s.kind() {
-                    SampleKind::Put => a.insert(i),
-                    SampleKind::Delete => a.remove(&i),
-                };
-            }
-        })
-        .await
-        .map_err(z)?;
+    let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
     let observers = Arc::new(Mutex::new(BTreeSet::<String>::new()));
     let observers_cb = observers.clone();
     let _observer_sub = session
@@ -173,6 +157,21 @@ pub async fn run_simulator(
     let mut missed: BTreeMap<u32, u32> = BTreeMap::new();
     let dt = Duration::from_secs_f64(scenario.dt);
     let mut next_wall = Instant::now();
+    let metrics = |world: &World| {
+        let now = world.summary(0.0, &[], 0, 0, 0);
+        MetricsMsg {
+            tick: world.tick(),
+            t: world.time(),
+            min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
+            collisions: now.collisions,
+            arrived: now.arrived,
+            d_safe: scenario.d_safe,
+        }
+    };
+    metrics_pub
+        .put(serde_json::to_vec(&metrics(&world))?)
+        .await
+        .map_err(z)?;
     while !world.done() {
         let k = world.tick();
         let states = world.states();
@@ -262,16 +261,10 @@ pub async fn run_simulator(
         };
         world.step(&applied);
         trajectory.push(world.states().iter().map(|s| s.pose).collect());
-        let summary_now = world.summary(0.0, &[], 0, 0, 0);
-        let m = MetricsMsg {
-            tick: world.tick(),
-            t: world.time(),
-            min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
-            collisions: summary_now.collisions,
-            arrived: summary_now.arrived,
-            d_safe: scenario.d_safe,
-        };
-        metrics_pub.put(serde_json::to_vec(&m)?).await.map_err(z)?;
+        metrics_pub
+            .put(serde_json::to_vec(&metrics(&world))?)
+            .await
+            .map_err(z)?;
     }
     if rogue > 0 {
         tracing::warn!(rogue, "ignored malformed or rogue command messages");
@@ -304,6 +297,9 @@ pub async fn run_simulator(
         .encoding(Encoding::APPLICATION_JSON)
         .await
         .map_err(z)?;
+    // Dropping the session right after a put can discard what is still queued (seen: the last
+    // tick and the summary never reached the logger); linger briefly so they go out.
+    tokio::time::sleep(Duration::from_millis(250)).await;
     serve.abort();
     Ok((summary, trajectory))
 }

@@ -312,3 +312,35 @@ async fn silent_predecessor_times_out_without_blocking() {
     );
     assert_eq!(sum.collisions, 0);
 }
+
+/// Every binary parses its own flags (clap checks its definitions when it first parses).
+#[test]
+fn every_binary_answers_help() {
+    for b in ["fleet", "agent", "simulator", "viewer"] {
+        let out = Command::new(binary(b)).arg("--help").output().unwrap();
+        assert!(
+            out.status.success(),
+            "{b} --help: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8_lossy(&out.stdout);
+        if b != "fleet" {
+            for flag in [
+                "--fleet",
+                "--mode",
+                "--connect",
+                "--listen",
+                "--config",
+                "--no-multicast-scouting",
+            ] {
+                assert!(text.contains(flag), "{b} lacks {flag}");
+            }
+        }
+    }
+    let out = Command::new(binary("agent")).output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "agent without --id is bad input"
+    );
+}

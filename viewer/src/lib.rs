@@ -1,1 +1,350 @@
+//! The Rerun logger: subscribes to a fleet's keys and logs them to a Rerun recording — an `.rrd`
+//! session file, a running Rerun viewer, or both. Only this crate knows Rerun.
+//!
+//! Entities (timelines `tick` and `sim_time`):
+//! * `world/arena` (static): the arena's outline; `world/goals` (static): every robot's route.
+//! * `world/robots`: one point per robot (position, footprint radius, label `r{id}`, colour by id);
+//!   `world/robots/heading`: arrows along each heading.
+//! * `world/plans/{id}`: the robot's planned trajectory (line strip).
+//! * `world/constraints/{id}`: a segment from the robot to each neighbour whose collision
+//!   constraint is active in that plan.
+//! * `metrics/min_distance` with `metrics/d_safe` (the threshold line); `metrics/distance_to_goal/{id}`;
+//!   `metrics/solve_us/{id}`; `metrics/barrier_wait_us/{id}`.
+//! * `summary` (static text) at the end of the run.
+//!
+//! Zenoh callbacks only forward payloads into a channel; one dedicated thread does all the
+//! logging, since Rerun's time cursor is per thread.
 
+use anyhow::{anyhow, Context};
+use common::keys::Keys;
+use common::messages::{MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::Scenario;
+use rerun::RecordingStream;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::mpsc;
+use std::time::Duration;
+use zenoh::Session;
+
+/// Where the recording goes.
+#[derive(Debug, Clone, Default)]
+pub struct ViewerOptions {
+    pub fleet: String,
+    /// Write an `.rrd` file here.
+    pub save: Option<PathBuf>,
+    /// Stream to a running Rerun viewer at this gRPC URL (`rerun+http://127.0.0.1:9876/proxy`).
+    pub connect: Option<String>,
+    pub startup_timeout: Duration,
+}
+
+/// What the logger saw.
+#[derive(Debug, Clone, Default)]
+pub struct ViewerReport {
+    pub ticks: u64,
+    pub plans: u64,
+    pub malformed: u64,
+    pub summary: Option<Summary>,
+}
+
+enum Msg {
+    Tick(Vec<u8>),
+    Plan(Vec<u8>),
+    Metrics(Vec<u8>),
+    Summary(Vec<u8>),
+    /// The simulator is gone, or the user interrupted us: flush and close the file.
+    Stop,
+}
+
+/// Builds the recording stream for the requested sinks.
+pub fn recording(opts: &ViewerOptions) -> anyhow::Result<RecordingStream> {
+    let builder = rerun::RecordingStreamBuilder::new("dmpc_fleet");
+    let rec = match (&opts.save, &opts.connect) {
+        (Some(path), None) => builder
+            .save(path)
+            .with_context(|| format!("opening {}", path.display()))?,
+        (None, Some(url)) => builder.connect_grpc_opts(url.clone())?,
+        (Some(path), Some(url)) => {
+            let file = rerun::sink::FileSink::new(path)
+                .with_context(|| format!("opening {}", path.display()))?;
+            let grpc = rerun::sink::GrpcSink::new(
+                url.parse().map_err(|e| anyhow!("--connect {url}: {e}"))?,
+            );
+            builder.set_sinks((file, grpc))?
+        }
+        (None, None) => {
+            anyhow::bail!("nothing to record to: give --save FILE.rrd and/or --connect")
+        }
+    };
+    // Stable files: no wall-clock column.
+    rec.set_log_time_enabled(false);
+    Ok(rec)
+}
+
+fn color(id: u32) -> rerun::Color {
+    const PALETTE: [[u8; 3]; 8] = [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [23, 190, 207],
+    ];
+    let [r, g, b] = PALETTE[id as usize % PALETTE.len()];
+    rerun::Color::from_rgb(r, g, b)
+}
+
+/// The static part: arena, goals, series styles.
+fn log_static(rec: &RecordingStream, s: &Scenario) -> anyhow::Result<()> {
+    let (a, b) = (s.arena.min, s.arena.max);
+    let outline = vec![
+        [a[0] as f32, a[1] as f32],
+        [b[0] as f32, a[1] as f32],
+        [b[0] as f32, b[1] as f32],
+        [a[0] as f32, b[1] as f32],
+        [a[0] as f32, a[1] as f32],
+    ];
+    rec.log_static("world/arena", &rerun::LineStrips2D::new([outline]))?;
+    let mut goals = Vec::new();
+    let mut labels = Vec::new();
+    let mut colors = Vec::new();
+    for ag in &s.agents {
+        for (k, w) in ag.route.iter().enumerate() {
+            goals.push([w[0] as f32, w[1] as f32]);
+            labels.push(if ag.route.len() > 1 {
+                format!("goal r{} #{k}", ag.id)
+            } else {
+                format!("goal r{}", ag.id)
+            });
+            colors.push(color(ag.id));
+        }
+    }
+    rec.log_static(
+        "world/goals",
+        &rerun::Points2D::new(goals)
+            .with_labels(labels)
+            .with_colors(colors)
+            .with_radii([0.04]),
+    )?;
+    rec.log_static(
+        "metrics/min_distance",
+        &rerun::SeriesLines::new().with_names(["min pairwise distance"]),
+    )?;
+    rec.log_static(
+        "metrics/d_safe",
+        &rerun::SeriesLines::new()
+            .with_names(["d_safe"])
+            .with_colors([rerun::Color::from_rgb(220, 30, 30)]),
+    )?;
+    Ok(())
+}
+
+/// The logging thread: owns the recording stream and the time cursor.
+fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -> ViewerReport {
+    let mut report = ViewerReport::default();
+    let mut positions: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
+    let goals: BTreeMap<u32, [f64; 2]> = scenario
+        .agents
+        .iter()
+        .map(|a| (a.id, *a.route.last().unwrap()))
+        .collect();
+    let set_time = |tick: u64, t: f64| {
+        rec.set_time_sequence("tick", tick as i64);
+        rec.set_duration_secs("sim_time", t);
+    };
+    while let Ok(msg) = rx.recv() {
+        let result: anyhow::Result<bool> = (|| {
+            match msg {
+                Msg::Tick(b) => {
+                    let tick: TickMsg = serde_json::from_slice(&b)?;
+                    tracing::debug!(tick = tick.tick, done = tick.done, "tick");
+                    set_time(tick.tick, tick.t);
+                    let pts: Vec<[f32; 2]> = tick
+                        .states
+                        .iter()
+                        .map(|s| [s.pose[0] as f32, s.pose[1] as f32])
+                        .collect();
+                    let dirs: Vec<[f32; 2]> = tick
+                        .states
+                        .iter()
+                        .map(|s| [0.15 * s.pose[2].cos() as f32, 0.15 * s.pose[2].sin() as f32])
+                        .collect();
+                    let labels: Vec<String> =
+                        tick.states.iter().map(|s| format!("r{}", s.id)).collect();
+                    let colors: Vec<rerun::Color> =
+                        tick.states.iter().map(|s| color(s.id)).collect();
+                    rec.log(
+                        "world/robots",
+                        &rerun::Points2D::new(pts.clone())
+                            .with_radii([scenario.robot_radius as f32])
+                            .with_labels(labels)
+                            .with_colors(colors.clone()),
+                    )?;
+                    rec.log(
+                        "world/robots/heading",
+                        &rerun::Arrows2D::from_vectors(dirs)
+                            .with_origins(pts)
+                            .with_colors(colors),
+                    )?;
+                    for s in &tick.states {
+                        positions.insert(s.id, [s.pose[0], s.pose[1]]);
+                        if let Some(g) = goals.get(&s.id) {
+                            rec.log(
+                                format!("metrics/distance_to_goal/{}", s.id),
+                                &rerun::Scalars::single((s.pose[0] - g[0]).hypot(s.pose[1] - g[1])),
+                            )?;
+                        }
+                    }
+                    if !tick.done {
+                        report.ticks += 1;
+                    }
+                }
+                Msg::Plan(b) => {
+                    let p: PlanMsg = serde_json::from_slice(&b)?;
+                    set_time(p.tick, p.tick as f64 * p.dt);
+                    let strip: Vec<[f32; 2]> =
+                        p.poses.iter().map(|q| [q[0] as f32, q[1] as f32]).collect();
+                    rec.log(
+                        format!("world/plans/{}", p.id),
+                        &rerun::LineStrips2D::new([strip]).with_colors([color(p.id)]),
+                    )?;
+                    let me = positions.get(&p.id).copied();
+                    let segments: Vec<Vec<[f32; 2]>> = p
+                        .active
+                        .iter()
+                        .filter_map(|j| Some(vec![me?, *positions.get(j)?]))
+                        .map(|seg| {
+                            seg.into_iter()
+                                .map(|q| [q[0] as f32, q[1] as f32])
+                                .collect()
+                        })
+                        .collect();
+                    rec.log(
+                        format!("world/constraints/{}", p.id),
+                        &rerun::LineStrips2D::new(segments).with_colors([color(p.id)]),
+                    )?;
+                    rec.log(
+                        format!("metrics/solve_us/{}", p.id),
+                        &rerun::Scalars::single(p.solve_us as f64),
+                    )?;
+                    rec.log(
+                        format!("metrics/barrier_wait_us/{}", p.id),
+                        &rerun::Scalars::single(p.barrier_wait_us as f64),
+                    )?;
+                    report.plans += 1;
+                }
+                Msg::Metrics(b) => {
+                    let m: MetricsMsg = serde_json::from_slice(&b)?;
+                    set_time(m.tick, m.t);
+                    rec.log(
+                        "metrics/min_distance",
+                        &rerun::Scalars::single(m.min_distance),
+                    )?;
+                    rec.log("metrics/d_safe", &rerun::Scalars::single(m.d_safe))?;
+                }
+                Msg::Stop => return Ok(true),
+                Msg::Summary(b) => {
+                    let s: Summary = serde_json::from_slice(&b)?;
+                    tracing::debug!(ticks = s.ticks, "summary");
+                    rec.log_static("summary", &rerun::TextDocument::new(s.table()))?;
+                    report.summary = Some(s);
+                    return Ok(true);
+                }
+            }
+            Ok(false)
+        })();
+        match result {
+            Ok(true) => break,
+            Ok(false) => {}
+            Err(e) => {
+                report.malformed += 1;
+                tracing::warn!("viewer: skipped a message: {e:#}");
+            }
+        }
+    }
+    if let Err(e) = rec.flush_blocking() {
+        tracing::warn!("viewer: flush: {e}");
+    }
+    drop(rec); // writes the file's footer
+    report
+}
+
+/// Logs one run: from the scenario (served by the simulator) to the summary.
+pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result<ViewerReport> {
+    let keys = Keys::new(&opts.fleet);
+    let scenario =
+        common::zenoh_args::fetch_scenario(&session, &keys, opts.startup_timeout).await?;
+    let rec = recording(&opts)?;
+    log_static(&rec, &scenario)?;
+    let (tx, rx) = mpsc::channel::<Msg>();
+    let logger = std::thread::Builder::new()
+        .name("rerun-logger".into())
+        .spawn(move || log_loop(rec, scenario, rx))?;
+    let z = |e: zenoh::Error| anyhow!("{e}");
+    let forward = |make: fn(Vec<u8>) -> Msg| {
+        let tx = tx.clone();
+        move |s: zenoh::sample::Sample| {
+            let _ = tx.send(make(s.payload().to_bytes().into_owned()));
+        }
+    };
+    let _ticks = session
+        .declare_subscriber(keys.sim_tick())
+        .callback(forward(Msg::Tick))
+        .await
+        .map_err(z)?;
+    let _plans = session
+        .declare_subscriber(keys.plans())
+        .callback(forward(Msg::Plan))
+        .await
+        .map_err(z)?;
+    let _metrics = session
+        .declare_subscriber(keys.sim_metrics())
+        .callback(forward(Msg::Metrics))
+        .await
+        .map_err(z)?;
+    let _summary = session
+        .declare_subscriber(keys.sim_summary())
+        .callback(forward(Msg::Summary))
+        .await
+        .map_err(z)?;
+    let stop = tx.clone();
+    let _sim_gone = session
+        .liveliness()
+        .declare_subscriber(keys.alive("simulator", "*"))
+        .callback(move |s| {
+            if s.kind() == zenoh::sample::SampleKind::Delete {
+                let _ = stop.send(Msg::Stop);
+            }
+        })
+        .await
+        .map_err(z)?;
+    let interrupt = tx.clone();
+    tokio::spawn(async move {
+        let _ = tokio::signal::ctrl_c().await;
+        let _ = interrupt.send(Msg::Stop);
+    });
+    #[cfg(unix)]
+    {
+        let term = tx.clone();
+        tokio::spawn(async move {
+            if let Ok(mut s) =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            {
+                s.recv().await;
+                let _ = term.send(Msg::Stop);
+            }
+        });
+    }
+    drop(tx);
+    // Declared last: a simulator waiting for observers starts only when we are subscribed.
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive("observer", &format!("viewer-{}", std::process::id())))
+        .await
+        .map_err(z)?;
+    let report = tokio::task::spawn_blocking(move || logger.join())
+        .await?
+        .map_err(|_| anyhow!("the logger thread panicked"))?;
+    Ok(report)
+}

@@ -1,0 +1,159 @@
+//! The Rerun logger: a recorded run read back by the real Python `rerun-sdk`, and a logger killed
+//! mid-run whose file still loads.
+
+use common::messages::Summary;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    exe.parent().unwrap().parent().unwrap().join(name)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fleet-rec-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+fn read_rrd(path: &Path) -> serde_json::Value {
+    let out = Command::new("python3")
+        .arg(repo().join("scripts/read_rrd.py"))
+        .arg(path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "read_rrd.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// From the file alone: every robot's position at every tick, and the minimum-distance series
+/// equal to the summary's (f32 in the file).
+#[test]
+fn recorded_intersection_reads_back_in_python() {
+    let (rrd, summary, trace) = (tmp("i4.rrd"), tmp("i4.json"), tmp("i4.csv"));
+    let out = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(repo().join("scenarios/intersection4.toml"))
+        .args(["--fleet", "it-record", "--record"])
+        .arg(&rrd)
+        .arg("--summary")
+        .arg(&summary)
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let r = read_rrd(&rrd);
+    let ticks: Vec<u64> = r["ticks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        ticks,
+        (0..=sum.ticks).collect::<Vec<_>>(),
+        "a position for every tick 0..={}",
+        sum.ticks
+    );
+    // Positions equal the simulator's trace (to f32).
+    let trace =
+        fleet::plot::trajectory_from_csv(&std::fs::read_to_string(&trace).unwrap()).unwrap();
+    for (k, poses) in trace.iter().enumerate() {
+        let logged = r["positions"][k.to_string()].as_array().unwrap();
+        assert_eq!(logged.len(), 4, "tick {k}");
+        for (p, l) in poses.iter().zip(logged) {
+            let (x, y) = (l[0].as_f64().unwrap(), l[1].as_f64().unwrap());
+            assert!(
+                (x - p[0]).abs() < 1e-5 && (y - p[1]).abs() < 1e-5,
+                "tick {k}: {x},{y} vs {p:?}"
+            );
+        }
+    }
+    let series: Vec<f64> = (0..=sum.ticks)
+        .map(|k| {
+            r["min_distance"][k.to_string()]
+                .as_f64()
+                .unwrap_or_else(|| panic!("min distance at tick {k}"))
+        })
+        .collect();
+    let min = series.iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(
+        (min - sum.min_distance).abs() < 1e-6,
+        "{min} vs {}",
+        sum.min_distance
+    );
+}
+
+/// SIGKILL the logger mid-run: the file still loads, with the ticks before the kill.
+#[test]
+fn killed_logger_leaves_a_readable_file() {
+    let port = fleet::launcher::free_port().unwrap();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let rrd = tmp("killed.rrd");
+    let mut sim = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(repo().join("scenarios/circle8.toml"))
+        .args([
+            "--fleet",
+            "it-kill",
+            "--realtime",
+            "-l",
+            &ep,
+            "--wait-observers",
+            "1",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut viewer = Command::new(binary("viewer"))
+        .arg("--save")
+        .arg(&rrd)
+        .args(["--fleet", "it-kill", "-e", &ep, "--no-multicast-scouting"])
+        .spawn()
+        .unwrap();
+    // Real time: ~10 ticks a second. Let it log a few seconds, then kill it.
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(4) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    viewer.kill().unwrap(); // SIGKILL
+    viewer.wait().unwrap();
+    let _ = sim.kill();
+    let _ = sim.wait();
+    let r = read_rrd(&rrd);
+    let ticks: Vec<u64> = r["ticks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_u64().unwrap())
+        .collect();
+    assert!(ticks.len() >= 10, "only {} ticks survived", ticks.len());
+    assert_eq!(
+        ticks,
+        (0..ticks.len() as u64).collect::<Vec<_>>(),
+        "the ticks before the kill, in order, none missing"
+    );
+    assert!(r["robots_per_tick"]
+        .as_object()
+        .unwrap()
+        .values()
+        .all(|n| n.as_u64() == Some(8)));
+}
