@@ -32,6 +32,8 @@ struct ScenarioArgs {
     neighbours: Option<NeighbourMode>,
 }
 
+// `Run` carries every flag of the launcher; the enum is built once per process.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// Sequential loop in one process, no network: the ground truth.
