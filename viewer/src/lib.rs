@@ -5,11 +5,14 @@
 //! * `world/arena` (static): the arena's outline; `world/goals` (static): every robot's route.
 //! * `world/robots`: one point per robot (position, footprint radius, label `r{id}`, colour by id);
 //!   `world/robots/heading`: arrows along each heading.
-//! * `world/plans/{id}`: the robot's planned trajectory (line strip).
-//! * `world/constraints/{id}`: a segment from the robot to each neighbour whose collision
-//!   constraint is active in that plan.
-//! * `metrics/min_distance` with `metrics/d_safe` (the threshold line); `metrics/distance_to_goal/{id}`;
-//!   `metrics/solve_us/{id}`; `metrics/barrier_wait_us/{id}`.
+//! * `world/plans`: every robot's planned trajectory (one line strip per robot, its colour).
+//! * `world/constraints`: a segment from each robot to each neighbour whose collision constraint
+//!   is active in its plan.
+//! * `metrics/min_distance` with `metrics/d_safe` (the threshold line); `metrics/distance_to_goal`,
+//!   `metrics/solve_us`, `metrics/barrier_wait_us`: one series per robot (in id order).
+//!
+//! A tick's plans are logged together, when the next tick arrives: a handful of log calls per
+//! tick instead of a few per robot, which is what keeps 64 robots cheap.
 //! * `summary` (static text) at the end of the run.
 //!
 //! Zenoh callbacks only forward payloads into a channel; one dedicated thread does all the
@@ -140,10 +143,19 @@ fn log_static(rec: &RecordingStream, s: &Scenario) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The plans of one tick, logged together.
+#[derive(Default)]
+struct PlanBatch {
+    tick: u64,
+    t: f64,
+    plans: BTreeMap<u32, PlanMsg>,
+}
+
 /// The logging thread: owns the recording stream and the time cursor.
 fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -> ViewerReport {
     let mut report = ViewerReport::default();
     let mut positions: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
+    let ids = scenario.ids();
     let goals: BTreeMap<u32, [f64; 2]> = scenario
         .agents
         .iter()
@@ -153,12 +165,63 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
         rec.set_time_sequence("tick", tick as i64);
         rec.set_duration_secs("sim_time", t);
     };
+    let mut batch = PlanBatch::default();
+    let flush =
+        |batch: &mut PlanBatch, positions: &BTreeMap<u32, [f64; 2]>| -> anyhow::Result<()> {
+            if batch.plans.is_empty() {
+                return Ok(());
+            }
+            set_time(batch.tick, batch.t);
+            let (mut strips, mut colors, mut segments, mut seg_colors) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for p in batch.plans.values() {
+                strips.push(
+                    p.poses
+                        .iter()
+                        .map(|q| [q[0] as f32, q[1] as f32])
+                        .collect::<Vec<_>>(),
+                );
+                colors.push(color(p.id));
+                for j in &p.active {
+                    if let (Some(a), Some(b)) = (positions.get(&p.id), positions.get(j)) {
+                        segments.push(vec![[a[0] as f32, a[1] as f32], [b[0] as f32, b[1] as f32]]);
+                        seg_colors.push(color(p.id));
+                    }
+                }
+            }
+            rec.log(
+                "world/plans",
+                &rerun::LineStrips2D::new(strips).with_colors(colors),
+            )?;
+            rec.log(
+                "world/constraints",
+                &rerun::LineStrips2D::new(segments).with_colors(seg_colors),
+            )?;
+            let per_robot = |f: &dyn Fn(&PlanMsg) -> f64| {
+                ids.iter()
+                    .map(|i| batch.plans.get(i).map_or(f64::NAN, f))
+                    .collect::<Vec<f64>>()
+            };
+            rec.log(
+                "metrics/solve_us",
+                &rerun::Scalars::new(per_robot(&|p| p.solve_us as f64)),
+            )?;
+            rec.log(
+                "metrics/barrier_wait_us",
+                &rerun::Scalars::new(per_robot(&|p| p.barrier_wait_us as f64)),
+            )?;
+            batch.plans.clear();
+            Ok(())
+        };
     while let Ok(msg) = rx.recv() {
         let result: anyhow::Result<bool> = (|| {
             match msg {
                 Msg::Tick(b) => {
                     let tick: TickMsg = serde_json::from_slice(&b)?;
                     tracing::debug!(tick = tick.tick, done = tick.done, "tick");
+                    if tick.tick > batch.tick {
+                        flush(&mut batch, &positions)?;
+                    }
                     set_time(tick.tick, tick.t);
                     let pts: Vec<[f32; 2]> = tick
                         .states
@@ -189,49 +252,27 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
                     )?;
                     for s in &tick.states {
                         positions.insert(s.id, [s.pose[0], s.pose[1]]);
-                        if let Some(g) = goals.get(&s.id) {
-                            rec.log(
-                                format!("metrics/distance_to_goal/{}", s.id),
-                                &rerun::Scalars::single((s.pose[0] - g[0]).hypot(s.pose[1] - g[1])),
-                            )?;
-                        }
                     }
+                    let to_goal: Vec<f64> = ids
+                        .iter()
+                        .map(|i| match (positions.get(i), goals.get(i)) {
+                            (Some(p), Some(g)) => (p[0] - g[0]).hypot(p[1] - g[1]),
+                            _ => f64::NAN,
+                        })
+                        .collect();
+                    rec.log("metrics/distance_to_goal", &rerun::Scalars::new(to_goal))?;
                     if !tick.done {
                         report.ticks += 1;
                     }
                 }
                 Msg::Plan(b) => {
                     let p: PlanMsg = serde_json::from_slice(&b)?;
-                    set_time(p.tick, p.tick as f64 * p.dt);
-                    let strip: Vec<[f32; 2]> =
-                        p.poses.iter().map(|q| [q[0] as f32, q[1] as f32]).collect();
-                    rec.log(
-                        format!("world/plans/{}", p.id),
-                        &rerun::LineStrips2D::new([strip]).with_colors([color(p.id)]),
-                    )?;
-                    let me = positions.get(&p.id).copied();
-                    let segments: Vec<Vec<[f32; 2]>> = p
-                        .active
-                        .iter()
-                        .filter_map(|j| Some(vec![me?, *positions.get(j)?]))
-                        .map(|seg| {
-                            seg.into_iter()
-                                .map(|q| [q[0] as f32, q[1] as f32])
-                                .collect()
-                        })
-                        .collect();
-                    rec.log(
-                        format!("world/constraints/{}", p.id),
-                        &rerun::LineStrips2D::new(segments).with_colors([color(p.id)]),
-                    )?;
-                    rec.log(
-                        format!("metrics/solve_us/{}", p.id),
-                        &rerun::Scalars::single(p.solve_us as f64),
-                    )?;
-                    rec.log(
-                        format!("metrics/barrier_wait_us/{}", p.id),
-                        &rerun::Scalars::single(p.barrier_wait_us as f64),
-                    )?;
+                    if p.tick != batch.tick {
+                        flush(&mut batch, &positions)?;
+                        batch.tick = p.tick;
+                        batch.t = p.tick as f64 * p.dt;
+                    }
+                    batch.plans.insert(p.id, p);
                     report.plans += 1;
                 }
                 Msg::Metrics(b) => {
@@ -262,6 +303,9 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
                 tracing::warn!("viewer: skipped a message: {e:#}");
             }
         }
+    }
+    if let Err(e) = flush(&mut batch, &positions) {
+        tracing::warn!("viewer: last plans: {e:#}");
     }
     if let Err(e) = rec.flush_blocking() {
         tracing::warn!("viewer: flush: {e}");
