@@ -8,3 +8,16 @@ if [ -z "${CARGO_TARGET_DIR:-}" ]; then
   fi
 fi
 mkdir -p "$CARGO_TARGET_DIR"
+
+# System packages the build needs (plotters draws text through fontconfig); installed only when
+# missing, so a set-up machine is not touched.
+ensure_system_packages() {
+  local missing=()
+  for p in pkg-config libfontconfig1-dev fonts-dejavu-core; do
+    dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    echo "installing ${missing[*]}"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+  fi
+}

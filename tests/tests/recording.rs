@@ -2,24 +2,10 @@
 //! mid-run whose file still loads.
 
 use common::messages::Summary;
-use std::path::{Path, PathBuf};
+use fleet_tests::{binary, read_summary, repo, run_ok, tmp};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn binary(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().unwrap().parent().unwrap().join(name)
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fleet-rec-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
-}
 
 fn read_rrd(path: &Path) -> serde_json::Value {
     let out = Command::new("python3")
@@ -40,25 +26,18 @@ fn read_rrd(path: &Path) -> serde_json::Value {
 #[test]
 fn recorded_intersection_reads_back_in_python() {
     let (rrd, summary, trace) = (tmp("i4.rrd"), tmp("i4.json"), tmp("i4.csv"));
-    let out = Command::new(binary("fleet"))
-        .arg("run")
-        .arg(repo().join("scenarios/intersection4.toml"))
-        .args(["--fleet", "it-record", "--record"])
-        .arg(&rrd)
-        .arg("--summary")
-        .arg(&summary)
-        .arg("--trace")
-        .arg(&trace)
-        .output()
-        .unwrap();
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(repo().join("scenarios/intersection4.toml"))
+            .args(["--fleet", "it-record", "--record"])
+            .arg(&rrd)
+            .arg("--summary")
+            .arg(&summary)
+            .arg("--trace")
+            .arg(&trace),
     );
-    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let sum: Summary = read_summary(&summary);
     let r = read_rrd(&rrd);
     let ticks: Vec<u64> = r["ticks"]
         .as_array()

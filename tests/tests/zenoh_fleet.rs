@@ -8,36 +8,15 @@ use common::zenoh_args::ZenohArgs;
 use common::Scenario;
 use fleet::launcher::{free_port, run_embedded, RunOptions};
 use fleet::reference::ReferenceLoop;
-use std::path::{Path, PathBuf};
+use fleet_tests::{binary, read_summary, repo, run_ok, tmp};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
 
 fn scenario(name: &str) -> (PathBuf, Scenario) {
     let p = repo().join("scenarios").join(name);
     let s = Scenario::load(&p).unwrap();
     (p, s)
-}
-
-/// The workspace binaries sit next to this test's `deps/` directory.
-fn binary(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let p = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(
-        p.exists(),
-        "{} not built (cargo build --workspace)",
-        p.display()
-    );
-    p
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fleet-it-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
 }
 
 /// Kills a child process when dropped (a failing test must not leave zenohd behind).
@@ -86,23 +65,16 @@ fn processes_run_equals_reference_loop() {
     let (path, s) = scenario("intersection4.toml");
     let (ref_sum, ref_trace) = reference(&s);
     let (summary, trace) = (tmp("proc.json"), tmp("proc.csv"));
-    let out = Command::new(binary("fleet"))
-        .arg("run")
-        .arg(&path)
-        .args(["--processes", "--fleet", "it-processes", "--summary"])
-        .arg(&summary)
-        .arg("--trace")
-        .arg(&trace)
-        .output()
-        .unwrap();
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(&path)
+            .args(["--processes", "--fleet", "it-processes", "--summary"])
+            .arg(&summary)
+            .arg("--trace")
+            .arg(&trace),
     );
-    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let sum: Summary = read_summary(&summary);
     same_result(&sum, &ref_sum);
     assert_eq!(
         std::fs::read_to_string(&trace).unwrap(),
@@ -136,31 +108,24 @@ fn run_through_zenohd_router_equals_reference() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let summary = tmp("router.json");
-    let out = Command::new(binary("fleet"))
-        .arg("run")
-        .arg(&path)
-        .args([
-            "--processes",
-            "--fleet",
-            "it-router",
-            "-m",
-            "client",
-            "-e",
-            &endpoint,
-            "--no-multicast-scouting",
-            "--summary",
-        ])
-        .arg(&summary)
-        .output()
-        .unwrap();
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(&path)
+            .args([
+                "--processes",
+                "--fleet",
+                "it-router",
+                "-m",
+                "client",
+                "-e",
+                &endpoint,
+                "--no-multicast-scouting",
+                "--summary",
+            ])
+            .arg(&summary),
     );
-    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let sum: Summary = read_summary(&summary);
     same_result(&sum, &ref_sum);
 }
 
@@ -211,7 +176,7 @@ fn python_subscriber_sees_states_plans_and_min_distance() {
     );
     let status = fleet.0.wait().unwrap();
     assert_eq!(status.code(), Some(0));
-    let sum: Summary = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let sum: Summary = read_summary(&summary);
     let w: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&watch).unwrap()).unwrap();
     for id in s.ids() {
