@@ -4,7 +4,8 @@
 Subscribes to dmpc/<fleet>/**, holds an observer liveliness token (so that a simulator started
 with --wait-observers waits for it), and computes its own figures from the robots' published
 states: ticks seen per robot, plans seen per robot, and the minimum pairwise distance. Stops when
-the simulator puts sim/summary.
+the simulator puts sim/summary. Prints every agent event (goal accepted/rejected/reached, route
+finished, fallback) as it arrives.
 
     python3 scripts/watch_fleet.py --connect tcp/127.0.0.1:7447 --fleet demo --json-out watch.json
 """
@@ -39,6 +40,7 @@ def main() -> int:
     prefix = f"dmpc/{args.fleet}"
     states = {}  # id -> {tick: (x, y)}
     plans = {}  # id -> count
+    events = []  # {id, tick, kind}
     bad = 0
     summary = {}
     done = threading.Event()
@@ -57,6 +59,10 @@ def main() -> int:
         with lock:
             if len(parts) == 5 and parts[2] == "agent" and parts[4] == "state":
                 states.setdefault(msg["id"], {})[msg["tick"]] = (msg["pose"][0], msg["pose"][1])
+            elif len(parts) == 5 and parts[2] == "agent" and parts[4] == "event":
+                events.append({"id": msg["id"], "tick": msg["tick"], "kind": msg["kind"], "detail": msg.get("detail")})
+                if not args.quiet:
+                    print(f"event r{msg['id']} tick {msg['tick']}: {msg['kind']} {json.dumps(msg.get('detail'))}")
             elif len(parts) == 5 and parts[2] == "agent" and parts[4] == "plan":
                 plans[msg["id"]] = plans.get(msg["id"], 0) + 1
             elif key == f"{prefix}/sim/summary":
@@ -89,6 +95,7 @@ def main() -> int:
             "summary_min_distance": summary.get("min_distance"),
             "summary_ticks": summary.get("ticks"),
             "malformed": bad,
+            "events": events,
         }
     if not args.quiet:
         print(json.dumps(result, indent=2))

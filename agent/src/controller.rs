@@ -149,6 +149,15 @@ impl Controller {
         self.last_qp.as_ref()
     }
 
+    /// `(waypoints reached, route length)`: the waypoints before the current one are passed; the
+    /// current one counts once the robot is within `goal_tolerance` of it.
+    pub fn route_progress(&self, pose: &Pose) -> (usize, usize) {
+        let here = self
+            .current_goal()
+            .is_some_and(|g| dist(pose, &g) <= self.settings.goal_tolerance);
+        (self.waypoint + usize::from(here), self.route.len())
+    }
+
     /// Replaces the route (operators' goals); the plan continues from where the robot is.
     pub fn set_route(&mut self, route: Vec<[f64; 2]>) {
         self.route = route;

@@ -12,6 +12,7 @@
 
 use crate::{neighbours, Controller, Neighbour, Observation};
 use anyhow::anyhow;
+use common::goal::{parse_goal, GoalRequest};
 use common::keys::{cycle_param, Keys};
 use common::messages::{PlanMsg, TickMsg};
 use common::zenoh_args::fetch_scenario;
@@ -185,6 +186,80 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         })
         .await
         .map_err(|e| anyhow!("plan subscriber: {e}"))?;
+    // Operators' goals: validated where they arrive, applied at the start of the next cycle.
+    let (goal_tx, mut goal_rx) = tokio::sync::mpsc::unbounded_channel::<GoalRequest>();
+    // Complete: a get's default target (BestMatching) then always reaches this agent, never only
+    // the simulator's catch-all for unknown ids (seen: every other get went unanswered).
+    let goal_queryable = session
+        .declare_queryable(keys.goal(id))
+        .complete(true)
+        .await
+        .map_err(|e| anyhow!("goal queryable: {e}"))?;
+    let goal_sub = session
+        .declare_subscriber(keys.goal(id))
+        .await
+        .map_err(|e| anyhow!("goal subscriber: {e}"))?;
+    let (arena, margin) = (scenario.arena, scenario.robot_radius);
+    let goal_tasks = {
+        let (s1, k1, tx1) = (session.clone(), keys.clone(), goal_tx.clone());
+        let get_task = tokio::spawn(async move {
+            while let Ok(q) = goal_queryable.recv_async().await {
+                let payload = q
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
+                match parse_goal(&payload, &arena, margin) {
+                    Ok(g) => {
+                        let _ = tx1.send(g.clone());
+                        let body = serde_json::json!({"ok": true, "id": id, "goal": g});
+                        let _ = q
+                            .reply(k1.goal(id), body.to_string())
+                            .encoding(Encoding::APPLICATION_JSON)
+                            .await;
+                    }
+                    Err(e) => {
+                        let body =
+                            serde_json::json!({"ok": false, "id": id, "error": e.to_string()});
+                        let _ = q
+                            .reply_err(body.to_string())
+                            .encoding(Encoding::APPLICATION_JSON)
+                            .await;
+                        put_event(
+                            &s1,
+                            &k1,
+                            id,
+                            None,
+                            "goal_rejected",
+                            serde_json::json!(e.to_string()),
+                        )
+                        .await;
+                    }
+                }
+            }
+        });
+        let (s2, k2, tx2) = (session.clone(), keys.clone(), goal_tx);
+        let put_task = tokio::spawn(async move {
+            while let Ok(sample) = goal_sub.recv_async().await {
+                match parse_goal(&sample.payload().to_bytes(), &arena, margin) {
+                    Ok(g) => {
+                        let _ = tx2.send(g);
+                    }
+                    Err(e) => {
+                        put_event(
+                            &s2,
+                            &k2,
+                            id,
+                            None,
+                            "goal_rejected",
+                            serde_json::json!(e.to_string()),
+                        )
+                        .await
+                    }
+                }
+            }
+        });
+        [get_task, put_task]
+    };
     let ticks = session
         .declare_subscriber(keys.sim_tick())
         .await
@@ -209,6 +284,8 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
 
     let mut report = AgentReport::default();
     let mut last_tick: Option<u64> = None;
+    // Waypoints of the current route already reported as reached.
+    let mut reached = 0usize;
     loop {
         let sample = tokio::select! {
             s = ticks.recv_async() => match s { Ok(s) => s, Err(_) => break },
@@ -223,6 +300,18 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             continue;
         };
         if tick.done {
+            // The final state can complete a route the last cycle did not see.
+            if let Some(me) = tick.states.iter().find(|s| s.id == id) {
+                report_progress(
+                    &session,
+                    &keys,
+                    id,
+                    tick.tick,
+                    controller.route_progress(&me.pose),
+                    &mut reached,
+                )
+                .await;
+            }
             break;
         }
         if last_tick.is_some_and(|t| tick.tick <= t) {
@@ -233,6 +322,35 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         let Some(me) = tick.states.iter().find(|s| s.id == id) else {
             continue;
         };
+        while let Ok(g) = goal_rx.try_recv() {
+            match g {
+                GoalRequest::Route(route) => {
+                    controller.set_route(route.clone());
+                    reached = 0;
+                    put_event(
+                        &session,
+                        &keys,
+                        id,
+                        Some(k),
+                        "goal_accepted",
+                        serde_json::json!({ "waypoints": route }),
+                    )
+                    .await;
+                }
+                GoalRequest::Cancel => {
+                    controller.set_route(vec![]);
+                    put_event(
+                        &session,
+                        &keys,
+                        id,
+                        Some(k),
+                        "cancelled",
+                        serde_json::Value::Null,
+                    )
+                    .await;
+                }
+            }
+        }
         let mut order: Vec<u32> = alive.lock().unwrap().iter().copied().collect();
         if !order.contains(&id) {
             order.push(id);
@@ -330,6 +448,28 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         out.plan.barrier_timeouts = report.barrier_timeouts;
         report.cycles += 1;
         report.fallbacks = controller.fallbacks();
+        if out.plan.status != common::ControlStatus::Solved
+            && out.plan.status != common::ControlStatus::Idle
+        {
+            put_event(
+                &session,
+                &keys,
+                id,
+                Some(k),
+                "fallback",
+                serde_json::json!(out.plan.status),
+            )
+            .await;
+        }
+        report_progress(
+            &session,
+            &keys,
+            id,
+            k,
+            controller.route_progress(&me.pose),
+            &mut reached,
+        )
+        .await;
         // Release the successors waiting on this cycle first (they are the critical path), then
         // publish the plan and the command.
         out.plan.published_unix_us = common::messages::unix_us();
@@ -363,6 +503,9 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             .map_err(|e| anyhow!("put cmd: {e}"))?;
     }
     queryable_task.abort();
+    for t in goal_tasks {
+        t.abort();
+    }
     tracing::info!(
         id,
         cycles = report.cycles,
@@ -370,6 +513,64 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         "agent done"
     );
     Ok(report)
+}
+
+/// Puts an event on `agent/{id}/event` (best effort: an event that cannot be sent is logged).
+async fn put_event(
+    session: &Session,
+    keys: &Keys,
+    id: u32,
+    tick: Option<u64>,
+    kind: &str,
+    detail: serde_json::Value,
+) {
+    let ev = common::messages::EventMsg {
+        id,
+        tick: tick.unwrap_or(0),
+        kind: kind.into(),
+        detail,
+    };
+    if let Err(e) = session
+        .put(keys.event(id), serde_json::to_vec(&ev).unwrap_or_default())
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+    {
+        tracing::warn!(id, "event {kind}: {e}");
+    }
+}
+
+/// Events for the waypoints reached since the last report (`reached` counts them).
+async fn report_progress(
+    session: &Session,
+    keys: &Keys,
+    id: u32,
+    tick: u64,
+    (done, len): (usize, usize),
+    reached: &mut usize,
+) {
+    while *reached < done {
+        put_event(
+            session,
+            keys,
+            id,
+            Some(tick),
+            "goal_reached",
+            serde_json::json!({ "waypoint": *reached }),
+        )
+        .await;
+        *reached += 1;
+        if *reached == len {
+            put_event(
+                session,
+                keys,
+                id,
+                Some(tick),
+                "route_finished",
+                serde_json::Value::Null,
+            )
+            .await;
+        }
+    }
 }
 
 /// Fetches several plans concurrently.

@@ -5,6 +5,7 @@
 //! [`scenario::Scenario::load`] (which reads one file).
 
 pub mod config;
+pub mod goal;
 pub mod keys;
 pub mod messages;
 pub mod metrics;

@@ -86,6 +86,17 @@ pub struct TickMsg {
     pub done: bool,
 }
 
+/// `dmpc/{fleet}/agent/{id}/event`: what happened to an agent's goals and plans.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EventMsg {
+    pub id: u32,
+    pub tick: u64,
+    /// `goal_accepted`, `goal_rejected`, `goal_reached`, `route_finished`, `cancelled`, `fallback`.
+    pub kind: String,
+    /// The accepted route, the reason of a rejection, the reached waypoint, the fallback status.
+    pub detail: serde_json::Value,
+}
+
 /// `dmpc/{fleet}/sim/metrics`, once per tick.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetricsMsg {

@@ -79,6 +79,29 @@ pub async fn run_simulator(
     });
 
     let ids: BTreeSet<u32> = scenario.ids().into_iter().collect();
+    // Goals for robots that do not exist get an error reply here (agents answer their own).
+    let goal_queryable = session
+        .declare_queryable(format!("{}/agent/*/goal", keys.prefix()))
+        .complete(false)
+        .await
+        .map_err(z)?;
+    let (known, keys_g) = (ids.clone(), keys.clone());
+    let unknown_goals = tokio::spawn(async move {
+        while let Ok(q) = goal_queryable.recv_async().await {
+            match keys_g.agent_id_of(q.key_expr().as_str()) {
+                Some(i) if known.contains(&i) => {} // the agent answers
+                other => {
+                    let what = other
+                        .map_or_else(|| format!("{:?}", q.key_expr().as_str()), |i| i.to_string());
+                    let body = serde_json::json!({"ok": false, "error": format!("unknown agent id {what} (ids {known:?})")});
+                    let _ = q
+                        .reply_err(body.to_string())
+                        .encoding(Encoding::APPLICATION_JSON)
+                        .await;
+                }
+            }
+        }
+    });
     let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
     let observers = Arc::new(Mutex::new(BTreeSet::<String>::new()));
     let observers_cb = observers.clone();
@@ -110,6 +133,11 @@ pub async fn run_simulator(
         .await
         .map_err(z)?;
     let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
+    // Accepted goals change what "arrived" means for that robot.
+    let events = session
+        .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
+        .await
+        .map_err(z)?;
     let tick_pub = session
         .declare_publisher(keys.sim_tick())
         .encoding(Encoding::APPLICATION_JSON)
@@ -254,6 +282,19 @@ pub async fn run_simulator(
                 }
             }
         }
+        while let Ok(Some(sample)) = events.try_recv() {
+            if let Ok(ev) =
+                serde_json::from_slice::<common::messages::EventMsg>(&sample.payload().to_bytes())
+            {
+                if ev.kind == "goal_accepted" && ids.contains(&ev.id) {
+                    if let Ok(route) =
+                        serde_json::from_value::<Vec<[f64; 2]>>(ev.detail["waypoints"].clone())
+                    {
+                        world.set_route(ev.id, &route);
+                    }
+                }
+            }
+        }
         let applied: Vec<(u32, [f64; 2])> = if opts.realtime {
             latest.iter().map(|(i, u)| (*i, *u)).collect()
         } else {
@@ -301,5 +342,6 @@ pub async fn run_simulator(
     // tick and the summary never reached the logger); linger briefly so they go out.
     tokio::time::sleep(Duration::from_millis(250)).await;
     serve.abort();
+    unknown_goals.abort();
     Ok((summary, trajectory))
 }

@@ -173,6 +173,20 @@ impl World {
         }
     }
 
+    /// An operator gave robot `id` a new route: arrival is now scored against its last waypoint,
+    /// and the straight-line reference grows by the new legs.
+    pub fn set_route(&mut self, id: u32, route: &[[f64; 2]]) {
+        if let (Some(r), Some(last)) = (self.robots.iter_mut().find(|r| r.id == id), route.last()) {
+            let mut prev = [r.pose[0], r.pose[1]];
+            for w in route {
+                r.straight_line_m += dist(&prev, w);
+                prev = *w;
+            }
+            r.final_goal = *last;
+            r.arrived_at = None;
+        }
+    }
+
     pub fn all_arrived(&self) -> bool {
         self.robots.iter().all(|r| r.arrived_at.is_some())
     }

@@ -1,0 +1,201 @@
+//! Goals from operators, on `dmpc/{fleet}/agent/{id}/goal`: `{x, y}`, `{x, y, theta}`,
+//! `{waypoints: [[x, y], ...]}` or `{cancel: true}`, as a `put` (fire and forget) or a `get` with the
+//! same payload (answered `{ok: true, ...}` or an error reply that says why). Parsing is strict
+//! and every rejection names its reason; nothing here touches the controller.
+
+use crate::scenario::Arena;
+use serde::{Deserialize, Serialize};
+
+/// Larger payloads are refused unread.
+pub const MAX_GOAL_BYTES: usize = 64 * 1024;
+/// Longest accepted route.
+pub const MAX_WAYPOINTS: usize = 1000;
+
+/// A validated request.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GoalRequest {
+    /// Go to these waypoints in order (a single goal is a route of one).
+    Route(Vec<[f64; 2]>),
+    /// Stop and hold where you are.
+    Cancel,
+}
+
+/// Why a goal was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GoalError {
+    #[error("payload of {0} bytes is larger than the limit of {MAX_GOAL_BYTES}")]
+    TooLarge(usize),
+    #[error("malformed JSON: {0}")]
+    Malformed(String),
+    #[error("{0} is not a finite number")]
+    NotFinite(String),
+    #[error("({x}, {y}) is outside the arena {min:?}..{max:?}")]
+    OutsideArena {
+        x: f64,
+        y: f64,
+        min: [f64; 2],
+        max: [f64; 2],
+    },
+    #[error("empty route: give at least one waypoint")]
+    EmptyRoute,
+    #[error("route of {0} waypoints is longer than {MAX_WAYPOINTS}")]
+    RouteTooLong(usize),
+    #[error(
+        "need {{x, y}}, {{x, y, theta}}, {{waypoints: [[x, y], ...]}} or {{cancel: true}}: {0}"
+    )]
+    Shape(String),
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawGoal {
+    x: Option<f64>,
+    y: Option<f64>,
+    theta: Option<f64>,
+    waypoints: Option<Vec<Vec<f64>>>,
+    cancel: Option<bool>,
+}
+
+/// Parses and validates a goal payload against the arena (shrunk by `margin`, the robot radius).
+pub fn parse_goal(bytes: &[u8], arena: &Arena, margin: f64) -> Result<GoalRequest, GoalError> {
+    if bytes.len() > MAX_GOAL_BYTES {
+        return Err(GoalError::TooLarge(bytes.len()));
+    }
+    let text = std::str::from_utf8(bytes).map_err(|e| GoalError::Malformed(e.to_string()))?;
+    // Python's json.dumps writes NaN and Infinity, which JSON does not have: name them.
+    for token in ["NaN", "Infinity"] {
+        if text.contains(token) {
+            return Err(GoalError::NotFinite(token.into()));
+        }
+    }
+    let raw: RawGoal = serde_json::from_str(text).map_err(|e| {
+        if e.is_data() {
+            GoalError::Shape(e.to_string())
+        } else {
+            GoalError::Malformed(e.to_string())
+        }
+    })?;
+    let check = |x: f64, y: f64, what: &str| -> Result<[f64; 2], GoalError> {
+        if !x.is_finite() || !y.is_finite() {
+            return Err(GoalError::NotFinite(what.into()));
+        }
+        let (lo, hi) = (
+            [arena.min[0] + margin, arena.min[1] + margin],
+            [arena.max[0] - margin, arena.max[1] - margin],
+        );
+        if x < lo[0] || x > hi[0] || y < lo[1] || y > hi[1] {
+            return Err(GoalError::OutsideArena {
+                x,
+                y,
+                min: lo,
+                max: hi,
+            });
+        }
+        Ok([x, y])
+    };
+    match raw {
+        RawGoal {
+            cancel: Some(true),
+            x: None,
+            y: None,
+            theta: None,
+            waypoints: None,
+        } => Ok(GoalRequest::Cancel),
+        RawGoal {
+            x: Some(x),
+            y: Some(y),
+            waypoints: None,
+            cancel: None,
+            theta,
+        } => {
+            if theta.is_some_and(|t| !t.is_finite()) {
+                return Err(GoalError::NotFinite("theta".into()));
+            }
+            Ok(GoalRequest::Route(vec![check(x, y, "x/y")?]))
+        }
+        RawGoal {
+            waypoints: Some(w),
+            x: None,
+            y: None,
+            theta: None,
+            cancel: None,
+        } => {
+            if w.is_empty() {
+                return Err(GoalError::EmptyRoute);
+            }
+            if w.len() > MAX_WAYPOINTS {
+                return Err(GoalError::RouteTooLong(w.len()));
+            }
+            w.iter()
+                .enumerate()
+                .map(|(k, p)| match p.as_slice() {
+                    [x, y] => check(*x, *y, &format!("waypoints[{k}]")),
+                    _ => Err(GoalError::Shape(format!("waypoints[{k}] must be [x, y]"))),
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map(GoalRequest::Route)
+        }
+        _ => Err(GoalError::Shape("fields do not form one of these".into())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const A: Arena = Arena {
+        min: [-2.0, -2.0],
+        max: [2.0, 2.0],
+    };
+
+    fn p(s: &str) -> Result<GoalRequest, GoalError> {
+        parse_goal(s.as_bytes(), &A, 0.1)
+    }
+
+    #[test]
+    fn accepts_the_three_forms_and_cancel() {
+        assert_eq!(
+            p(r#"{"x": 1, "y": -1}"#),
+            Ok(GoalRequest::Route(vec![[1.0, -1.0]]))
+        );
+        assert_eq!(
+            p(r#"{"x": 1, "y": -1, "theta": 0.5}"#),
+            Ok(GoalRequest::Route(vec![[1.0, -1.0]]))
+        );
+        assert_eq!(
+            p(r#"{"waypoints": [[0, 0], [1, 1]]}"#),
+            Ok(GoalRequest::Route(vec![[0.0, 0.0], [1.0, 1.0]]))
+        );
+        assert_eq!(p(r#"{"cancel": true}"#), Ok(GoalRequest::Cancel));
+    }
+
+    #[test]
+    fn rejects_bad_input_with_reasons() {
+        assert!(matches!(p("{x: 1"), Err(GoalError::Malformed(_))));
+        assert!(matches!(
+            p(r#"{"x": NaN, "y": 0}"#),
+            Err(GoalError::NotFinite(_))
+        ));
+        assert!(matches!(
+            p(r#"{"x": 5, "y": 0}"#),
+            Err(GoalError::OutsideArena { .. })
+        ));
+        assert_eq!(p(r#"{"waypoints": []}"#), Err(GoalError::EmptyRoute));
+        assert!(matches!(p(r#"{"x": 1}"#), Err(GoalError::Shape(_))));
+        assert!(matches!(
+            p(r#"{"x": 1, "y": 1, "waypoints": [[0, 0]]}"#),
+            Err(GoalError::Shape(_))
+        ));
+        assert!(matches!(
+            p(r#"{"waypoints": [[0, 0, 0]]}"#),
+            Err(GoalError::Shape(_))
+        ));
+        assert!(matches!(p(r#"{"speed": 3}"#), Err(GoalError::Shape(_))));
+        let big = vec![b' '; MAX_GOAL_BYTES + 1];
+        assert_eq!(
+            parse_goal(&big, &A, 0.1),
+            Err(GoalError::TooLarge(MAX_GOAL_BYTES + 1))
+        );
+    }
+}

@@ -1,0 +1,168 @@
+//! Operators from Python (eclipse-zenoh, `scripts/send_goal.py`): a new goal is accepted and
+//! reached; bad input of every kind gets a clear error reply (get) or event (put), and the agent
+//! keeps its last valid goal and keeps running.
+
+use fleet_tests::{binary, read_summary, repo, tmp};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn send(endpoint: &str, fleet: &str, args: &[&str]) -> Output {
+    Command::new("python3")
+        .arg(repo().join("scripts/send_goal.py"))
+        .args(["-e", endpoint, "--fleet", fleet])
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn goals_from_python_accepted_rejected_and_reached() {
+    let fleet = "it-goals";
+    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
+    let (summary, trace, watch) = (tmp("goals.json"), tmp("goals.csv"), tmp("goals-watch.json"));
+    let mut run = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(repo().join("scenarios/crossing2.toml"))
+        .args([
+            "--fleet",
+            fleet,
+            "-l",
+            &endpoint,
+            "--wait-observers",
+            "2",
+            "--summary",
+        ])
+        .arg(&summary)
+        .arg("--trace")
+        .arg(&trace)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let watcher = |out: Option<&std::path::Path>| {
+        let mut c = Command::new("python3");
+        c.arg(repo().join("scripts/watch_fleet.py")).args([
+            "-e",
+            &endpoint,
+            "--fleet",
+            fleet,
+            "--quiet",
+            "--timeout",
+            "120",
+        ]);
+        if let Some(p) = out {
+            c.arg("--json-out").arg(p);
+        }
+        c.stdout(Stdio::null()).spawn().unwrap()
+    };
+    // Observer 1 watches everything, events included; the run waits for a second one.
+    let mut first = watcher(Some(&watch));
+    std::thread::sleep(Duration::from_secs(2)); // let it subscribe before the events it must see
+
+    // The valid goal first (retrying until agent 0 is up and answers).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let ok = loop {
+        let out = send(
+            &endpoint,
+            fleet,
+            &["--id", "0", "--x", "-1.0", "--y", "1.2"],
+        );
+        if out.status.code() != Some(2) {
+            break out;
+        }
+        assert!(Instant::now() < deadline, "agent 0 never answered");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stdout)
+    );
+    let reply: serde_json::Value = serde_json::from_slice(&ok.stdout).unwrap();
+    assert_eq!(reply["ok"], true);
+
+    // Bad input, each with its reason.
+    let big = tmp("10MB.json");
+    std::fs::write(&big, vec![b' '; 10 << 20]).unwrap();
+    let big = big.to_string_lossy().into_owned();
+    let cases: [(&[&str], &str); 7] = [
+        (&["--id", "0", "--raw", "{\"x\": 1,"], "malformed JSON"),
+        (
+            &["--id", "0", "--raw", "{\"x\": NaN, \"y\": 0}"],
+            "not a finite number",
+        ),
+        (&["--id", "0", "--x", "9", "--y", "0"], "outside the arena"),
+        (&["--id", "0", "--waypoints", "[]"], "empty route"),
+        (&["--id", "0", "--raw", "{\"speed\": 3}"], "need {x, y}"),
+        (&["--id", "0", "--raw-file", &big], "larger than the limit"),
+        (
+            &["--id", "42", "--x", "0", "--y", "0"],
+            "unknown agent id 42",
+        ),
+    ];
+    for (args, reason) in cases {
+        let out = send(&endpoint, fleet, args);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {text}");
+        let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+        assert_eq!(r["ok"], false);
+        assert!(
+            r["error"].as_str().unwrap().contains(reason),
+            "{args:?}: {text} should say {reason:?}"
+        );
+    }
+    // A bad put has no reply: it becomes an event.
+    let out = send(
+        &endpoint,
+        fleet,
+        &["--id", "1", "--raw", "not json", "--put"],
+    );
+    assert!(out.status.success());
+    std::thread::sleep(Duration::from_millis(300));
+
+    // Now let the run start (the second observer) and finish.
+    let mut second = watcher(None);
+    assert!(first.wait().unwrap().success());
+    let _ = second.wait();
+    assert_eq!(
+        run.wait().unwrap().code(),
+        Some(0),
+        "the run should succeed with the new goal"
+    );
+    let sum = read_summary(&summary);
+    assert!(sum.success && sum.collisions == 0, "{}", sum.table());
+    let traj = fleet::plot::trajectory_from_csv(&std::fs::read_to_string(&trace).unwrap()).unwrap();
+    let last = traj.last().unwrap()[0];
+    assert!(
+        (last[0] + 1.0).hypot(last[1] - 1.2) <= 0.05,
+        "robot 0 ended at {last:?}, not at its new goal"
+    );
+    let w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&watch).unwrap()).unwrap();
+    let kinds: Vec<(u64, String)> = w["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            (
+                e["id"].as_u64().unwrap(),
+                e["kind"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    assert!(kinds.contains(&(0, "goal_accepted".into())), "{kinds:?}");
+    assert!(kinds.contains(&(0, "route_finished".into())), "{kinds:?}");
+    assert!(kinds.contains(&(1, "route_finished".into())), "{kinds:?}");
+    assert!(
+        kinds.contains(&(1, "goal_rejected".into())),
+        "the bad put must become an event: {kinds:?}"
+    );
+    assert!(
+        kinds
+            .iter()
+            .filter(|k| **k == (0, "goal_rejected".to_string()))
+            .count()
+            >= 6,
+        "{kinds:?}"
+    );
+}
