@@ -281,7 +281,7 @@ impl Controller {
         if !stalled {
             return goal;
         }
-        let point = self.detour_point(obs, goal, d_goal);
+        let point = self.detour_point(obs, goal);
         self.detour = Some(Detour {
             point,
             until_tick: obs.tick + s.detour_ticks as u64,
@@ -295,7 +295,7 @@ impl Controller {
     /// the goal direction: right, back-right, back, back-left, left, front-right, front-left) whose
     /// end point is inside the arena and clear of every neighbour by `d_min + 0.15`; failing that,
     /// the clearest one. Right first, so that jammed robots circulate the same way.
-    fn detour_point(&self, obs: &Observation, goal: [f64; 2], d_goal: f64) -> [f64; 2] {
+    fn detour_point(&self, obs: &Observation, goal: [f64; 2]) -> [f64; 2] {
         let s = &self.settings;
         let heading = (goal[1] - obs.pose[1]).atan2(goal[0] - obs.pose[0]);
         let lo = [
@@ -306,7 +306,6 @@ impl Controller {
             self.arena.max[0] - self.robot_radius,
             self.arena.max[1] - self.robot_radius,
         ];
-        let _ = d_goal;
         let mut best = ([obs.pose[0], obs.pose[1]], f64::NEG_INFINITY);
         for deg in [-90.0f64, -135.0, 180.0, 135.0, 90.0, -45.0, 45.0] {
             let a = heading + deg.to_radians();

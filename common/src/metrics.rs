@@ -15,21 +15,6 @@ pub fn min_pairwise(positions: &[[f64; 2]]) -> (f64, Option<(usize, usize)>) {
     best
 }
 
-/// Every index pair closer than `threshold`.
-pub fn pairs_closer_than(positions: &[[f64; 2]], threshold: f64) -> Vec<(usize, usize)> {
-    let mut out = Vec::new();
-    for i in 0..positions.len() {
-        for j in i + 1..positions.len() {
-            if (positions[i][0] - positions[j][0]).hypot(positions[i][1] - positions[j][1])
-                < threshold
-            {
-                out.push((i, j));
-            }
-        }
-    }
-    out
-}
-
 /// Nearest-rank percentile of `values` (need not be sorted); 0 for an empty slice.
 pub fn percentile(values: &[u64], p: f64) -> u64 {
     if values.is_empty() {
@@ -51,7 +36,6 @@ mod tests {
         let (d, pair) = min_pairwise(&p);
         assert!((d - 0.1).abs() < 1e-12);
         assert_eq!(pair, Some((0, 2)));
-        assert_eq!(pairs_closer_than(&p, 0.2), vec![(0, 2)]);
         assert_eq!(min_pairwise(&p[..1]).0, f64::INFINITY);
     }
 

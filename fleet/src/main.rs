@@ -270,10 +270,6 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(3),
-        Err(e) if e.downcast_ref::<BadInput>().is_some() => {
-            eprintln!("fleet: {e}");
-            ExitCode::from(2)
-        }
         Err(e) => {
             eprintln!("fleet: {e:#}");
             ExitCode::from(2)

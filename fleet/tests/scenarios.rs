@@ -129,26 +129,24 @@ fn reference_loop_is_deterministic() {
     }
 }
 
-/// Mode `paper` runs to the end and is reported as it is (the test only requires that it runs
-/// and that the summary is internally consistent; see the README for what happens).
+/// Mode `paper` runs to the end, and does what DESIGN.md's argument predicts: its constraint
+/// restricts nothing, so robots that cross drive (almost) through each other — closer than d_safe.
+/// (Checked here so that a change that silently made `paper` separate would be noticed.)
 #[test]
-fn paper_mode_runs_and_reports() {
+fn paper_mode_runs_and_fails_to_separate() {
     for name in ["crossing2.toml", "intersection4.toml"] {
         let mut s = shipped(name);
         s.controller.collision = CollisionMode::Paper;
-        let mut r = ReferenceLoop::new(&s);
-        let sum = r.run();
+        let sum = ReferenceLoop::new(&s).run();
         println!("{}", sum.table());
-        let worst = r
-            .world
-            .min_distance_series()
-            .iter()
-            .cloned()
-            .fold(f64::INFINITY, f64::min);
-        assert_eq!(sum.min_distance, worst);
         assert_eq!(
-            sum.success,
-            sum.arrived == sum.agents && sum.collisions == 0
+            sum.arrived, sum.agents,
+            "{name}: paper mode still drives everyone to the goal"
+        );
+        assert!(
+            sum.collisions > 0 && sum.min_distance < s.d_safe,
+            "{name}: {}",
+            sum.table()
         );
     }
 }

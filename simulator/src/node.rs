@@ -185,16 +185,14 @@ pub async fn run_simulator(
     let mut missed: BTreeMap<u32, u32> = BTreeMap::new();
     let dt = Duration::from_secs_f64(scenario.dt);
     let mut next_wall = Instant::now();
-    let metrics = |world: &World| {
-        let now = world.summary(0.0, &[], 0, 0, 0);
-        MetricsMsg {
-            tick: world.tick(),
-            t: world.time(),
-            min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
-            collisions: now.collisions,
-            arrived: now.arrived,
-            d_safe: scenario.d_safe,
-        }
+    // Cheap accessors, not a whole summary, every tick.
+    let metrics = |world: &World| MetricsMsg {
+        tick: world.tick(),
+        t: world.time(),
+        min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
+        collisions: world.collisions(),
+        arrived: world.arrived(),
+        d_safe: scenario.d_safe,
     };
     metrics_pub
         .put(serde_json::to_vec(&metrics(&world))?)

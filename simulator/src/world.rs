@@ -1,7 +1,7 @@
 //! `World`: the robots' true states and everything the summary reports.
 
 use common::messages::{AgentSummary, SolveStats, StateMsg, Summary};
-use common::metrics::{min_pairwise, pairs_closer_than, percentile};
+use common::metrics::percentile;
 use common::model::{dist, step_exact, wrap_angle};
 use common::scenario::Scenario;
 use std::collections::BTreeSet;
@@ -142,25 +142,24 @@ impl World {
         self.observe();
     }
 
+    /// One pass over the pairs: the tick's minimum distance, each robot's minimum, and the pairs
+    /// closer than d_safe.
     fn observe(&mut self) {
-        let pos: Vec<[f64; 2]> = self.robots.iter().map(|r| [r.pose[0], r.pose[1]]).collect();
-        let (d, _) = min_pairwise(&pos);
-        self.min_distance = self.min_distance.min(d);
-        self.min_distance_series.push(d);
-        for (i, j) in pairs_closer_than(&pos, self.scenario.d_safe) {
-            self.collision_pairs
-                .insert((self.robots[i].id, self.robots[j].id));
-        }
+        let mut tick_min = f64::INFINITY;
         for i in 0..self.robots.len() {
-            for j in 0..self.robots.len() {
-                if i != j {
-                    let d = dist(&pos[i], &pos[j]);
-                    if d < self.robots[i].min_distance {
-                        self.robots[i].min_distance = d;
-                    }
+            for j in i + 1..self.robots.len() {
+                let d = dist(&self.robots[i].pose, &self.robots[j].pose);
+                tick_min = tick_min.min(d);
+                self.robots[i].min_distance = self.robots[i].min_distance.min(d);
+                self.robots[j].min_distance = self.robots[j].min_distance.min(d);
+                if d < self.scenario.d_safe {
+                    self.collision_pairs
+                        .insert((self.robots[i].id, self.robots[j].id));
                 }
             }
         }
+        self.min_distance = self.min_distance.min(tick_min);
+        self.min_distance_series.push(tick_min);
         let tol = self.scenario.controller.goal_tolerance;
         let tick = self.tick;
         for r in &mut self.robots {
@@ -185,6 +184,19 @@ impl World {
             r.final_goal = *last;
             r.arrived_at = None;
         }
+    }
+
+    /// Distinct pairs that have come closer than d_safe so far.
+    pub fn collisions(&self) -> usize {
+        self.collision_pairs.len()
+    }
+
+    /// Robots currently within the goal tolerance of their final goal.
+    pub fn arrived(&self) -> usize {
+        self.robots
+            .iter()
+            .filter(|r| r.arrived_at.is_some())
+            .count()
     }
 
     pub fn all_arrived(&self) -> bool {
