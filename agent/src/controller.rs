@@ -79,6 +79,12 @@ pub struct Controller {
     arena: Arena,
     robot_radius: f64,
     route: Vec<[f64; 2]>,
+    /// Heading to face at the last waypoint (operators' `{x, y, theta}`).
+    final_heading: Option<f64>,
+    /// The robot has been within the goal tolerance of its last waypoint since the route was
+    /// set: from then on it turns to `final_heading`. (Weighting the heading any earlier parks a
+    /// unicycle sideways, short of its goal: measured 6 cm.)
+    at_final_goal: bool,
     waypoint: usize,
     previous: Option<PreviousPlan>,
     cycle: u64,
@@ -108,6 +114,8 @@ impl Controller {
             arena,
             robot_radius,
             route: spec.route.clone(),
+            final_heading: None,
+            at_final_goal: false,
             waypoint: 0,
             previous: None,
             cycle: 0,
@@ -158,9 +166,12 @@ impl Controller {
         (self.waypoint + usize::from(here), self.route.len())
     }
 
-    /// Replaces the route (operators' goals); the plan continues from where the robot is.
-    pub fn set_route(&mut self, route: Vec<[f64; 2]>) {
+    /// Replaces the route (operators' goals); the plan continues from where the robot is. With
+    /// a `heading`, the robot turns to face it at the last waypoint.
+    pub fn set_route(&mut self, route: Vec<[f64; 2]>, heading: Option<f64>) {
         self.route = route;
+        self.final_heading = heading;
+        self.at_final_goal = false;
         self.waypoint = 0;
         self.progress.clear();
         self.detour = None;
@@ -193,6 +204,11 @@ impl Controller {
                 0,
             );
         };
+        if self.waypoint + 1 == self.route.len()
+            && dist(&obs.pose, &goal) <= self.settings.goal_tolerance
+        {
+            self.at_final_goal = true;
+        }
         let target = self.monitor_deadlock(obs, goal);
 
         let nominal_inputs = self.nominal_inputs(obs.tick);
@@ -395,17 +411,22 @@ impl Controller {
         let mut b = QpBuilder::new(layout.clone());
 
         // Cost: tracking of the target on every predicted state, heading towards it (wrapped,
-        // de-weighted near it), input effort.
+        // de-weighted near it — or, near a final goal with a heading, towards that heading),
+        // input effort.
+        let final_heading = self.final_heading.filter(|_| {
+            self.at_final_goal && self.detour.is_none() && self.current_goal() == Some(target)
+        });
         for t in 1..=t_len {
             let w = if t == t_len { s.terminal_weight } else { 1.0 };
             let nom = nominal[t];
             let to_goal = [target[0] - nom[0], target[1] - nom[1]];
-            let heading_w = if to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius {
-                0.0
-            } else {
-                s.q[2]
+            let near = to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius;
+            let (heading_w, wanted) = match (near, final_heading) {
+                (false, _) => (s.q[2], to_goal[1].atan2(to_goal[0])),
+                (true, Some(h)) => (s.q[2], h),
+                (true, None) => (0.0, to_goal[1].atan2(to_goal[0])),
             };
-            let heading_ref = nom[2] + wrap_angle(to_goal[1].atan2(to_goal[0]) - nom[2]);
+            let heading_ref = nom[2] + wrap_angle(wanted - nom[2]);
             for (k, (weight, reference)) in [
                 (s.q[0], target[0]),
                 (s.q[1], target[1]),

@@ -17,6 +17,7 @@ use common::keys::{cycle_param, Keys};
 use common::messages::{PlanMsg, TickMsg};
 use common::zenoh_args::fetch_scenario;
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::Notify;
@@ -200,8 +201,11 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         .await
         .map_err(|e| anyhow!("goal subscriber: {e}"))?;
     let (arena, margin) = (scenario.arena, scenario.robot_radius);
+    // The tick of the latest cycle, for events raised outside it (rejected goals).
+    let current_tick = Arc::new(AtomicU64::new(0));
     let goal_tasks = {
         let (s1, k1, tx1) = (session.clone(), keys.clone(), goal_tx.clone());
+        let (t1, t2) = (current_tick.clone(), current_tick.clone());
         let get_task = tokio::spawn(async move {
             while let Ok(q) = goal_queryable.recv_async().await {
                 let payload = q
@@ -228,7 +232,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                             &s1,
                             &k1,
                             id,
-                            None,
+                            t1.load(Ordering::Relaxed),
                             "goal_rejected",
                             serde_json::json!(e.to_string()),
                         )
@@ -249,7 +253,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                             &s2,
                             &k2,
                             id,
-                            None,
+                            t2.load(Ordering::Relaxed),
                             "goal_rejected",
                             serde_json::json!(e.to_string()),
                         )
@@ -319,35 +323,28 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         }
         last_tick = Some(tick.tick);
         let k = tick.tick;
+        current_tick.store(k, Ordering::Relaxed);
         let Some(me) = tick.states.iter().find(|s| s.id == id) else {
             continue;
         };
         while let Ok(g) = goal_rx.try_recv() {
             match g {
-                GoalRequest::Route(route) => {
-                    controller.set_route(route.clone());
+                GoalRequest::Route { waypoints, heading } => {
+                    controller.set_route(waypoints.clone(), heading);
                     reached = 0;
                     put_event(
                         &session,
                         &keys,
                         id,
-                        Some(k),
+                        k,
                         "goal_accepted",
-                        serde_json::json!({ "waypoints": route }),
+                        serde_json::json!({ "waypoints": waypoints, "heading": heading }),
                     )
                     .await;
                 }
                 GoalRequest::Cancel => {
-                    controller.set_route(vec![]);
-                    put_event(
-                        &session,
-                        &keys,
-                        id,
-                        Some(k),
-                        "cancelled",
-                        serde_json::Value::Null,
-                    )
-                    .await;
+                    controller.set_route(vec![], None);
+                    put_event(&session, &keys, id, k, "cancelled", serde_json::Value::Null).await;
                 }
             }
         }
@@ -455,7 +452,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 &session,
                 &keys,
                 id,
-                Some(k),
+                k,
                 "fallback",
                 serde_json::json!(out.plan.status),
             )
@@ -520,13 +517,13 @@ async fn put_event(
     session: &Session,
     keys: &Keys,
     id: u32,
-    tick: Option<u64>,
+    tick: u64,
     kind: &str,
     detail: serde_json::Value,
 ) {
     let ev = common::messages::EventMsg {
         id,
-        tick: tick.unwrap_or(0),
+        tick,
         kind: kind.into(),
         detail,
     };
@@ -553,7 +550,7 @@ async fn report_progress(
             session,
             keys,
             id,
-            Some(tick),
+            tick,
             "goal_reached",
             serde_json::json!({ "waypoint": *reached }),
         )
@@ -564,7 +561,7 @@ async fn report_progress(
                 session,
                 keys,
                 id,
-                Some(tick),
+                tick,
                 "route_finished",
                 serde_json::Value::Null,
             )

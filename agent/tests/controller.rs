@@ -332,3 +332,34 @@ fn broken_inputs_never_give_unsafe_commands() {
     assert_eq!(out.plan.status, ControlStatus::Solved);
     assert!(out.plan.active.is_empty());
 }
+
+/// `{x, y, theta}`: the robot drives to the goal and then turns in place to face `theta`,
+/// staying within the goal tolerance; without a heading it keeps whatever heading it arrived with.
+#[test]
+fn a_goal_heading_is_faced_on_arrival() {
+    let run = |heading: Option<f64>| {
+        let mut c = controller([-1.0, 0.0, 0.0], [0.0, 0.0], MpcSettings::default());
+        c.set_route(vec![[0.0, 0.0]], heading);
+        let mut x = [-1.0, 0.0, 0.0];
+        for tick in 0..150 {
+            let out = c.step(&Observation {
+                tick,
+                pose: x,
+                neighbours: &[],
+            });
+            x = common::model::step_exact(&x, &[out.cmd.v, out.cmd.omega], 0.1);
+        }
+        x
+    };
+    let turn = std::f64::consts::FRAC_PI_2;
+    let faced = run(Some(turn));
+    assert!(faced[0].hypot(faced[1]) <= 0.05, "left the goal: {faced:?}");
+    assert!(
+        common::model::wrap_angle(faced[2] - turn).abs() < 0.05,
+        "heading {:.3}, wanted {turn:.3}",
+        faced[2]
+    );
+    let free = run(None);
+    assert!(free[0].hypot(free[1]) <= 0.05, "{free:?}");
+    assert!(free[2].abs() < 0.3, "turned without being asked: {free:?}");
+}

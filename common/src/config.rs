@@ -52,6 +52,42 @@ impl fmt::Display for NeighbourMode {
     }
 }
 
+/// When a run ends. Every run also ends, with a summary, when it is stopped (SIGINT/SIGTERM to
+/// the simulator or `fleet run`, or a get on `sim/stop`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum RunEnd {
+    /// When every robot has reached its final goal, or at the scenario's `max_time` (the
+    /// default in lockstep: a scenario is a task with an end).
+    #[default]
+    Arrived,
+    /// At `max_time`, whatever the robots do (a dispatcher keeps them busy until then).
+    MaxTime,
+    /// Only when stopped (the default in real time: operators drive the fleet).
+    Stopped,
+}
+
+impl RunEnd {
+    /// What a run does when nobody says: lockstep runs end, real-time runs wait for operators.
+    pub fn default_for(realtime: bool) -> Self {
+        if realtime {
+            RunEnd::Stopped
+        } else {
+            RunEnd::Arrived
+        }
+    }
+}
+
+impl fmt::Display for RunEnd {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            RunEnd::Arrived => "arrived",
+            RunEnd::MaxTime => "max-time",
+            RunEnd::Stopped => "stopped",
+        })
+    }
+}
+
 /// Every parameter of one robot's local QP. Units: metres, seconds, radians.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

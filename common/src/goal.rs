@@ -15,8 +15,12 @@ pub const MAX_WAYPOINTS: usize = 1000;
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GoalRequest {
-    /// Go to these waypoints in order (a single goal is a route of one).
-    Route(Vec<[f64; 2]>),
+    /// Go to these waypoints in order (a single goal is a route of one); with a `heading`
+    /// (`{x, y, theta}`), turn to face it at the last one.
+    Route {
+        waypoints: Vec<[f64; 2]>,
+        heading: Option<f64>,
+    },
     /// Stop and hold where you are.
     Cancel,
 }
@@ -112,7 +116,10 @@ pub fn parse_goal(bytes: &[u8], arena: &Arena, margin: f64) -> Result<GoalReques
             if theta.is_some_and(|t| !t.is_finite()) {
                 return Err(GoalError::NotFinite("theta".into()));
             }
-            Ok(GoalRequest::Route(vec![check(x, y, "x/y")?]))
+            Ok(GoalRequest::Route {
+                waypoints: vec![check(x, y, "x/y")?],
+                heading: theta.map(crate::model::wrap_angle),
+            })
         }
         RawGoal {
             waypoints: Some(w),
@@ -134,7 +141,10 @@ pub fn parse_goal(bytes: &[u8], arena: &Arena, margin: f64) -> Result<GoalReques
                     _ => Err(GoalError::Shape(format!("waypoints[{k}] must be [x, y]"))),
                 })
                 .collect::<Result<Vec<_>, _>>()
-                .map(GoalRequest::Route)
+                .map(|waypoints| GoalRequest::Route {
+                    waypoints,
+                    heading: None,
+                })
         }
         _ => Err(GoalError::Shape("fields do not form one of these".into())),
     }
@@ -155,17 +165,26 @@ mod tests {
 
     #[test]
     fn accepts_the_three_forms_and_cancel() {
+        let route = |waypoints: Vec<[f64; 2]>, heading| GoalRequest::Route { waypoints, heading };
         assert_eq!(
             p(r#"{"x": 1, "y": -1}"#),
-            Ok(GoalRequest::Route(vec![[1.0, -1.0]]))
+            Ok(route(vec![[1.0, -1.0]], None))
         );
         assert_eq!(
             p(r#"{"x": 1, "y": -1, "theta": 0.5}"#),
-            Ok(GoalRequest::Route(vec![[1.0, -1.0]]))
+            Ok(route(vec![[1.0, -1.0]], Some(0.5)))
         );
+        // Headings are wrapped into (-pi, pi].
+        let Ok(GoalRequest::Route {
+            heading: Some(h), ..
+        }) = p(r#"{"x": 1, "y": -1, "theta": 7}"#)
+        else {
+            panic!("theta = 7 rejected")
+        };
+        assert!((h - (7.0 - std::f64::consts::TAU)).abs() < 1e-12);
         assert_eq!(
             p(r#"{"waypoints": [[0, 0], [1, 1]]}"#),
-            Ok(GoalRequest::Route(vec![[0.0, 0.0], [1.0, 1.0]]))
+            Ok(route(vec![[0.0, 0.0], [1.0, 1.0]], None))
         );
         assert_eq!(p(r#"{"cancel": true}"#), Ok(GoalRequest::Cancel));
     }

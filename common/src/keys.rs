@@ -67,6 +67,11 @@ impl Keys {
     pub fn sim_scenario(&self) -> String {
         format!("{}/sim/scenario", self.prefix)
     }
+    /// A get here stops the run (as SIGINT would): the simulator replies `{ok, tick}`, publishes
+    /// its final tick and summary, and the agents stop.
+    pub fn sim_stop(&self) -> String {
+        format!("{}/sim/stop", self.prefix)
+    }
     /// Parses the agent id out of `dmpc/{fleet}/agent/{id}/...`.
     pub fn agent_id_of(&self, key: &str) -> Option<u32> {
         let rest = key.strip_prefix(&self.prefix)?.strip_prefix("/agent/")?;

@@ -1,8 +1,8 @@
 //! The contract every part of the fleet agrees on: messages, key expressions, scenarios and the
 //! controller's settings, the unicycle model, metrics, and Zenoh session setup from CLI flags.
 //!
-//! Nothing here does I/O except [`zenoh_args`] (which only builds a `zenoh::Config`) and
-//! [`scenario::Scenario::load`] (which reads one file).
+//! Nothing here does I/O except [`zenoh_args`] (which only builds a `zenoh::Config`),
+//! [`scenario::Scenario::load`] (which reads one file) and [`shutdown`] (signals).
 
 pub mod config;
 pub mod goal;
@@ -11,8 +11,9 @@ pub mod messages;
 pub mod metrics;
 pub mod model;
 pub mod scenario;
+pub mod shutdown;
 pub mod zenoh_args;
 
-pub use config::{CollisionMode, MpcSettings, NeighbourMode};
+pub use config::{CollisionMode, MpcSettings, NeighbourMode, RunEnd};
 pub use messages::{CmdMsg, ControlStatus, MetricsMsg, PlanMsg, Pose, StateMsg, Summary, TickMsg};
 pub use scenario::Scenario;

@@ -137,6 +137,10 @@ pub struct AgentSummary {
     pub time_s: Option<f64>,
     pub path_m: f64,
     pub min_distance: f64,
+    /// Final goals reached: 1 for a scenario's own goal, one more for every operator's goal or
+    /// route it finished.
+    #[serde(default)]
+    pub goals_reached: u32,
 }
 
 /// Percentiles of the QP solve time, microseconds.
@@ -170,6 +174,9 @@ pub struct Summary {
     #[serde(default)]
     pub detours: u64,
     pub solve_us: SolveStats,
+    /// Why the run ended: `all_arrived`, `max_time` or `stopped`.
+    #[serde(default)]
+    pub ended: String,
     pub per_agent: Vec<AgentSummary>,
 }
 
@@ -201,14 +208,14 @@ impl Summary {
         );
         let _ = writeln!(
             s,
-            "ticks {}  wall {:.2} s  barrier_timeouts {}  fallbacks {}  detours {}  solve p50 {} us  p99 {} us  max {} us",
-            self.ticks, self.wall_s, self.barrier_timeouts, self.fallbacks, self.detours,
+            "ticks {}  ended {}  wall {:.2} s  barrier_timeouts {}  fallbacks {}  detours {}  solve p50 {} us  p99 {} us  max {} us",
+            self.ticks, self.ended, self.wall_s, self.barrier_timeouts, self.fallbacks, self.detours,
             self.solve_us.p50, self.solve_us.p99, self.solve_us.max
         );
         let _ = writeln!(
             s,
-            "{:>4} {:>8} {:>9} {:>8} {:>9}",
-            "id", "arrived", "time_s", "path_m", "min_dist"
+            "{:>4} {:>8} {:>9} {:>8} {:>9} {:>6}",
+            "id", "arrived", "time_s", "path_m", "min_dist", "goals"
         );
         for a in &self.per_agent {
             let t = a
@@ -217,8 +224,8 @@ impl Summary {
                 .unwrap_or_else(|| "-".into());
             let _ = writeln!(
                 s,
-                "{:>4} {:>8} {:>9} {:>8.2} {:>9.3}",
-                a.id, a.arrived, t, a.path_m, a.min_distance
+                "{:>4} {:>8} {:>9} {:>8.2} {:>9.3} {:>6}",
+                a.id, a.arrived, t, a.path_m, a.min_distance, a.goals_reached
             );
         }
         s

@@ -13,7 +13,7 @@
 //! [[agents]]
 //! id = 0
 //! start = [-1.5, -1.5, 0.785]
-//! goal = [1.5, 1.5]            # or: waypoints = [[0, 0], [1.5, 1.5]]
+//! goal = [1.5, 1.5]            # or: waypoints = [[0, 0], [1.5, 1.5]]; neither: idle
 //! [circle]                     # generator: antipodal swap on a circle
 //! n = 8
 //! radius = 1.8
@@ -115,7 +115,8 @@ impl Arena {
 pub struct AgentSpec {
     pub id: u32,
     pub start: [f64; 3],
-    /// Waypoints in order; the last is the final goal. Never empty.
+    /// Waypoints in order; the last is the final goal. Empty: the robot is idle (holds its
+    /// start) until an operator sends it a goal.
     pub route: Vec<[f64; 2]>,
 }
 
@@ -281,12 +282,8 @@ impl ScenarioFile {
                         "give either goal or waypoints, not both".into(),
                     ))
                 }
-                (None, None) => {
-                    return Err(err(
-                        &f("goal"),
-                        "missing (need goal = [x, y] or waypoints = [[x, y], ...])".into(),
-                    ))
-                }
+                // No goal: the robot holds its start until an operator sends one.
+                (None, None) => vec![],
                 (Some(g), None) => vec![point2(g).ok_or_else(|| {
                     err(
                         &f("goal"),
@@ -385,7 +382,7 @@ impl ScenarioFile {
                 .collect();
             let mut goals: Vec<[f64; 2]> = agents
                 .iter()
-                .map(|(_, a)| *a.route.last().unwrap())
+                .filter_map(|(_, a)| a.route.last().copied())
                 .collect();
             for k in 0..r.n {
                 let s = draw(&mut starts).ok_or_else(|| {
@@ -519,6 +516,13 @@ waypoints = [[0, 1], [-1, 0]]
             ("bad.toml", "agents[0].start")
         );
         assert!(e.to_string().contains("missing"), "{e}");
+    }
+
+    #[test]
+    fn an_agent_without_goal_is_idle() {
+        let s = Scenario::parse(&GOOD.replace("goal = [1, 0]\n", ""), "t", "t").unwrap();
+        assert!(s.agents[0].route.is_empty());
+        assert_eq!(s.agents[1].route.len(), 2);
     }
 
     #[test]

@@ -5,15 +5,22 @@
 //! Wiring: with no `-e/-l` the simulator listens on a free loopback port and every agent connects
 //! to it (multicast off); `-l ENDPOINT` makes the simulator listen there instead (reachable by
 //! outside clients); `-e ENDPOINT` (e.g. a zenohd router, with `-m client`) is passed to every role.
+//!
+//! Stopping: [`RunOptions::stop`] ends the run with a final tick and a summary. With
+//! `--processes` the children run in their own process group (a terminal's Ctrl-C reaches only
+//! the launcher) and the launcher passes the stop on to the simulator as a SIGINT, so that the
+//! agents and the logger end the way they do after a normal run.
 
 use agent::node::{run_agent, AgentOptions};
 use anyhow::{anyhow, bail, Context};
 use common::messages::Summary;
 use common::zenoh_args::{open, ZenohArgs};
-use common::Scenario;
+use common::{RunEnd, Scenario};
 use simulator::node::{run_simulator, SimOptions};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// What `fleet run` was asked to do.
@@ -22,6 +29,9 @@ pub struct RunOptions {
     pub fleet: String,
     pub zenoh: ZenohArgs,
     pub realtime: bool,
+    pub until: RunEnd,
+    /// Set it to end the run (the binary sets it on SIGINT/SIGTERM).
+    pub stop: Arc<AtomicBool>,
     /// Agents of the scenario not to start (tests of a robot that never comes up).
     pub skip_agents: Vec<u32>,
     pub startup_timeout: Duration,
@@ -39,6 +49,8 @@ impl RunOptions {
             fleet: fleet.into(),
             zenoh,
             realtime: false,
+            until: RunEnd::Arrived,
+            stop: Arc::new(AtomicBool::new(false)),
             skip_agents: vec![],
             startup_timeout: Duration::from_secs(20),
             wait_observers: 0,
@@ -94,6 +106,8 @@ pub async fn run_embedded(
     let sim_session = open(&sim_args).await?;
     let mut sim_opts = SimOptions::new(&opts.fleet);
     sim_opts.realtime = opts.realtime;
+    sim_opts.until = opts.until;
+    sim_opts.stop = opts.stop.clone();
     sim_opts.startup_timeout = opts.startup_timeout;
     sim_opts.wait_observers = opts.wait_observers + usize::from(opts.record.is_some());
     sim_opts.cmd_timeout = opts.cmd_timeout;
@@ -106,6 +120,7 @@ pub async fn run_embedded(
                 save: Some(path.clone()),
                 connect: None,
                 startup_timeout: Duration::from_secs(30),
+                stop_on_signal: false,
             };
             Some(tokio::spawn(viewer::run_viewer(session, v)))
         }
@@ -166,6 +181,24 @@ fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
+/// Children in their own process group: a terminal's Ctrl-C reaches only the launcher, which
+/// stops them in order.
+fn own_process_group(c: &mut tokio::process::Command) {
+    #[cfg(unix)]
+    c.process_group(0);
+}
+
+/// SIGINT to a child: for the simulator, "stop the run".
+fn interrupt(child: &tokio::process::Child) {
+    #[cfg(unix)]
+    if let Some(pid) = child.id() {
+        // SAFETY: kill(2) with a pid we spawned and have not reaped; it touches no memory.
+        unsafe {
+            libc::kill(pid as libc::pid_t, libc::SIGINT);
+        }
+    }
+}
+
 fn zenoh_flags(a: &ZenohArgs) -> Vec<String> {
     let mut v = Vec::new();
     if let Some(c) = &a.config {
@@ -223,9 +256,11 @@ pub async fn run_processes(
     if opts.realtime {
         sim.arg("--realtime");
     }
+    sim.args(["--until", &opts.until.to_string()]);
     sim.args(zenoh_flags(&sim_args))
         .stdout(Stdio::null())
         .kill_on_drop(true);
+    own_process_group(&mut sim);
     let mut sim = sim.spawn().context("starting simulator")?;
     let mut agents = Vec::new();
     for id in scenario.ids() {
@@ -241,6 +276,7 @@ pub async fn run_processes(
             ]);
         }
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
+        own_process_group(&mut a);
         agents.push(a.spawn().with_context(|| format!("starting agent {id}"))?);
     }
     let logger = match &opts.record {
@@ -251,11 +287,20 @@ pub async fn run_processes(
                 .args(["--fleet", &opts.fleet])
                 .args(zenoh_flags(&agent_args))
                 .kill_on_drop(true);
+            own_process_group(&mut v);
             Some(v.spawn().context("starting viewer")?)
         }
         None => None,
     };
-    let status = sim.wait().await?;
+    let status = loop {
+        if opts.stop.load(Ordering::SeqCst) {
+            interrupt(&sim);
+            break sim.wait().await?;
+        }
+        if let Ok(s) = tokio::time::timeout(Duration::from_millis(50), sim.wait()).await {
+            break s?;
+        }
+    };
     if let Some(mut v) = logger {
         match tokio::time::timeout(Duration::from_secs(30), v.wait()).await {
             Ok(Ok(s)) if s.success() => {}

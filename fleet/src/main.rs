@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use common::{CollisionMode, NeighbourMode, Scenario};
+use common::{CollisionMode, NeighbourMode, RunEnd, Scenario};
 use fleet::reference::ReferenceLoop;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -55,9 +55,14 @@ enum Command {
         /// Start simulator and agents as child processes instead of tasks.
         #[arg(long)]
         processes: bool,
-        /// Step on the wall clock instead of lockstep.
+        /// Step on the wall clock instead of lockstep; runs until stopped unless --until says
+        /// otherwise, so that operators can drive the fleet.
         #[arg(long)]
         realtime: bool,
+        /// When the run ends [default: arrived; with --realtime: stopped]. Ctrl-C, SIGTERM or a
+        /// get on sim/stop always ends it, with a summary.
+        #[arg(long, value_enum)]
+        until: Option<RunEnd>,
         /// Write the summary JSON here.
         #[arg(long)]
         summary: Option<PathBuf>,
@@ -149,6 +154,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             scenario,
             processes,
             realtime,
+            until,
             summary,
             trace,
             fleet,
@@ -164,6 +170,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             }
             let mut opts = fleet::launcher::RunOptions::new(&fleet, zenoh);
             opts.realtime = realtime;
+            opts.until = until.unwrap_or(RunEnd::default_for(realtime));
             opts.skip_agents = skip_agent;
             opts.wait_observers = wait_observers;
             opts.record = record;
@@ -171,6 +178,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 .enable_all()
                 .build()?;
             let result = rt.block_on(async {
+                common::shutdown::stop_on_signal(opts.stop.clone());
                 if processes {
                     // The simulator process writes the trace; a plot is drawn from it.
                     let tmp_trace = std::env::temp_dir()

@@ -3,14 +3,19 @@
 //! Lockstep (default): publish tick k (`sim/tick` with every state, and each `agent/{id}/state`),
 //! wait for every alive agent's command for tick k (bounded by `cmd_timeout`), integrate, repeat —
 //! deterministic and faster than real time. Real time: step on the wall clock every dt with the
-//! latest command of each robot; a late command lands on the next tick.
+//! latest command of each robot; a late command lands on the next tick, and a tick the clock has
+//! already passed is dropped rather than run in a burst.
+//!
+//! When the run ends is [`RunEnd`]'s choice; a stop (the [`SimOptions::stop`] flag, set by the
+//! binaries on SIGINT/SIGTERM, or a get on `sim/stop`) always ends it with a summary.
 
 use crate::World;
 use anyhow::anyhow;
 use common::keys::Keys;
 use common::messages::{CmdMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
-use common::Scenario;
+use common::{RunEnd, Scenario};
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::bytes::Encoding;
@@ -21,6 +26,9 @@ use zenoh::Session;
 pub struct SimOptions {
     pub fleet: String,
     pub realtime: bool,
+    pub until: RunEnd,
+    /// Set it to end the run (after the current tick) with a final tick and a summary.
+    pub stop: Arc<AtomicBool>,
     /// How long to wait for the scenario's agents to come alive before starting without the
     /// missing ones.
     pub startup_timeout: Duration,
@@ -39,6 +47,8 @@ impl SimOptions {
         SimOptions {
             fleet: fleet.into(),
             realtime: false,
+            until: RunEnd::Arrived,
+            stop: Arc::new(AtomicBool::new(false)),
             startup_timeout: Duration::from_secs(20),
             cmd_timeout: Duration::from_secs(2),
             max_missed_ticks: 3,
@@ -100,6 +110,23 @@ pub async fn run_simulator(
                         .await;
                 }
             }
+        }
+    });
+    let stop_queryable = session
+        .declare_queryable(keys.sim_stop())
+        .await
+        .map_err(z)?;
+    let (stop_flag, stop_key) = (opts.stop.clone(), keys.sim_stop());
+    let tick_now = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let tick_seen = tick_now.clone();
+    let stopper = tokio::spawn(async move {
+        while let Ok(q) = stop_queryable.recv_async().await {
+            stop_flag.store(true, Ordering::SeqCst);
+            let body = serde_json::json!({"ok": true, "tick": tick_seen.load(Ordering::SeqCst)});
+            let _ = q
+                .reply(&stop_key, body.to_string())
+                .encoding(Encoding::APPLICATION_JSON)
+                .await;
         }
     });
     let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
@@ -170,7 +197,11 @@ pub async fn run_simulator(
     loop {
         let n = alive.lock().unwrap().intersection(&ids).count();
         let watching = observers.lock().unwrap().len();
-        if (n == ids.len() && watching >= opts.wait_observers) || Instant::now() > deadline {
+        let stopped = opts.stop.load(Ordering::SeqCst);
+        if (n == ids.len() && watching >= opts.wait_observers)
+            || Instant::now() > deadline
+            || stopped
+        {
             tracing::info!(alive = n, expected = ids.len(), "simulator starting");
             break;
         }
@@ -198,8 +229,14 @@ pub async fn run_simulator(
         .put(serde_json::to_vec(&metrics(&world))?)
         .await
         .map_err(z)?;
-    while !world.done() {
+    let finished = |world: &World| match opts.until {
+        RunEnd::Arrived => world.done(),
+        RunEnd::MaxTime => world.tick() >= scenario.max_ticks(),
+        RunEnd::Stopped => false,
+    };
+    while !finished(&world) && !opts.stop.load(Ordering::SeqCst) {
         let k = world.tick();
+        tick_now.store(k, Ordering::SeqCst);
         let states = world.states();
         for st in &states {
             state_pubs[&st.id]
@@ -222,6 +259,13 @@ pub async fn run_simulator(
         let mut got: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
         let wait_until = if opts.realtime {
             next_wall += dt;
+            // Behind the clock by more than a tick (a stall, a suspended process): drop the
+            // missed ticks instead of running them in a burst the agents cannot follow.
+            let now = Instant::now();
+            if next_wall + dt < now {
+                tracing::warn!(tick = k, "real time: behind the wall clock, ticks dropped");
+                next_wall = now + dt;
+            }
             next_wall
         } else {
             Instant::now() + opts.cmd_timeout
@@ -284,12 +328,22 @@ pub async fn run_simulator(
             if let Ok(ev) =
                 serde_json::from_slice::<common::messages::EventMsg>(&sample.payload().to_bytes())
             {
-                if ev.kind == "goal_accepted" && ids.contains(&ev.id) {
-                    if let Ok(route) =
-                        serde_json::from_value::<Vec<[f64; 2]>>(ev.detail["waypoints"].clone())
-                    {
-                        world.set_route(ev.id, &route);
+                // Only an event whose key matches its id counts (a rogue put for another
+                // robot does not re-score it).
+                let own_key = keys.agent_id_of(sample.key_expr().as_str()) == Some(ev.id);
+                if !own_key || !ids.contains(&ev.id) {
+                    continue;
+                }
+                match ev.kind.as_str() {
+                    "goal_accepted" => {
+                        if let Ok(route) =
+                            serde_json::from_value::<Vec<[f64; 2]>>(ev.detail["waypoints"].clone())
+                        {
+                            world.set_route(ev.id, &route);
+                        }
                     }
+                    "cancelled" => world.set_route(ev.id, &[]),
+                    _ => {}
                 }
             }
         }
@@ -329,7 +383,17 @@ pub async fn run_simulator(
             .totals
             .values()
             .fold((0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
-        world.summary(started.elapsed().as_secs_f64(), &st.solve_us, bt, fb, de)
+        let mut s = world.summary(started.elapsed().as_secs_f64(), &st.solve_us, bt, fb, de);
+        if opts.until != RunEnd::Arrived {
+            // A run without an end of its own succeeds when nobody came too close.
+            s.success = s.collisions == 0;
+        }
+        if !finished(&world) {
+            s.ended = "stopped".into();
+        } else if opts.until == RunEnd::MaxTime {
+            s.ended = "max_time".into();
+        }
+        s
     };
     session
         .put(keys.sim_summary(), serde_json::to_vec(&summary)?)
@@ -341,5 +405,6 @@ pub async fn run_simulator(
     tokio::time::sleep(Duration::from_millis(250)).await;
     serve.abort();
     unknown_goals.abort();
+    stopper.abort();
     Ok((summary, trajectory))
 }

@@ -12,12 +12,36 @@ struct Robot {
     id: u32,
     pose: [f64; 3],
     vel: [f64; 2],
-    final_goal: [f64; 2],
+    /// `None`: idle (no goal yet, or cancelled) — counts as arrived, there is nothing to do.
+    final_goal: Option<[f64; 2]>,
     straight_line_m: f64,
     path_m: f64,
     min_distance: f64,
     /// Tick at which the robot last entered the goal tolerance (and has stayed since).
     arrived_at: Option<u64>,
+    /// Final goals reached so far (each route counts once, however often the robot is pushed
+    /// out of the tolerance and back).
+    goals_reached: u32,
+    /// Whether the current route has been counted in `goals_reached`.
+    counted: bool,
+}
+
+impl Robot {
+    /// Arrival at the current final goal (an idle robot has arrived).
+    fn update_arrival(&mut self, tolerance: f64, tick: u64) {
+        let inside = self
+            .final_goal
+            .is_none_or(|g| dist(&self.pose, &g) <= tolerance);
+        match (inside, self.arrived_at) {
+            (true, None) => self.arrived_at = Some(tick),
+            (false, Some(_)) => self.arrived_at = None,
+            _ => {}
+        }
+        if inside && self.final_goal.is_some() && !self.counted {
+            self.goals_reached += 1;
+            self.counted = true;
+        }
+    }
 }
 
 /// The simulated fleet.
@@ -48,11 +72,13 @@ impl World {
                     id: a.id,
                     pose: [a.start[0], a.start[1], wrap_angle(a.start[2])],
                     vel: [0.0, 0.0],
-                    final_goal: *a.route.last().expect("validated route is non-empty"),
+                    final_goal: a.route.last().copied(),
                     straight_line_m: straight,
                     path_m: 0.0,
                     min_distance: f64::INFINITY,
                     arrived_at: None,
+                    goals_reached: 0,
+                    counted: false,
                 }
             })
             .collect();
@@ -163,26 +189,24 @@ impl World {
         let tol = self.scenario.controller.goal_tolerance;
         let tick = self.tick;
         for r in &mut self.robots {
-            let inside = dist(&r.pose, &r.final_goal) <= tol;
-            match (inside, r.arrived_at) {
-                (true, None) => r.arrived_at = Some(tick),
-                (false, Some(_)) => r.arrived_at = None,
-                _ => {}
-            }
+            r.update_arrival(tol, tick);
         }
     }
 
     /// An operator gave robot `id` a new route: arrival is now scored against its last waypoint,
-    /// and the straight-line reference grows by the new legs.
+    /// and the straight-line reference grows by the new legs. An empty route (a cancel) makes
+    /// the robot idle.
     pub fn set_route(&mut self, id: u32, route: &[[f64; 2]]) {
-        if let (Some(r), Some(last)) = (self.robots.iter_mut().find(|r| r.id == id), route.last()) {
+        if let Some(r) = self.robots.iter_mut().find(|r| r.id == id) {
             let mut prev = [r.pose[0], r.pose[1]];
             for w in route {
                 r.straight_line_m += dist(&prev, w);
                 prev = *w;
             }
-            r.final_goal = *last;
+            r.final_goal = route.last().copied();
             r.arrived_at = None;
+            r.counted = false;
+            r.update_arrival(self.scenario.controller.goal_tolerance, self.tick);
         }
     }
 
@@ -227,6 +251,7 @@ impl World {
                 time_s: r.arrived_at.map(|k| k as f64 * dt),
                 path_m: r.path_m,
                 min_distance: r.min_distance,
+                goals_reached: r.goals_reached,
             })
             .collect();
         let arrived = per_agent.iter().filter(|a| a.arrived).count();
@@ -244,7 +269,7 @@ impl World {
             collisions,
             min_distance: self.min_distance,
             makespan_s: times.iter().cloned().fold(0.0, f64::max),
-            sum_time_s: times.iter().sum(),
+            sum_time_s: times.iter().fold(0.0, |a, t| a + t), // an empty sum is +0, not -0
             path_length_ratio: if straight > 0.0 { path / straight } else { 1.0 },
             ticks: self.tick,
             wall_s,
@@ -256,6 +281,14 @@ impl World {
                 p99: percentile(solve_us, 99.0),
                 max: solve_us.iter().copied().max().unwrap_or(0),
             },
+            ended: if self.all_arrived() {
+                "all_arrived"
+            } else if self.tick >= self.scenario.max_ticks() {
+                "max_time"
+            } else {
+                "stopped"
+            }
+            .into(),
             per_agent,
         }
     }
@@ -282,6 +315,43 @@ mod tests {
         assert!((p[0] - 0.022).abs() < 1e-12, "{p:?}");
         assert_eq!(w.pose(1).unwrap(), [0.0, 0.5, 0.0]);
         assert_eq!(w.rejected_commands(), 1);
+    }
+
+    #[test]
+    fn new_routes_and_cancels_change_what_arrived_means() {
+        let mut w = World::new(&scenario());
+        w.step(&[]);
+        assert_eq!(
+            (
+                w.arrived(),
+                w.summary(0.0, &[], 0, 0, 0).per_agent[1].goals_reached
+            ),
+            (1, 1)
+        );
+        // Robot 1 sits on its goal; a new goal 0.1 m ahead is not reached yet.
+        w.set_route(1, &[[0.1, 0.5]]);
+        assert_eq!(w.arrived(), 0);
+        w.step(&[(1, [0.2, 0.0])]);
+        w.step(&[(1, [0.0, 0.0])]);
+        let s = w.summary(0.0, &[], 0, 0, 0);
+        assert_eq!(
+            (s.per_agent[1].arrived, s.per_agent[1].goals_reached),
+            (false, 1)
+        );
+        for _ in 0..3 {
+            w.step(&[(1, [0.2, 0.0])]);
+        }
+        w.step(&[]);
+        let s = w.summary(0.0, &[], 0, 0, 0);
+        assert_eq!(
+            (s.per_agent[1].arrived, s.per_agent[1].goals_reached),
+            (true, 2),
+            "{s:?}"
+        );
+        // A cancel makes robot 0 idle: nothing left to do counts as arrived.
+        w.set_route(0, &[]);
+        assert!(w.all_arrived());
+        assert_eq!(w.summary(0.0, &[], 0, 0, 0).ended, "all_arrived");
     }
 
     #[test]

@@ -2,7 +2,10 @@
 //! session file, a running Rerun viewer, or both. Only this crate knows Rerun.
 //!
 //! Entities (timelines `tick` and `sim_time`):
-//! * `world/arena` (static): the arena's outline; `world/goals` (static): every robot's route.
+//! * `world/arena` (static): the arena's outline; `world/goals`: every robot's route, logged at
+//!   tick 0 and again whenever an operator's goal is accepted or a route cancelled.
+//! * `events`: the agents' events (`r3 goal_accepted {...}`) as a text log, warnings for
+//!   rejected goals and fallbacks.
 //! * `world/robots`: one point per robot (position, footprint radius, label `r{id}`, colour by id);
 //!   `world/robots/heading`: arrows along each heading.
 //! * `world/plans`: every robot's planned trajectory (one line strip per robot, its colour).
@@ -20,7 +23,7 @@
 
 use anyhow::{anyhow, Context};
 use common::keys::Keys;
-use common::messages::{MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::messages::{EventMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
 use common::Scenario;
 use rerun::RecordingStream;
 use std::collections::BTreeMap;
@@ -38,6 +41,10 @@ pub struct ViewerOptions {
     /// Stream to a running Rerun viewer at this gRPC URL (`rerun+http://127.0.0.1:9876/proxy`).
     pub connect: Option<String>,
     pub startup_timeout: Duration,
+    /// Close the recording on SIGINT/SIGTERM (the `viewer` binary). Off when embedded in
+    /// `fleet run`, whose simulator turns a signal into a final tick and summary that the
+    /// recording should still get.
+    pub stop_on_signal: bool,
 }
 
 /// What the logger saw.
@@ -45,6 +52,7 @@ pub struct ViewerOptions {
 pub struct ViewerReport {
     pub ticks: u64,
     pub plans: u64,
+    pub events: u64,
     pub malformed: u64,
     pub summary: Option<Summary>,
 }
@@ -53,6 +61,7 @@ enum Msg {
     Tick(Vec<u8>),
     Plan(Vec<u8>),
     Metrics(Vec<u8>),
+    Event(Vec<u8>),
     Summary(Vec<u8>),
     /// The simulator is gone, or the user interrupted us: flush and close the file.
     Stop,
@@ -109,27 +118,6 @@ fn log_static(rec: &RecordingStream, s: &Scenario) -> anyhow::Result<()> {
         [a[0] as f32, a[1] as f32],
     ];
     rec.log_static("world/arena", &rerun::LineStrips2D::new([outline]))?;
-    let mut goals = Vec::new();
-    let mut labels = Vec::new();
-    let mut colors = Vec::new();
-    for ag in &s.agents {
-        for (k, w) in ag.route.iter().enumerate() {
-            goals.push([w[0] as f32, w[1] as f32]);
-            labels.push(if ag.route.len() > 1 {
-                format!("goal r{} #{k}", ag.id)
-            } else {
-                format!("goal r{}", ag.id)
-            });
-            colors.push(color(ag.id));
-        }
-    }
-    rec.log_static(
-        "world/goals",
-        &rerun::Points2D::new(goals)
-            .with_labels(labels)
-            .with_colors(colors)
-            .with_radii([0.04]),
-    )?;
     rec.log_static(
         "metrics/min_distance",
         &rerun::SeriesLines::new().with_names(["min pairwise distance"]),
@@ -139,6 +127,32 @@ fn log_static(rec: &RecordingStream, s: &Scenario) -> anyhow::Result<()> {
         &rerun::SeriesLines::new()
             .with_names(["d_safe"])
             .with_colors([rerun::Color::from_rgb(220, 30, 30)]),
+    )?;
+    Ok(())
+}
+
+/// Every robot's route as points (`world/goals`), at the current time.
+fn log_goals(rec: &RecordingStream, routes: &BTreeMap<u32, Vec<[f64; 2]>>) -> anyhow::Result<()> {
+    let mut goals = Vec::new();
+    let mut labels = Vec::new();
+    let mut colors = Vec::new();
+    for (&id, route) in routes {
+        for (k, w) in route.iter().enumerate() {
+            goals.push([w[0] as f32, w[1] as f32]);
+            labels.push(if route.len() > 1 {
+                format!("goal r{id} #{k}")
+            } else {
+                format!("goal r{id}")
+            });
+            colors.push(color(id));
+        }
+    }
+    rec.log(
+        "world/goals",
+        &rerun::Points2D::new(goals)
+            .with_labels(labels)
+            .with_colors(colors)
+            .with_radii([0.04]),
     )?;
     Ok(())
 }
@@ -156,15 +170,19 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
     let mut report = ViewerReport::default();
     let mut positions: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
     let ids = scenario.ids();
-    let goals: BTreeMap<u32, [f64; 2]> = scenario
+    let mut routes: BTreeMap<u32, Vec<[f64; 2]>> = scenario
         .agents
         .iter()
-        .map(|a| (a.id, *a.route.last().unwrap()))
+        .map(|a| (a.id, a.route.clone()))
         .collect();
     let set_time = |tick: u64, t: f64| {
         rec.set_time_sequence("tick", tick as i64);
         rec.set_duration_secs("sim_time", t);
     };
+    set_time(0, 0.0);
+    if let Err(e) = log_goals(&rec, &routes) {
+        tracing::warn!("viewer: goals: {e:#}");
+    }
     let mut batch = PlanBatch::default();
     let flush =
         |batch: &mut PlanBatch, positions: &BTreeMap<u32, [f64; 2]>| -> anyhow::Result<()> {
@@ -255,10 +273,12 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
                     }
                     let to_goal: Vec<f64> = ids
                         .iter()
-                        .map(|i| match (positions.get(i), goals.get(i)) {
-                            (Some(p), Some(g)) => (p[0] - g[0]).hypot(p[1] - g[1]),
-                            _ => f64::NAN,
-                        })
+                        .map(
+                            |i| match (positions.get(i), routes.get(i).and_then(|r| r.last())) {
+                                (Some(p), Some(g)) => (p[0] - g[0]).hypot(p[1] - g[1]),
+                                _ => f64::NAN,
+                            },
+                        )
                         .collect();
                     rec.log("metrics/distance_to_goal", &rerun::Scalars::new(to_goal))?;
                     if !tick.done {
@@ -283,6 +303,38 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
                         &rerun::Scalars::single(m.min_distance),
                     )?;
                     rec.log("metrics/d_safe", &rerun::Scalars::single(m.d_safe))?;
+                }
+                Msg::Event(b) => {
+                    let ev: EventMsg = serde_json::from_slice(&b)?;
+                    if !ids.contains(&ev.id) {
+                        anyhow::bail!("event from unknown robot {}", ev.id);
+                    }
+                    set_time(ev.tick, ev.tick as f64 * scenario.dt);
+                    // Several events can share a tick; a timeline of their own keeps each one a
+                    // row of its own when the recording is read back as a table.
+                    report.events += 1;
+                    rec.set_time_sequence("event", report.events as i64);
+                    let level = match ev.kind.as_str() {
+                        "goal_rejected" | "fallback" => rerun::TextLogLevel::WARN,
+                        _ => rerun::TextLogLevel::INFO,
+                    };
+                    rec.log(
+                        "events",
+                        &rerun::TextLog::new(format!("r{} {} {}", ev.id, ev.kind, ev.detail))
+                            .with_level(level),
+                    )?;
+                    rec.disable_timeline("event");
+                    let new_route = match ev.kind.as_str() {
+                        "goal_accepted" => {
+                            Some(serde_json::from_value(ev.detail["waypoints"].clone())?)
+                        }
+                        "cancelled" => Some(vec![]),
+                        _ => None,
+                    };
+                    if let Some(r) = new_route {
+                        routes.insert(ev.id, r);
+                        log_goals(&rec, &routes)?;
+                    }
                 }
                 Msg::Stop => return Ok(true),
                 Msg::Summary(b) => {
@@ -347,6 +399,11 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         .callback(forward(Msg::Metrics))
         .await
         .map_err(z)?;
+    let _events = session
+        .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
+        .callback(forward(Msg::Event))
+        .await
+        .map_err(z)?;
     let _summary = session
         .declare_subscriber(keys.sim_summary())
         .callback(forward(Msg::Summary))
@@ -363,21 +420,11 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         })
         .await
         .map_err(z)?;
-    let interrupt = tx.clone();
-    tokio::spawn(async move {
-        let _ = tokio::signal::ctrl_c().await;
-        let _ = interrupt.send(Msg::Stop);
-    });
-    #[cfg(unix)]
-    {
-        let term = tx.clone();
+    if opts.stop_on_signal {
+        let interrupt = tx.clone();
         tokio::spawn(async move {
-            if let Ok(mut s) =
-                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            {
-                s.recv().await;
-                let _ = term.send(Msg::Stop);
-            }
+            common::shutdown::signalled().await;
+            let _ = interrupt.send(Msg::Stop);
         });
     }
     drop(tx);

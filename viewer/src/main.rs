@@ -40,6 +40,7 @@ async fn main() -> ExitCode {
         save: args.save.clone(),
         connect: args.rerun.clone(),
         startup_timeout: Duration::from_secs(args.startup_timeout_s),
+        stop_on_signal: true,
     };
     let result = async {
         let session = open(&args.zenoh).await?;
