@@ -4,8 +4,10 @@
     python3 scripts/read_rrd.py run.rrd
 
 Prints {"ticks": [...], "robots_per_tick": {tick: n}, "positions": {tick: [[x, y], ...]},
-"min_distance": {tick: d}}: every robot's logged position per tick, and the logged minimum
-pairwise distance series. Works on a file whose writer was killed (no footer) as well.
+"min_distance": {tick: d}, "goals": {tick: [[x, y], ...]}, "events": [[tick, text], ...],
+"summary": text or null}: every robot's logged position per tick, the logged minimum pairwise
+distance series, the goal points each time they changed, the agents' events and the run's summary.
+Works on a file whose writer was killed (no footer) as well.
 """
 import json
 import sys
@@ -26,7 +28,8 @@ def main() -> int:
     robots = cs.reader(index="tick", contents="/world/robots").to_arrow_table()
     ticks = column(robots, "tick") if "tick" in robots.column_names else robots.column("tick").to_pylist()
     positions = column(robots, ":Points2D:positions")
-    out = {"ticks": [], "robots_per_tick": {}, "positions": {}, "min_distance": {}}
+    out = {"ticks": [], "robots_per_tick": {}, "positions": {}, "min_distance": {}, "goals": {},
+           "events": [], "summary": None}
     for t, p in zip(ticks, positions):
         if p is None:
             continue
@@ -37,6 +40,24 @@ def main() -> int:
     for t, v in zip(metrics.column("tick").to_pylist(), column(metrics, ":Scalars:scalars")):
         if v:
             out["min_distance"][str(int(t))] = float(v[0])
+    goals = cs.reader(index="tick", contents="/world/goals").to_arrow_table()
+    if goals.num_rows:
+        for t, p in zip(goals.column("tick").to_pylist(), column(goals, ":Points2D:positions")):
+            if p is not None:
+                out["goals"][str(int(t))] = [list(map(float, xy)) for xy in p]
+    # One row per event on the viewer's `event` timeline (several events can share a tick).
+    try:
+        events = cs.reader(index="event", contents="/events").to_arrow_table()
+    except ValueError:  # a run without a single event has no `event` timeline
+        events = None
+    if events is not None and events.num_rows:
+        for t, texts in zip(column(events, "tick"), column(events, ":TextLog:text")):
+            for text in texts or []:
+                out["events"].append([int(t), text])
+    summary = cs.reader(index=None, contents="/summary").to_arrow_table()
+    if any(n.endswith(":TextDocument:text") for n in summary.column_names):  # absent if killed
+        texts = column(summary, ":TextDocument:text")
+        out["summary"] = texts[0][0] if texts and texts[0] else None
     json.dump(out, sys.stdout)
     return 0
 

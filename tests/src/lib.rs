@@ -46,3 +46,116 @@ pub fn run_ok(cmd: &mut Command) -> Output {
 pub fn read_summary(path: &Path) -> common::messages::Summary {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
+
+/// A recording read back by the real Python rerun-sdk (`scripts/read_rrd.py`), as its JSON.
+pub fn read_rrd(path: &Path) -> serde_json::Value {
+    let out = Command::new("python3")
+        .arg(repo().join("scripts/read_rrd.py"))
+        .arg(path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "read_rrd.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Runs `scripts/send_goal.py` (eclipse-zenoh) against a fleet and returns its output.
+pub fn send_goal(endpoint: &str, fleet: &str, args: &[&str]) -> Output {
+    Command::new("python3")
+        .arg(repo().join("scripts/send_goal.py"))
+        .args(["-e", endpoint, "--fleet", fleet])
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// Bad goals for robot `id`, each with the words its error reply must contain: malformed JSON,
+/// NaN, outside the arena, an empty route, a wrong shape, a 10 MB payload, an unknown id.
+pub fn bad_goal_cases(id: u32) -> Vec<(Vec<String>, &'static str)> {
+    let big = tmp("10MB.json");
+    if !big.exists() {
+        std::fs::write(&big, vec![b' '; 10 << 20]).unwrap();
+    }
+    let id = id.to_string();
+    let with_id = |rest: &[&str]| -> Vec<String> {
+        ["--id", id.as_str()]
+            .iter()
+            .chain(rest)
+            .map(|s| s.to_string())
+            .collect()
+    };
+    vec![
+        (with_id(&["--raw", "{\"x\": 1,"]), "malformed JSON"),
+        (
+            with_id(&["--raw", "{\"x\": NaN, \"y\": 0}"]),
+            "not a finite number",
+        ),
+        (with_id(&["--x", "9", "--y", "0"]), "outside the arena"),
+        (with_id(&["--waypoints", "[]"]), "empty route"),
+        (with_id(&["--raw", "{\"speed\": 3}"]), "need {x, y}"),
+        (
+            with_id(&["--raw-file", &big.to_string_lossy()]),
+            "larger than the limit",
+        ),
+        (
+            ["--id", "42", "--x", "0", "--y", "0"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            "unknown agent id 42",
+        ),
+    ]
+}
+
+/// Sends every bad goal of [`bad_goal_cases`] as a `get` and checks that each is answered with
+/// an error reply that says why.
+pub fn assert_bad_goals_rejected(endpoint: &str, fleet: &str, id: u32) {
+    for (args, reason) in bad_goal_cases(id) {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = send_goal(endpoint, fleet, &args);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {text}");
+        let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+        assert_eq!(r["ok"], false);
+        assert!(
+            r["error"].as_str().unwrap().contains(reason),
+            "{args:?}: {text} should say {reason:?}"
+        );
+    }
+}
+
+/// A child process that is killed if the test fails before it ends (a real-time fleet would
+/// otherwise run on after the test).
+pub struct ChildGuard(pub std::process::Child);
+
+impl ChildGuard {
+    /// SIGINT: for `fleet run` and `simulator`, "stop the run, with a summary".
+    pub fn interrupt(&self) {
+        // SAFETY: kill(2) on a pid we spawned and have not reaped.
+        unsafe {
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGINT);
+        }
+    }
+
+    /// Waits at most `limit` for the exit status.
+    pub fn wait_for(&mut self, limit: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let deadline = std::time::Instant::now() + limit;
+        while std::time::Instant::now() < deadline {
+            if let Some(s) = self.0.try_wait().unwrap() {
+                return Some(s);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        None
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}

@@ -2,18 +2,9 @@
 //! reached; bad input of every kind gets a clear error reply (get) or event (put), and the agent
 //! keeps its last valid goal and keeps running.
 
-use fleet_tests::{binary, read_summary, repo, tmp};
-use std::process::{Command, Output, Stdio};
+use fleet_tests::{assert_bad_goals_rejected, binary, read_summary, repo, send_goal, tmp};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn send(endpoint: &str, fleet: &str, args: &[&str]) -> Output {
-    Command::new("python3")
-        .arg(repo().join("scripts/send_goal.py"))
-        .args(["-e", endpoint, "--fleet", fleet])
-        .args(args)
-        .output()
-        .unwrap()
-}
 
 #[test]
 fn goals_from_python_accepted_rejected_and_reached() {
@@ -61,7 +52,7 @@ fn goals_from_python_accepted_rejected_and_reached() {
     // The valid goal first (retrying until agent 0 is up and answers).
     let deadline = Instant::now() + Duration::from_secs(30);
     let ok = loop {
-        let out = send(
+        let out = send_goal(
             &endpoint,
             fleet,
             &["--id", "0", "--x", "-1.0", "--y", "1.2"],
@@ -82,37 +73,9 @@ fn goals_from_python_accepted_rejected_and_reached() {
     assert_eq!(reply["ok"], true);
 
     // Bad input, each with its reason.
-    let big = tmp("10MB.json");
-    std::fs::write(&big, vec![b' '; 10 << 20]).unwrap();
-    let big = big.to_string_lossy().into_owned();
-    let cases: [(&[&str], &str); 7] = [
-        (&["--id", "0", "--raw", "{\"x\": 1,"], "malformed JSON"),
-        (
-            &["--id", "0", "--raw", "{\"x\": NaN, \"y\": 0}"],
-            "not a finite number",
-        ),
-        (&["--id", "0", "--x", "9", "--y", "0"], "outside the arena"),
-        (&["--id", "0", "--waypoints", "[]"], "empty route"),
-        (&["--id", "0", "--raw", "{\"speed\": 3}"], "need {x, y}"),
-        (&["--id", "0", "--raw-file", &big], "larger than the limit"),
-        (
-            &["--id", "42", "--x", "0", "--y", "0"],
-            "unknown agent id 42",
-        ),
-    ];
-    for (args, reason) in cases {
-        let out = send(&endpoint, fleet, args);
-        let text = String::from_utf8_lossy(&out.stdout);
-        assert_eq!(out.status.code(), Some(1), "{args:?}: {text}");
-        let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
-        assert_eq!(r["ok"], false);
-        assert!(
-            r["error"].as_str().unwrap().contains(reason),
-            "{args:?}: {text} should say {reason:?}"
-        );
-    }
+    assert_bad_goals_rejected(&endpoint, fleet, 0);
     // A bad put has no reply: it becomes an event.
-    let out = send(
+    let out = send_goal(
         &endpoint,
         fleet,
         &["--id", "1", "--raw", "not json", "--put"],

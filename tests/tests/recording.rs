@@ -2,24 +2,9 @@
 //! mid-run whose file still loads.
 
 use common::messages::Summary;
-use fleet_tests::{binary, read_summary, repo, run_ok, tmp};
-use std::path::Path;
+use fleet_tests::{binary, read_rrd, read_summary, repo, run_ok, tmp};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn read_rrd(path: &Path) -> serde_json::Value {
-    let out = Command::new("python3")
-        .arg(repo().join("scripts/read_rrd.py"))
-        .arg(path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "read_rrd.py: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
 
 /// From the file alone: every robot's position at every tick, and the minimum-distance series
 /// equal to the summary's (f32 in the file).

@@ -1,0 +1,286 @@
+//! Real time, driven by operators: `fleet run scenarios/yard4.toml --realtime` (four parked
+//! robots, no goals) idles until Python (`scripts/send_goal.py`) sends two goals and a
+//! three-waypoint route; bad input mid-route is answered with reasons and changes nothing; the
+//! robots' published states show every goal reached, in order (and the goal heading faced), with
+//! no pair closer than d_safe; SIGINT ends the run with a summary.
+
+use common::keys::Keys;
+use common::messages::{EventMsg, StateMsg};
+use common::zenoh_args::{open, ZenohArgs};
+use fleet_tests::{
+    assert_bad_goals_rejected, binary, read_rrd, read_summary, repo, send_goal, tmp, ChildGuard,
+};
+use std::collections::BTreeMap;
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Positions by tick, as the simulator published them on `agent/{id}/state`.
+type Seen = Arc<Mutex<BTreeMap<u64, BTreeMap<u32, StateMsg>>>>;
+
+const D_SAFE: f64 = 0.2;
+/// Final goals count within goal_tolerance; intermediate waypoints are passed within 0.1 m.
+const TOL: f64 = 0.05;
+const PASS: f64 = 0.1;
+
+fn dist(a: &[f64], b: &[f64]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// The first tick at or after `from` at which robot `id` is within `tol` of `p`.
+fn reached(seen: &Seen, id: u32, p: [f64; 2], tol: f64, from: u64) -> Option<u64> {
+    let seen = seen.lock().unwrap();
+    seen.range(from..)
+        .find(|(_, s)| s.get(&id).is_some_and(|st| dist(&st.pose, &p) <= tol))
+        .map(|(k, _)| *k)
+}
+
+async fn send(endpoint: &str, fleet: &str, args: &[&str]) -> serde_json::Value {
+    let (e, f) = (endpoint.to_string(), fleet.to_string());
+    let args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+    let out = tokio::task::spawn_blocking(move || {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        send_goal(&e, &f, &a)
+    })
+    .await
+    .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert_eq!(out.status.code(), Some(0), "{text}");
+    serde_json::from_str(text.trim()).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn realtime_fleet_follows_goals_and_routes_from_python() {
+    let fleet = "it-realtime";
+    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
+    let (summary, rrd) = (tmp("realtime.json"), tmp("realtime.rrd"));
+    let mut run = ChildGuard(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(repo().join("scenarios/yard4.toml"))
+            .args(["--realtime", "--fleet", fleet, "-l", &endpoint, "--summary"])
+            .arg(&summary)
+            .arg("--record")
+            .arg(&rrd)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+
+    // Our own view of the fleet: every published state and event.
+    let keys = Keys::new(fleet);
+    let session = loop {
+        // The fleet's listener may not be up yet.
+        match open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()])).await {
+            Ok(s) => break s,
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    };
+    let seen: Seen = Arc::default();
+    let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
+    let (seen_cb, events_cb) = (seen.clone(), events.clone());
+    let _states = session
+        .declare_subscriber(keys.states())
+        .callback(move |s| {
+            if let Ok(st) = serde_json::from_slice::<StateMsg>(&s.payload().to_bytes()) {
+                seen_cb
+                    .lock()
+                    .unwrap()
+                    .entry(st.tick)
+                    .or_default()
+                    .insert(st.id, st);
+            }
+        })
+        .await
+        .unwrap();
+    let _events = session
+        .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
+        .callback(move |s| {
+            if let Ok(e) = serde_json::from_slice::<EventMsg>(&s.payload().to_bytes()) {
+                events_cb.lock().unwrap().push(e);
+            }
+        })
+        .await
+        .unwrap();
+
+    // Without goals the fleet idles: the clock runs, nobody moves.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while seen.lock().unwrap().len() < 20 {
+        assert!(
+            Instant::now() < deadline,
+            "no states from the real-time fleet"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let start_tick = {
+        let s = seen.lock().unwrap();
+        let (&k, last) = s.iter().next_back().unwrap();
+        assert_eq!(last.len(), 4);
+        assert!(
+            last.values().all(|st| st.vel == [0.0, 0.0]),
+            "an idle robot moved: {last:?}"
+        );
+        k
+    };
+
+    // Robots 0 and 2 swap corners (head-on through the middle), robot 1 drives a three-waypoint
+    // route across their paths, robot 3 stays parked.
+    let route = [[0.3, -0.2], [-0.6, -0.2], [-0.4, 0.9]];
+    let r = send(&endpoint, fleet, &["--id", "0", "--x", "1", "--y", "1"]).await;
+    assert_eq!(r["ok"], true, "{r}");
+    let r = send(
+        &endpoint,
+        fleet,
+        &["--id", "2", "--x", "-1", "--y", "-1", "--theta", "0"],
+    )
+    .await;
+    assert_eq!(r["ok"], true, "{r}");
+    let r = send(
+        &endpoint,
+        fleet,
+        &[
+            "--id",
+            "1",
+            "--waypoints",
+            &serde_json::to_string(&route).unwrap(),
+        ],
+    )
+    .await;
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(r["goal"]["route"]["waypoints"], serde_json::json!(route));
+
+    // Bad input to robot 1 while it drives: every get answered with its reason, a bad put
+    // becomes an event, and the route goes on.
+    let (e, f) = (endpoint.clone(), fleet.to_string());
+    tokio::task::spawn_blocking(move || {
+        assert_bad_goals_rejected(&e, &f, 1);
+        let out = send_goal(
+            &e,
+            &f,
+            &["--id", "1", "--raw", "{\"x\": 1e999, \"y\": 0}", "--put"],
+        );
+        assert!(out.status.success());
+    })
+    .await
+    .unwrap();
+
+    // Everyone gets there: robot 1 through its waypoints in order.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let arrivals = loop {
+        let a0 = reached(&seen, 0, [1.0, 1.0], TOL, start_tick);
+        let a2 = reached(&seen, 2, [-1.0, -1.0], TOL, start_tick);
+        let mut from = start_tick;
+        let mut a1 = Vec::new();
+        for (k, w) in route.into_iter().enumerate() {
+            let tol = if k + 1 == route.len() { TOL } else { PASS };
+            match reached(&seen, 1, w, tol, from) {
+                Some(k) => {
+                    a1.push(k);
+                    from = k;
+                }
+                None => break,
+            }
+        }
+        // Robot 2 was asked to face theta = 0 at its goal (it arrives facing about -3pi/4).
+        let heading2 = seen
+            .lock()
+            .unwrap()
+            .values()
+            .next_back()
+            .and_then(|m| m.get(&2))
+            .map(|st| st.pose[2]);
+        let faced = heading2.is_some_and(|h| common::model::wrap_angle(h).abs() < 0.05);
+        if let (Some(a0), Some(a2), 3, true) = (a0, a2, a1.len(), faced) {
+            break (a0, a1, a2);
+        }
+        assert!(
+            Instant::now() < deadline,
+            "not all goals reached in 120 s: 0 {a0:?}, 1 {a1:?}, 2 {a2:?} facing {heading2:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+
+    // Collision-free, from the published states alone.
+    let (min_d, parked_moved) = {
+        let s = seen.lock().unwrap();
+        let mut min_d = f64::INFINITY;
+        for states in s.values().filter(|m| m.len() == 4) {
+            let v: Vec<&StateMsg> = states.values().collect();
+            for i in 0..v.len() {
+                for j in i + 1..v.len() {
+                    min_d = min_d.min(dist(&v[i].pose, &v[j].pose));
+                }
+            }
+        }
+        let moved = s
+            .values()
+            .filter_map(|m| m.get(&3))
+            .map(|st| dist(&st.pose, &[-1.0, 1.0]))
+            .fold(0.0, f64::max);
+        (min_d, moved)
+    };
+    assert!(min_d >= D_SAFE, "robots came {min_d:.3} m close");
+    assert!(
+        parked_moved < 1e-9,
+        "the parked robot moved {parked_moved} m"
+    );
+
+    // The run ends on SIGINT, with a summary that agrees.
+    run.interrupt();
+    let status = run
+        .wait_for(Duration::from_secs(20))
+        .expect("fleet did not stop on SIGINT");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    assert_eq!(sum.ended, "stopped");
+    assert!(sum.success && sum.collisions == 0, "{}", sum.table());
+    assert!(sum.min_distance >= D_SAFE);
+    let goals: Vec<u32> = sum.per_agent.iter().map(|a| a.goals_reached).collect();
+    assert_eq!(goals, [1, 1, 1, 0], "{}", sum.table());
+
+    // Events: three waypoints and a finished route for robot 1, the bad put rejected.
+    let ev = events.lock().unwrap();
+    let of = |id: u32, kind: &str| ev.iter().filter(|e| e.id == id && e.kind == kind).count();
+    assert_eq!(of(1, "goal_reached"), 3, "{arrivals:?} {ev:?}");
+    assert_eq!(of(1, "route_finished"), 1);
+    assert!(of(1, "goal_rejected") >= 7, "{ev:?}");
+    assert_eq!((of(0, "route_finished"), of(2, "route_finished")), (1, 1));
+    assert_eq!(of(3, "goal_accepted"), 0);
+
+    // The recording, read back by rerun-sdk, holds it all up to the stop: the events, the goals
+    // as operators changed them, the last tick and the summary.
+    let r = read_rrd(&rrd);
+    let texts: Vec<&str> = r["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[1].as_str().unwrap())
+        .collect();
+    for wanted in [
+        "r1 goal_accepted",
+        "r1 goal_rejected",
+        "r1 route_finished",
+        "r2 route_finished",
+    ] {
+        assert!(
+            texts.iter().any(|t| t.starts_with(wanted)),
+            "{wanted}: {texts:?}"
+        );
+    }
+    assert_eq!(texts.len(), ev.len(), "every event recorded once");
+    let goals = r["goals"].as_object().unwrap();
+    let latest = goals
+        .iter()
+        .max_by_key(|(k, _)| k.parse::<u64>().unwrap())
+        .map(|(_, v)| v.as_array().unwrap().len());
+    assert_eq!(latest, Some(1 + route.len() + 1), "{goals:?}");
+    let last = r["ticks"]
+        .as_array()
+        .unwrap()
+        .last()
+        .unwrap()
+        .as_u64()
+        .unwrap();
+    assert_eq!(last, sum.ticks, "the final tick is in the recording");
+    assert!(r["summary"].as_str().unwrap().contains("ended stopped"));
+}
