@@ -284,3 +284,141 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
     assert_eq!(last, sum.ticks, "the final tick is in the recording");
     assert!(r["summary"].as_str().unwrap().contains("ended stopped"));
 }
+
+/// No process is left with this fleet name on its command line (Linux /proc).
+fn processes_of(fleet: &str) -> Vec<String> {
+    let mut left = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        if let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) {
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            if cmd.contains(&format!("--fleet {fleet} ")) {
+                left.push(cmd);
+            }
+        }
+    }
+    left
+}
+
+/// `--processes`: SIGINT to `fleet` stops the simulator first (its children have their own
+/// process group), then every agent ends as after a normal run: exit 0, a summary, nothing left.
+#[test]
+fn processes_fleet_stops_cleanly_on_sigint() {
+    let fleet = "it-rt-processes";
+    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
+    let summary = tmp("rt-processes.json");
+    let mut run = ChildGuard(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(repo().join("scenarios/yard4.toml"))
+            .args([
+                "--realtime",
+                "--processes",
+                "--fleet",
+                fleet,
+                "-l",
+                &endpoint,
+            ])
+            .arg("--summary")
+            .arg(&summary)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // Up when agent 3 answers a goal.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while send_goal(
+        &endpoint,
+        fleet,
+        &["--id", "3", "--x", "-0.5", "--y", "0.5"],
+    )
+    .status
+    .code()
+        != Some(0)
+    {
+        assert!(Instant::now() < deadline, "agent 3 never answered");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    run.interrupt();
+    let status = run
+        .wait_for(Duration::from_secs(20))
+        .expect("fleet --processes did not stop on SIGINT");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    assert_eq!(sum.ended, "stopped");
+    assert!(sum.ticks > 0 && sum.collisions == 0, "{}", sum.table());
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !processes_of(fleet).is_empty() {
+        assert!(
+            Instant::now() < deadline,
+            "left running: {:?}",
+            processes_of(fleet)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A get on `sim/stop` ends a lockstep run that would otherwise never end (`--until stopped`).
+#[tokio::test(flavor = "multi_thread")]
+async fn sim_stop_ends_a_run_with_a_summary() {
+    let fleet = "it-sim-stop";
+    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
+    let summary = tmp("sim-stop.json");
+    let mut run = ChildGuard(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(repo().join("scenarios/yard4.toml"))
+            .args(["--until", "stopped", "--fleet", fleet, "-l", &endpoint])
+            .arg("--summary")
+            .arg(&summary)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let keys = Keys::new(fleet);
+    let session = loop {
+        match open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()])).await {
+            Ok(s) => break s,
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    };
+    // Wait until the world runs (past max_time = 600 s would end an `arrived` run).
+    let ticks = session.declare_subscriber(keys.sim_tick()).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let s = tokio::time::timeout(Duration::from_secs(30), ticks.recv_async())
+            .await
+            .expect("no ticks")
+            .unwrap();
+        let t: common::messages::TickMsg = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+        if t.tick >= 50 {
+            break;
+        }
+        assert!(Instant::now() < deadline);
+    }
+    let replies = session.get(keys.sim_stop()).await.unwrap();
+    let reply = tokio::time::timeout(Duration::from_secs(5), replies.recv_async())
+        .await
+        .expect("sim/stop unanswered")
+        .unwrap();
+    let body: serde_json::Value =
+        serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
+    assert_eq!(body["ok"], true);
+    let stopped_at = body["tick"].as_u64().unwrap();
+    let status = tokio::task::spawn_blocking(move || {
+        let s = run.wait_for(Duration::from_secs(20));
+        (s, run)
+    })
+    .await
+    .unwrap()
+    .0
+    .expect("the run did not end after sim/stop");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    assert_eq!(sum.ended, "stopped");
+    assert!(
+        sum.ticks >= stopped_at && sum.ticks <= stopped_at + 2,
+        "stopped at {stopped_at}, ended at {}",
+        sum.ticks
+    );
+}

@@ -421,9 +421,10 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         .await
         .map_err(z)?;
     if opts.stop_on_signal {
+        let mut signals = common::shutdown::Signals::new()?;
         let interrupt = tx.clone();
         tokio::spawn(async move {
-            common::shutdown::signalled().await;
+            signals.next().await;
             let _ = interrupt.send(Msg::Stop);
         });
     }
