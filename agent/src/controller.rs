@@ -85,6 +85,9 @@ pub struct Controller {
     /// set: from then on it turns to `final_heading`. (Weighting the heading any earlier parks a
     /// unicycle sideways, short of its goal: measured 6 cm.)
     at_final_goal: bool,
+    /// Standing still within the heading de-weight radius but outside the goal tolerance, with
+    /// nobody near: turn to face the goal (see `monitor_deadlock`).
+    aligning: bool,
     waypoint: usize,
     previous: Option<PreviousPlan>,
     cycle: u64,
@@ -116,6 +119,7 @@ impl Controller {
             route: spec.route.clone(),
             final_heading: None,
             at_final_goal: false,
+            aligning: false,
             waypoint: 0,
             previous: None,
             cycle: 0,
@@ -172,6 +176,7 @@ impl Controller {
         self.route = route;
         self.final_heading = heading;
         self.at_final_goal = false;
+        self.aligning = false;
         self.waypoint = 0;
         self.progress.clear();
         self.detour = None;
@@ -290,10 +295,19 @@ impl Controller {
         while self.progress.len() > s.stall_window + 1 {
             self.progress.pop_front();
         }
-        let stalled = self.progress.len() > s.stall_window
-            && self.progress.front().unwrap() - d_goal < s.stall_progress
-            && d_goal > 2.0 * s.goal_tolerance
-            && self.recently_constrained > 0;
+        let no_progress = self.progress.len() > s.stall_window
+            && self.progress.front().unwrap() - d_goal < s.stall_progress;
+        // Parked beside the goal, alone: at v = 0 the linearised model cannot see that turning
+        // would help (a heading change moves nothing), and near the goal the heading is not
+        // weighted, so the robot would stay a few centimetres off for good. Turn it to face the
+        // goal, then it drives there.
+        if d_goal <= s.goal_tolerance || d_goal >= s.heading_deweight_radius {
+            self.aligning = false;
+        } else if no_progress && self.recently_constrained == 0 {
+            self.aligning = true;
+        }
+        let stalled =
+            no_progress && d_goal > 2.0 * s.goal_tolerance && self.recently_constrained > 0;
         if !stalled {
             return goal;
         }
@@ -416,12 +430,22 @@ impl Controller {
         let final_heading = self.final_heading.filter(|_| {
             self.at_final_goal && self.detour.is_none() && self.current_goal() == Some(target)
         });
+        // Aligning: face the goal from where the robot is, or face away from it when that is the
+        // smaller turn (it then reverses in).
+        let align_heading = (self.aligning && self.current_goal() == Some(target)).then(|| {
+            let bearing = (target[1] - obs.pose[1]).atan2(target[0] - obs.pose[0]);
+            if wrap_angle(bearing - obs.pose[2]).abs() > std::f64::consts::FRAC_PI_2 {
+                wrap_angle(bearing + std::f64::consts::PI)
+            } else {
+                bearing
+            }
+        });
         for t in 1..=t_len {
             let w = if t == t_len { s.terminal_weight } else { 1.0 };
             let nom = nominal[t];
             let to_goal = [target[0] - nom[0], target[1] - nom[1]];
             let near = to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius;
-            let (heading_w, wanted) = match (near, final_heading) {
+            let (heading_w, wanted) = match (near, final_heading.or(align_heading)) {
                 (false, _) => (s.q[2], to_goal[1].atan2(to_goal[0])),
                 (true, Some(h)) => (s.q[2], h),
                 (true, None) => (0.0, to_goal[1].atan2(to_goal[0])),

@@ -363,3 +363,37 @@ fn a_goal_heading_is_faced_on_arrival() {
     assert!(free[0].hypot(free[1]) <= 0.05, "{free:?}");
     assert!(free[2].abs() < 0.3, "turned without being asked: {free:?}");
 }
+
+/// A robot standing still a few centimetres beside its goal, facing across it, cannot reach it
+/// through the LTV model alone (at v = 0 a heading change moves nothing in the linearisation, and
+/// the heading is not weighted near the goal): seen in the dispatcher runs, robots parked 5-7 cm
+/// off their goals for minutes. The controller turns it to face the goal (or away from it, to
+/// reverse) and it arrives.
+#[test]
+fn a_robot_parked_beside_its_goal_still_arrives() {
+    for (start, goal) in [
+        ([0.0, 0.0, std::f64::consts::FRAC_PI_2], [0.07, 0.0]),
+        ([1.53, -1.62, -0.66], [1.57, -1.56]), // the dispatcher's case
+        ([0.0, 0.0, 0.0], [0.0, -0.3]),
+    ] {
+        let mut c = controller(start, goal, MpcSettings::default());
+        let mut x = start;
+        let mut arrived = None;
+        for tick in 0..300 {
+            let out = c.step(&Observation {
+                tick,
+                pose: x,
+                neighbours: &[],
+            });
+            x = common::model::step_exact(&x, &[out.cmd.v, out.cmd.omega], 0.1);
+            if arrived.is_none() && (x[0] - goal[0]).hypot(x[1] - goal[1]) <= 0.05 {
+                arrived = Some(tick);
+            }
+        }
+        let off = (x[0] - goal[0]).hypot(x[1] - goal[1]);
+        assert!(
+            arrived.is_some() && off <= 0.05,
+            "from {start:?} to {goal:?}: ended {off:.3} m off at {x:?}"
+        );
+    }
+}
