@@ -48,7 +48,7 @@ fn dispatcher_keeps_eight_robots_busy_for_five_minutes_without_violations() {
     assert!(sum.min_distance >= 0.2, "{}", sum.table());
     for a in &sum.per_agent {
         assert!(
-            a.goals_reached >= 5,
+            a.goals_reached >= 10,
             "robot {} reached only {} goals\n{}",
             a.id,
             a.goals_reached,
