@@ -26,7 +26,9 @@ def main() -> int:
     ap.add_argument("--connect", "-e", action="append", default=[], help="endpoint to connect to")
     ap.add_argument("--mode", "-m", default="peer", choices=["peer", "client"])
     ap.add_argument("--fleet", default="demo")
-    ap.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds")
+    ap.add_argument("--timeout", type=float, default=120.0,
+                    help="give up after this many seconds without a summary (0: wait until Ctrl-C, "
+                         "for a real-time fleet)")
     ap.add_argument("--json-out", help="write the figures here as JSON")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
@@ -72,7 +74,11 @@ def main() -> int:
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(f"{prefix}/**", on_sample)
         token = session.liveliness().declare_token(f"{prefix}/alive/observer/py-{os.getpid()}")
-        if not done.wait(args.timeout):
+        try:
+            ended = done.wait(args.timeout if args.timeout > 0 else None)
+        except KeyboardInterrupt:
+            ended = True  # the operator stopped watching: report what was seen
+        if not ended:
             print("watch_fleet: no summary before the timeout", file=sys.stderr)
             return 1
         time.sleep(0.2)  # let the last states arrive

@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 /// The signals that end a run, registered when this is created: one that arrives before anyone
-/// waits on it is kept, not lost (seen: a lazily registered Ctrl-C listener missed the signal).
+/// waits on it (during start-up, before the waiting task first runs) is kept, not lost.
 pub struct Signals {
     #[cfg(unix)]
     interrupt: tokio::signal::unix::Signal,
