@@ -174,6 +174,10 @@ pub struct Summary {
     #[serde(default)]
     pub detours: u64,
     pub solve_us: SolveStats,
+    /// Real time: commands that missed their tick (the robot got its previous one again),
+    /// summed over robots and ticks.
+    #[serde(default)]
+    pub late_commands: u64,
     /// Why the run ended: `all_arrived`, `max_time` or `stopped`.
     #[serde(default)]
     pub ended: String,
@@ -187,6 +191,7 @@ impl Summary {
             wall_s: 0.0,
             solve_us: SolveStats::default(),
             barrier_timeouts: 0,
+            late_commands: 0,
             ..self.clone()
         }
     }
@@ -208,8 +213,8 @@ impl Summary {
         );
         let _ = writeln!(
             s,
-            "ticks {}  ended {}  wall {:.2} s  barrier_timeouts {}  fallbacks {}  detours {}  solve p50 {} us  p99 {} us  max {} us",
-            self.ticks, self.ended, self.wall_s, self.barrier_timeouts, self.fallbacks, self.detours,
+            "ticks {}  ended {}  wall {:.2} s  barrier_timeouts {}  late_commands {}  fallbacks {}  detours {}  solve p50 {} us  p99 {} us  max {} us",
+            self.ticks, self.ended, self.wall_s, self.barrier_timeouts, self.late_commands, self.fallbacks, self.detours,
             self.solve_us.p50, self.solve_us.p99, self.solve_us.max
         );
         let _ = writeln!(

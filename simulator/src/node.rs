@@ -213,6 +213,7 @@ pub async fn run_simulator(
     let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
     let mut latest: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
     let mut rogue = 0u64;
+    let mut late_commands = 0u64;
     let mut missed: BTreeMap<u32, u32> = BTreeMap::new();
     let dt = Duration::from_secs_f64(scenario.dt);
     let mut next_wall = Instant::now();
@@ -296,6 +297,9 @@ pub async fn run_simulator(
                         {
                             if opts.realtime {
                                 latest.insert(c.id, [c.v, c.omega]);
+                                if c.tick == k {
+                                    got.insert(c.id, [c.v, c.omega]);
+                                }
                             } else if c.tick == k {
                                 got.insert(c.id, [c.v, c.omega]);
                             }
@@ -347,6 +351,15 @@ pub async fn run_simulator(
                 }
             }
         }
+        if opts.realtime {
+            // Alive robots whose command for this tick did not come in time: they get their
+            // previous one again.
+            let alive_now = alive.lock().unwrap().clone();
+            late_commands += ids
+                .iter()
+                .filter(|i| alive_now.contains(i) && !got.contains_key(i))
+                .count() as u64;
+        }
         let applied: Vec<(u32, [f64; 2])> = if opts.realtime {
             latest.iter().map(|(i, u)| (*i, *u)).collect()
         } else {
@@ -388,6 +401,7 @@ pub async fn run_simulator(
             // A run without an end of its own succeeds when nobody came too close.
             s.success = s.collisions == 0;
         }
+        s.late_commands = late_commands;
         if !finished(&world) {
             s.ended = "stopped".into();
         } else if opts.until == RunEnd::MaxTime {

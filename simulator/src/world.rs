@@ -281,6 +281,7 @@ impl World {
                 p99: percentile(solve_us, 99.0),
                 max: solve_us.iter().copied().max().unwrap_or(0),
             },
+            late_commands: 0,
             ended: if self.all_arrived() {
                 "all_arrived"
             } else if self.tick >= self.scenario.max_ticks() {
