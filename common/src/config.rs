@@ -67,14 +67,28 @@ pub enum RunEnd {
     Stopped,
 }
 
-impl RunEnd {
-    /// What a run does when nobody says: lockstep runs end, real-time runs wait for operators.
-    pub fn default_for(realtime: bool) -> Self {
-        if realtime {
+/// The clock flags shared by `fleet run` and `simulator`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ClockArgs {
+    /// Step on the wall clock instead of lockstep; runs until stopped unless --until says
+    /// otherwise, so that operators can drive the fleet.
+    #[arg(long)]
+    pub realtime: bool,
+    /// When the run ends [default: arrived; with --realtime: stopped]. Ctrl-C, SIGTERM or a get
+    /// on sim/stop always ends it, with a summary.
+    #[arg(long, value_enum)]
+    pub until: Option<RunEnd>,
+}
+
+impl ClockArgs {
+    /// `--until`, or what a run does when nobody says: lockstep runs end, real-time runs wait
+    /// for operators.
+    pub fn until(&self) -> RunEnd {
+        self.until.unwrap_or(if self.realtime {
             RunEnd::Stopped
         } else {
             RunEnd::Arrived
-        }
+        })
     }
 }
 

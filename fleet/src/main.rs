@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use common::{CollisionMode, NeighbourMode, RunEnd, Scenario};
+use common::{CollisionMode, NeighbourMode, Scenario};
 use fleet::reference::ReferenceLoop;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -55,14 +55,8 @@ enum Command {
         /// Start simulator and agents as child processes instead of tasks.
         #[arg(long)]
         processes: bool,
-        /// Step on the wall clock instead of lockstep; runs until stopped unless --until says
-        /// otherwise, so that operators can drive the fleet.
-        #[arg(long)]
-        realtime: bool,
-        /// When the run ends [default: arrived; with --realtime: stopped]. Ctrl-C, SIGTERM or a
-        /// get on sim/stop always ends it, with a summary.
-        #[arg(long, value_enum)]
-        until: Option<RunEnd>,
+        #[command(flatten)]
+        clock: common::config::ClockArgs,
         /// Write the summary JSON here.
         #[arg(long)]
         summary: Option<PathBuf>,
@@ -153,8 +147,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
         Command::Run {
             scenario,
             processes,
-            realtime,
-            until,
+            clock,
             summary,
             trace,
             fleet,
@@ -169,8 +162,8 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 return Err(BadInput("--collision/--neighbours with --processes: put them in the scenario's [controller] table".into()).into());
             }
             let mut opts = fleet::launcher::RunOptions::new(&fleet, zenoh);
-            opts.realtime = realtime;
-            opts.until = until.unwrap_or(RunEnd::default_for(realtime));
+            opts.realtime = clock.realtime;
+            opts.until = clock.until();
             opts.skip_agents = skip_agent;
             opts.wait_observers = wait_observers;
             opts.record = record;

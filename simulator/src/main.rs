@@ -3,7 +3,7 @@
 
 use clap::Parser;
 use common::zenoh_args::{open, ZenohArgs};
-use common::{RunEnd, Scenario};
+use common::Scenario;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -21,14 +21,8 @@ struct Args {
     /// Key prefix: dmpc/<fleet>/...
     #[arg(long, default_value = "demo")]
     fleet: String,
-    /// Step on the wall clock instead of lockstep; runs until stopped unless --until says
-    /// otherwise.
-    #[arg(long)]
-    realtime: bool,
-    /// When the run ends [default: arrived; with --realtime: stopped]. Ctrl-C, SIGTERM or a get
-    /// on sim/stop always ends it, with a summary.
-    #[arg(long, value_enum)]
-    until: Option<RunEnd>,
+    #[command(flatten)]
+    clock: common::config::ClockArgs,
     /// Write the summary JSON here.
     #[arg(long)]
     summary: Option<PathBuf>,
@@ -61,8 +55,8 @@ async fn main() -> ExitCode {
         }
     };
     let mut opts = simulator::node::SimOptions::new(&args.fleet);
-    opts.realtime = args.realtime;
-    opts.until = args.until.unwrap_or(RunEnd::default_for(args.realtime));
+    opts.realtime = args.clock.realtime;
+    opts.until = args.clock.until();
     common::shutdown::stop_on_signal(opts.stop.clone());
     opts.wait_observers = args.wait_observers;
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);

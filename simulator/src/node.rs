@@ -354,7 +354,7 @@ pub async fn run_simulator(
         if opts.realtime {
             // Alive robots whose command for this tick did not come in time: they get their
             // previous one again.
-            let alive_now = alive.lock().unwrap().clone();
+            let alive_now = alive.lock().unwrap();
             late_commands += ids
                 .iter()
                 .filter(|i| alive_now.contains(i) && !got.contains_key(i))

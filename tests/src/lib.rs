@@ -127,6 +127,36 @@ pub fn assert_bad_goals_rejected(endpoint: &str, fleet: &str, id: u32) {
     }
 }
 
+/// A running `fleet run`: the child (killed if the test fails) and the loopback endpoint it
+/// listens on, for outside clients.
+pub struct RunningFleet {
+    pub child: ChildGuard,
+    pub endpoint: String,
+}
+
+/// Starts `fleet run scenarios/{scenario} --fleet {fleet} -l {free loopback port} --summary
+/// {summary} {extra...}` with stdout discarded.
+pub fn spawn_fleet(scenario: &str, fleet: &str, summary: &Path, extra: &[&str]) -> RunningFleet {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let child = Command::new(binary("fleet"))
+        .arg("run")
+        .arg(repo().join("scenarios").join(scenario))
+        .args(["--fleet", fleet, "-l", &endpoint, "--summary"])
+        .arg(summary)
+        .args(extra)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    RunningFleet {
+        child: ChildGuard(child),
+        endpoint,
+    }
+}
+
 /// A child process that is killed if the test fails before it ends (a real-time fleet would
 /// otherwise run on after the test).
 pub struct ChildGuard(pub std::process::Child);

@@ -1,25 +1,22 @@
 //! `scripts/dispatcher.py` keeps the eight robots of `scenarios/depot8.toml` busy with random goals
 //! for five simulated minutes (lockstep, `--until max-time`), with no pair ever closer than d_safe.
 
-use fleet_tests::{binary, read_summary, repo, tmp, ChildGuard};
-use std::process::{Command, Stdio};
+use fleet_tests::{read_summary, repo, spawn_fleet, tmp, RunningFleet};
+use std::process::Command;
 use std::time::Duration;
 
 #[test]
 fn dispatcher_keeps_eight_robots_busy_for_five_minutes_without_violations() {
     let fleet = "it-dispatch";
-    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
     let (summary, report) = (tmp("dispatch.json"), tmp("dispatch-report.json"));
-    let mut run = ChildGuard(
-        Command::new(binary("fleet"))
-            .arg("run")
-            .arg(repo().join("scenarios/depot8.toml"))
-            .args(["--until", "max-time", "--wait-observers", "1"])
-            .args(["--fleet", fleet, "-l", &endpoint, "--summary"])
-            .arg(&summary)
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        "depot8.toml",
+        fleet,
+        &summary,
+        &["--until", "max-time", "--wait-observers", "1"],
     );
     let dispatcher = Command::new("python3")
         .arg(repo().join("scripts/dispatcher.py"))

@@ -2,33 +2,26 @@
 //! reached; bad input of every kind gets a clear error reply (get) or event (put), and the agent
 //! keeps its last valid goal and keeps running.
 
-use fleet_tests::{assert_bad_goals_rejected, binary, read_summary, repo, send_goal, tmp};
+use fleet_tests::{
+    assert_bad_goals_rejected, read_summary, repo, send_goal, spawn_fleet, tmp, RunningFleet,
+};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 #[test]
 fn goals_from_python_accepted_rejected_and_reached() {
     let fleet = "it-goals";
-    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
     let (summary, trace, watch) = (tmp("goals.json"), tmp("goals.csv"), tmp("goals-watch.json"));
-    let mut run = Command::new(binary("fleet"))
-        .arg("run")
-        .arg(repo().join("scenarios/crossing2.toml"))
-        .args([
-            "--fleet",
-            fleet,
-            "-l",
-            &endpoint,
-            "--wait-observers",
-            "2",
-            "--summary",
-        ])
-        .arg(&summary)
-        .arg("--trace")
-        .arg(&trace)
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let trace_arg = trace.to_string_lossy().into_owned();
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        "crossing2.toml",
+        fleet,
+        &summary,
+        &["--wait-observers", "2", "--trace", &trace_arg],
+    );
     let watcher = |out: Option<&std::path::Path>| {
         let mut c = Command::new("python3");
         c.arg(repo().join("scripts/watch_fleet.py")).args([
@@ -88,7 +81,7 @@ fn goals_from_python_accepted_rejected_and_reached() {
     assert!(first.wait().unwrap().success());
     let _ = second.wait();
     assert_eq!(
-        run.wait().unwrap().code(),
+        run.0.wait().unwrap().code(),
         Some(0),
         "the run should succeed with the new goal"
     );

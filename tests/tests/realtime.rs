@@ -8,10 +8,9 @@ use common::keys::Keys;
 use common::messages::{EventMsg, StateMsg};
 use common::zenoh_args::{open, ZenohArgs};
 use fleet_tests::{
-    assert_bad_goals_rejected, binary, read_rrd, read_summary, repo, send_goal, tmp, ChildGuard,
+    assert_bad_goals_rejected, read_rrd, read_summary, send_goal, spawn_fleet, tmp, RunningFleet,
 };
 use std::collections::BTreeMap;
-use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -35,6 +34,16 @@ fn reached(seen: &Seen, id: u32, p: [f64; 2], tol: f64, from: u64) -> Option<u64
         .map(|(k, _)| *k)
 }
 
+/// A Zenoh session to the fleet's listener, retried while the listener is not up yet.
+async fn connect(endpoint: &str) -> zenoh::Session {
+    loop {
+        match open(&ZenohArgs::loopback(vec![], vec![endpoint.to_string()])).await {
+            Ok(s) => return s,
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    }
+}
+
 async fn send(endpoint: &str, fleet: &str, args: &[&str]) -> serde_json::Value {
     let (e, f) = (endpoint.to_string(), fleet.to_string());
     let args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
@@ -52,30 +61,21 @@ async fn send(endpoint: &str, fleet: &str, args: &[&str]) -> serde_json::Value {
 #[tokio::test(flavor = "multi_thread")]
 async fn realtime_fleet_follows_goals_and_routes_from_python() {
     let fleet = "it-realtime";
-    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
     let (summary, rrd) = (tmp("realtime.json"), tmp("realtime.rrd"));
-    let mut run = ChildGuard(
-        Command::new(binary("fleet"))
-            .arg("run")
-            .arg(repo().join("scenarios/yard4.toml"))
-            .args(["--realtime", "--fleet", fleet, "-l", &endpoint, "--summary"])
-            .arg(&summary)
-            .arg("--record")
-            .arg(&rrd)
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
+    let rrd_arg = rrd.to_string_lossy().into_owned();
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        "yard4.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--record", &rrd_arg],
     );
 
     // Our own view of the fleet: every published state and event.
     let keys = Keys::new(fleet);
-    let session = loop {
-        // The fleet's listener may not be up yet.
-        match open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()])).await {
-            Ok(s) => break s,
-            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
-        }
-    };
+    let session = connect(&endpoint).await;
     let seen: Seen = Arc::default();
     let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
     let (seen_cb, events_cb) = (seen.clone(), events.clone());
@@ -304,25 +304,15 @@ fn processes_of(fleet: &str) -> Vec<String> {
 #[test]
 fn processes_fleet_stops_cleanly_on_sigint() {
     let fleet = "it-rt-processes";
-    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
     let summary = tmp("rt-processes.json");
-    let mut run = ChildGuard(
-        Command::new(binary("fleet"))
-            .arg("run")
-            .arg(repo().join("scenarios/yard4.toml"))
-            .args([
-                "--realtime",
-                "--processes",
-                "--fleet",
-                fleet,
-                "-l",
-                &endpoint,
-            ])
-            .arg("--summary")
-            .arg(&summary)
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        "yard4.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--processes"],
     );
     // Up when agent 3 answers a goal.
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -362,26 +352,13 @@ fn processes_fleet_stops_cleanly_on_sigint() {
 #[tokio::test(flavor = "multi_thread")]
 async fn sim_stop_ends_a_run_with_a_summary() {
     let fleet = "it-sim-stop";
-    let endpoint = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
     let summary = tmp("sim-stop.json");
-    let mut run = ChildGuard(
-        Command::new(binary("fleet"))
-            .arg("run")
-            .arg(repo().join("scenarios/yard4.toml"))
-            .args(["--until", "stopped", "--fleet", fleet, "-l", &endpoint])
-            .arg("--summary")
-            .arg(&summary)
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet("yard4.toml", fleet, &summary, &["--until", "stopped"]);
     let keys = Keys::new(fleet);
-    let session = loop {
-        match open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()])).await {
-            Ok(s) => break s,
-            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
-        }
-    };
+    let session = connect(&endpoint).await;
     // Wait until the world runs (past max_time = 600 s would end an `arrived` run).
     let ticks = session.declare_subscriber(keys.sim_tick()).await.unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
