@@ -1,18 +1,28 @@
-//! On-demand collision constraints, one row per (active neighbour, step), in three modes.
+//! On-demand collision constraints, one row per (neighbour, step) where the neighbour's predicted
+//! distance could fall below `d_min` within the step, in three modes.
 //!
-//! With own position `p_t`, the neighbour's predicted `q_t`, our nominal `p̄_t` and slack
-//! `s ∈ [0, s_max]` (cost `lambda_s * s`):
-//! * [`CollisionMode::Hyperplane`]: `n_t·(p_t − q_t) ≥ d_min − s`, `n_t` the unit vector from
-//!   `q_t` to `p̄_t` (the linearisation of `‖p − q‖ ≥ d_min`), turned by `yield_angle_deg`.
-//! * [`CollisionMode::Manhattan`]: `sx(x_t − qx) + sy(y_t − qy) ≥ √2·d_min − s`, signs from the
-//!   predicted offset ([`manhattan_face`]): an L1 distance of `√2·d` guarantees a Euclidean one of
-//!   `d`.
+//! With own position `p_t`, the neighbour's predicted `q_t`, our nominal `p̄_t` (the shifted
+//! previous plan) and `d = d_min + d_margin`:
+//! * [`CollisionMode::Hyperplane`]: `n_t·(p_t − q_t) ≥ min(d, n_t·(p̄_t − q_t))`, `n_t` the unit
+//!   vector from `q_t` to `p̄_t` (the linearisation of `‖p − q‖ ≥ d`), turned counter-clockwise by
+//!   [`yield_angle`]: up to `yield_angle_deg`, but never so far that the nominal stops satisfying
+//!   the row (the turn shrinks to zero as the nominal distance approaches `d`).
+//! * [`CollisionMode::Manhattan`]: `sx(x_t − qx) + sy(y_t − qy) ≥ min(√2·d, the nominal's value)`,
+//!   signs from the predicted offset ([`manhattan_face`]): an L1 distance of `√2·d` guarantees a
+//!   Euclidean one of `d`.
 //! * [`CollisionMode::Paper`]: eqs. (13)–(14) verbatim, `|x_t − qx| ≤ a_x`, `|y_t − qy| ≤ a_y`,
-//!   `a_x + a_y + s ≥ d_min`, cost `lambda_a (a_x + a_y)`. Any positions satisfy it with
-//!   `a_x = max(|dx|, d_min)`, `a_y = |dy|`, `s = 0`: it restricts nothing.
+//!   `a_x + a_y + s ≥ d_min`, `s ∈ [0, s_max]`, cost `lambda_a (a_x + a_y) + lambda_s s`. Any
+//!   positions satisfy it with `a_x = max(|dx|, d_min)`, `a_y = |dy|`, `s = 0`: it restricts
+//!   nothing.
+//!
+//! In the two convex modes the right-hand side is capped by the nominal's own value, so the
+//! nominal satisfies every row: the QP is feasible without any slack (recursive feasibility, see
+//! [`crate::safety`]). `d_margin` absorbs the linearisation error of the QP's positions, so that
+//! the exact rollout of its solution passes the safety filter's `d_min` as it is.
 
 use crate::qp::{QpBuilder, VarLayout};
 use common::messages::Pose;
+use common::model::dist;
 use common::{CollisionMode, MpcSettings};
 
 /// A neighbour whose constraint is switched on, with its predicted poses `t = 0..=T`.
@@ -22,28 +32,42 @@ pub struct CollisionPair<'a> {
     pub poses: &'a [Pose],
 }
 
-/// The separation direction at one step: from the neighbour's prediction to our nominal,
-/// falling back to the current offset, then to +x, when the predictions coincide; then turned
-/// counter-clockwise by `yield_deg` so that both robots of a head-on pair pass on their right.
+/// The unit separation direction at one step: from the neighbour's prediction to our nominal,
+/// falling back to the current offset, then to +x, when the predictions coincide.
 pub fn separation_direction(
     nominal: [f64; 2],
     other: [f64; 2],
     now: [f64; 2],
     other_now: [f64; 2],
-    yield_deg: f64,
 ) -> [f64; 2] {
     let mut d = [nominal[0] - other[0], nominal[1] - other[1]];
     if d[0].hypot(d[1]) < 1e-6 {
         d = [now[0] - other_now[0], now[1] - other_now[1]];
     }
     let norm = d[0].hypot(d[1]);
-    let d = if norm < 1e-6 {
+    if norm < 1e-6 {
         [1.0, 0.0]
     } else {
         [d[0] / norm, d[1] / norm]
-    };
-    let (s, c) = yield_deg.to_radians().sin_cos();
-    [c * d[0] - s * d[1], s * d[0] + c * d[1]]
+    }
+}
+
+/// The symmetry-breaking turn (radians, counter-clockwise) of a row whose nominal distance is
+/// `distance`: `min(max_deg, acos(d / distance))`, zero within `d`. Turned by `φ`, the row asks
+/// `distance·cos φ ≥ d` of the nominal, which this `φ` keeps true: the turn lets both robots of a
+/// head-on pair lean to their right while they are far apart, and fades as they close in, where a
+/// fixed turn would demand `d / cos φ` and cut the nominal off (0.42 m at 45° for d = 0.3 m).
+pub fn yield_angle(distance: f64, d: f64, max_deg: f64) -> f64 {
+    if distance <= d {
+        0.0
+    } else {
+        max_deg.to_radians().min((d / distance).acos())
+    }
+}
+
+fn rotate(v: [f64; 2], angle: f64) -> [f64; 2] {
+    let (s, c) = angle.sin_cos();
+    [c * v[0] - s * v[1], s * v[0] + c * v[1]]
 }
 
 /// How much smaller (in L1 metres) the turned face's value may be than the best face's before
@@ -67,16 +91,21 @@ pub fn manhattan_face(off: [f64; 2], dir: [f64; 2]) -> (f64, f64) {
     }
 }
 
-/// Whether a step of an active pair needs a constraint: its predicted distance is below
-/// `d_activate` (Algorithm 1's test, applied per step as well as per neighbour).
-fn step_is_active(s: &MpcSettings, nominal: Pose, other: Pose) -> bool {
-    (nominal[0] - other[0]).hypot(nominal[1] - other[1]) < s.d_activate
+/// Whether step `t` of a pair needs a row: only if the predicted distance could fall below
+/// `d_min + d_margin` at that step. Our plan may leave the nominal by at most `2·v·t·dt` (both
+/// start at the current state and move at most `v = max |v|`), so a step farther out than that
+/// cannot be violated by any plan and needs no row (Algorithm 1's on-demand activation, with a
+/// threshold that grows along the horizon instead of a fixed `d_activate`).
+pub fn step_is_active(s: &MpcSettings, dt: f64, t: usize, nominal: Pose, other: Pose) -> bool {
+    let reach = 2.0 * s.v_max.max(-s.v_min) * dt * t as f64;
+    (nominal[0] - other[0]).hypot(nominal[1] - other[1]) < s.d_min + s.d_margin + reach
 }
 
-/// Appends every collision row (and the slack bounds) to `b`.
+/// Appends every collision row (and, in mode `paper`, its slacks and auxiliaries) to `b`.
 pub fn add_collision_rows(
     b: &mut QpBuilder,
     s: &MpcSettings,
+    dt: f64,
     layout: &VarLayout,
     nominal: &[Pose],
     pose: &Pose,
@@ -84,58 +113,61 @@ pub fn add_collision_rows(
 ) {
     let t_len = s.horizon;
     let xi = |t: usize, k: usize| layout.x.start + 3 * t + k;
+    let d = s.d_min + s.d_margin;
     for (j, pair) in pairs.iter().enumerate() {
         for t in 1..=t_len {
-            let slack = layout.s_collision.start + j * t_len + (t - 1);
-            b.linear(slack, s.lambda_s);
             let q = pair.poses[t];
-            if !step_is_active(s, nominal[t], q) {
-                // A step beyond d_activate gets no collision row; its slack is pinned to 0 by
-                // its cost and a single bound.
-                b.at_most(&[(slack, -1.0)], 0.0);
+            let active = step_is_active(s, dt, t, nominal[t], q);
+            if s.collision == CollisionMode::Paper {
+                let slack = layout.s_collision.start + j * t_len + (t - 1);
+                b.linear(slack, s.lambda_s);
+                if !active {
+                    // A step without a row: its slack is pinned to 0 by its cost and one bound.
+                    b.at_most(&[(slack, -1.0)], 0.0);
+                    continue;
+                }
+                b.bounds(slack, 0.0, s.s_max);
+                let ax = layout.aux.start + 2 * (j * t_len + (t - 1));
+                let ay = ax + 1;
+                b.linear(ax, s.lambda_a);
+                b.linear(ay, s.lambda_a);
+                // |x - qx| <= a_x, |y - qy| <= a_y
+                b.at_most(&[(xi(t, 0), 1.0), (ax, -1.0)], q[0]);
+                b.at_most(&[(xi(t, 0), -1.0), (ax, -1.0)], -q[0]);
+                b.at_most(&[(xi(t, 1), 1.0), (ay, -1.0)], q[1]);
+                b.at_most(&[(xi(t, 1), -1.0), (ay, -1.0)], -q[1]);
+                // a_x + a_y + s >= d_min, a >= 0
+                b.at_most(&[(ax, -1.0), (ay, -1.0), (slack, -1.0)], -s.d_min);
+                b.at_most(&[(ax, -1.0)], 0.0);
+                b.at_most(&[(ay, -1.0)], 0.0);
                 continue;
             }
-            b.bounds(slack, 0.0, s.s_max);
-            let dir = separation_direction(
-                [nominal[t][0], nominal[t][1]],
+            if !active {
+                continue;
+            }
+            let nom = [nominal[t][0], nominal[t][1]];
+            let unit = separation_direction(
+                nom,
                 [q[0], q[1]],
                 [pose[0], pose[1]],
                 [pair.poses[0][0], pair.poses[0][1]],
-                s.yield_angle_deg,
             );
-            match s.collision {
-                CollisionMode::Hyperplane => {
-                    // -n·p - s <= -(d_min + n·q)
-                    b.at_most(
-                        &[(xi(t, 0), -dir[0]), (xi(t, 1), -dir[1]), (slack, -1.0)],
-                        -(s.d_min + dir[0] * q[0] + dir[1] * q[1]),
-                    );
-                }
+            let distance = dist(&nom, &q);
+            let dir = rotate(unit, yield_angle(distance, d, s.yield_angle_deg));
+            let (normal, want) = match s.collision {
                 CollisionMode::Manhattan => {
-                    let off = [nominal[t][0] - q[0], nominal[t][1] - q[1]];
-                    let (sx, sy) = manhattan_face(off, dir);
-                    let d = std::f64::consts::SQRT_2 * s.d_min;
-                    b.at_most(
-                        &[(xi(t, 0), -sx), (xi(t, 1), -sy), (slack, -1.0)],
-                        -(d + sx * q[0] + sy * q[1]),
-                    );
+                    let (sx, sy) = manhattan_face([nom[0] - q[0], nom[1] - q[1]], dir);
+                    ([sx, sy], std::f64::consts::SQRT_2 * d)
                 }
-                CollisionMode::Paper => {
-                    let ax = layout.aux.start + 2 * (j * t_len + (t - 1));
-                    let ay = ax + 1;
-                    b.linear(ax, s.lambda_a);
-                    b.linear(ay, s.lambda_a);
-                    // |x - qx| <= a_x, |y - qy| <= a_y
-                    b.at_most(&[(xi(t, 0), 1.0), (ax, -1.0)], q[0]);
-                    b.at_most(&[(xi(t, 0), -1.0), (ax, -1.0)], -q[0]);
-                    b.at_most(&[(xi(t, 1), 1.0), (ay, -1.0)], q[1]);
-                    b.at_most(&[(xi(t, 1), -1.0), (ay, -1.0)], -q[1]);
-                    // a_x + a_y + s >= d_min, a >= 0
-                    b.at_most(&[(ax, -1.0), (ay, -1.0), (slack, -1.0)], -s.d_min);
-                    b.at_most(&[(ax, -1.0)], 0.0);
-                    b.at_most(&[(ay, -1.0)], 0.0);
-                }
-            }
+                _ => (dir, d),
+            };
+            // normal·(p - q) >= min(want, normal·(p̄ - q)):  -normal·p <= -(rhs + normal·q)
+            let at_nominal = normal[0] * (nom[0] - q[0]) + normal[1] * (nom[1] - q[1]);
+            let rhs = want.min(at_nominal);
+            b.at_most(
+                &[(xi(t, 0), -normal[0]), (xi(t, 1), -normal[1])],
+                -(rhs + normal[0] * q[0] + normal[1] * q[1]),
+            );
         }
     }
 }
@@ -147,18 +179,35 @@ mod tests {
     #[test]
     fn head_on_normals_turn_both_robots_right() {
         // Robot A at the origin heading +x, robot B at (2, 0) heading -x.
-        let na = separation_direction([0.0, 0.0], [2.0, 0.0], [0.0, 0.0], [2.0, 0.0], 15.0);
-        let nb = separation_direction([2.0, 0.0], [0.0, 0.0], [2.0, 0.0], [0.0, 0.0], 15.0);
+        let ua = separation_direction([0.0, 0.0], [2.0, 0.0], [0.0, 0.0], [2.0, 0.0]);
+        let ub = separation_direction([2.0, 0.0], [0.0, 0.0], [2.0, 0.0], [0.0, 0.0]);
+        let phi = yield_angle(2.0, 0.31, 45.0);
+        assert!((phi - 45f64.to_radians()).abs() < 1e-12);
+        let (na, nb) = (rotate(ua, phi), rotate(ub, phi));
         // A's allowed side leans to -y (its right), B's to +y (its right).
         assert!(na[1] < 0.0 && nb[1] > 0.0, "{na:?} {nb:?}");
         assert!((na[0].hypot(na[1]) - 1.0).abs() < 1e-12);
     }
 
     #[test]
+    fn the_turn_never_cuts_off_the_nominal() {
+        for k in 0..200 {
+            let distance = 0.2 + k as f64 * 0.01;
+            let phi = yield_angle(distance, 0.31, 45.0);
+            assert!(phi >= 0.0 && phi <= 45f64.to_radians() + 1e-12);
+            if distance >= 0.31 {
+                assert!(distance * phi.cos() >= 0.31 - 1e-12, "{distance} {phi}");
+            } else {
+                assert_eq!(phi, 0.0);
+            }
+        }
+    }
+
+    #[test]
     fn coincident_predictions_fall_back_to_current_offset() {
-        let n = separation_direction([1.0, 1.0], [1.0, 1.0], [0.0, 1.0], [1.0, 1.0], 0.0);
+        let n = separation_direction([1.0, 1.0], [1.0, 1.0], [0.0, 1.0], [1.0, 1.0]);
         assert!((n[0] + 1.0).abs() < 1e-12 && n[1].abs() < 1e-12);
-        let n = separation_direction([1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0], 0.0);
+        let n = separation_direction([1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]);
         assert_eq!(n, [1.0, 0.0]);
     }
 }

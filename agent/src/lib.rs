@@ -1,8 +1,11 @@
 //! One robot's sequential-DMPC controller.
 //!
 //! * [`controller`]: the pure per-cycle step (`Controller::step(&Observation) -> StepOutput`);
-//! * [`qp`]: the QP as plain data in Clarabel's conic form, solve, residual check, export;
+//! * [`supervisor`]: route, progress, jam resolution by priority (what to steer for);
+//! * [`formulation`]: the local QP part by part (cost, dynamics, bounds, terminal box);
 //! * [`collision`]: the on-demand collision rows in the modes `paper`, `manhattan`, `hyperplane`;
+//! * [`safety`]: the filter every plan passes, and the argument why the fleet keeps `d_min`;
+//! * [`qp`]: the QP as plain data in Clarabel's conic form, solve, residual check, export;
 //! * [`neighbours`]: who counts as a neighbour (ring or proximity);
 //!
 //! * [`node`]: the Zenoh glue (sequence barrier, plans by cycle), apart from the maths.
@@ -12,8 +15,12 @@
 
 pub mod collision;
 pub mod controller;
+pub mod formulation;
 pub mod neighbours;
 pub mod node;
 pub mod qp;
+pub mod safety;
+pub mod supervisor;
 
-pub use controller::{Controller, LocalQp, Neighbour, Observation, StepOutput};
+pub use controller::{Controller, Neighbour, Observation, StepOutput};
+pub use formulation::LocalQp;

@@ -59,6 +59,9 @@ pub struct QpSolution {
 #[derive(Debug)]
 pub struct QpBuilder {
     qp: QpProblem,
+    /// Upper-triangular `P` entries, summed per `(row, col)` (a cost term may touch an entry that
+    /// another term touched too, e.g. the heading's diagonal and the look-ahead point's).
+    p: std::collections::BTreeMap<(usize, usize), f64>,
     rows: usize,
     in_inequalities: bool,
 }
@@ -76,6 +79,7 @@ impl QpBuilder {
                 n_eq: 0,
                 layout,
             },
+            p: std::collections::BTreeMap::new(),
             rows: 0,
             in_inequalities: false,
         }
@@ -84,7 +88,29 @@ impl QpBuilder {
     /// Adds `w * z_i^2` to the objective (diagonal `P` entry `2w`).
     pub fn quadratic(&mut self, i: usize, w: f64) {
         if w != 0.0 {
-            self.qp.p.push((i, i, 2.0 * w));
+            *self.p.entry((i, i)).or_insert(0.0) += 2.0 * w;
+        }
+    }
+
+    /// Adds `w * (sum c_k z_k - reference)^2` to the objective (dropping the constant): `P`
+    /// gains `2w c cᵀ` (upper triangle), `q` gains `-2 w reference c`. The indices in `terms`
+    /// must be distinct.
+    pub fn square(&mut self, terms: &[(usize, f64)], reference: f64, w: f64) {
+        if w == 0.0 {
+            return;
+        }
+        debug_assert!(terms
+            .iter()
+            .enumerate()
+            .all(|(a, t)| terms[a + 1..].iter().all(|u| u.0 != t.0)));
+        for (a, &(i, ci)) in terms.iter().enumerate() {
+            for &(j, cj) in &terms[a..] {
+                let v = 2.0 * w * ci * cj;
+                if v != 0.0 {
+                    *self.p.entry((i.min(j), i.max(j))).or_insert(0.0) += v;
+                }
+            }
+            self.qp.q[i] -= 2.0 * w * reference * ci;
         }
     }
 
@@ -125,7 +151,8 @@ impl QpBuilder {
         self.rows += 1;
     }
 
-    pub fn finish(self) -> QpProblem {
+    pub fn finish(mut self) -> QpProblem {
+        self.qp.p = self.p.into_iter().map(|((r, c), v)| (r, c, v)).collect();
         self.qp
     }
 }
@@ -169,19 +196,20 @@ impl QpProblem {
     /// Solves with Clarabel (quiet, default tolerances, no iterative refinement: it costs ~40 % of
     /// the time on these small, well-scaled problems). `None` if Clarabel refused the data.
     pub fn solve(&self) -> Option<QpSolution> {
-        self.solve_with(false)
+        self.solve_with(false, 100)
     }
 
     /// As [`QpProblem::solve`], with Clarabel's iterative refinement on (its default): the retry
     /// when the fast solve is not accepted.
     pub fn solve_refined(&self) -> Option<QpSolution> {
-        self.solve_with(true)
+        self.solve_with(true, 100)
     }
 
-    fn solve_with(&self, refine: bool) -> Option<QpSolution> {
+    /// Solves with or without iterative refinement, at most `max_iter` interior-point iterations.
+    pub fn solve_with(&self, refine: bool, max_iter: u32) -> Option<QpSolution> {
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
-            .max_iter(100)
+            .max_iter(max_iter)
             .iterative_refinement_enable(refine)
             .build()
             .ok()?;

@@ -111,21 +111,7 @@ fn qp_prediction_matches_exact_rollout() {
                 let p = &z[3 * t..3 * t + 2];
                 let err = (p[0] - e[0]).hypot(p[1] - e[1]);
                 worst = worst.max(err);
-                // Cold start (standing-still nominal, 2.5 rad off the goal) is the worst case.
-                if std::env::var("DUMP").is_ok() && tick == 15 {
-                    println!(
-                        "t {t} qp ({:.3},{:.3},{:.3}) exact ({:.3},{:.3},{:.3}) u ({:.3},{:.3})",
-                        p[0],
-                        p[1],
-                        z[3 * t + 2],
-                        e[0],
-                        e[1],
-                        e[2],
-                        if t < 20 { inputs[t][0] } else { 0.0 },
-                        if t < 20 { inputs[t][1] } else { 0.0 }
-                    );
-                }
-                if tick >= 10 && std::env::var("DUMP").is_err() {
+                if tick >= 10 {
                     assert!(
                         err < 0.01,
                         "tick {tick} step {t}: QP prediction off by {err} m"
@@ -185,7 +171,12 @@ fn accepted_solutions_satisfy_their_constraints() {
                     local.qp.max_violation(z)
                 );
                 let sl = &z[local.qp.layout.s_collision.clone()];
-                assert!(sl.iter().all(|v| *v >= -1e-7 && *v <= s.s_max + 1e-7));
+                if mode == CollisionMode::Paper {
+                    assert!(sl.iter().all(|v| *v >= -1e-7 && *v <= s.s_max + 1e-7));
+                } else {
+                    // The convex modes' rows are feasible by construction: no collision slack.
+                    assert!(sl.is_empty(), "{mode}: {} collision slacks", sl.len());
+                }
             }
             for u in &out.plan.inputs {
                 assert!(u[0] >= s.v_min && u[0] <= s.v_max && u[1].abs() <= s.omega_max);
@@ -365,10 +356,10 @@ fn a_goal_heading_is_faced_on_arrival() {
 }
 
 /// A robot standing still a few centimetres beside its goal, facing across it, cannot reach it
-/// through the LTV model alone (at v = 0 a heading change moves nothing in the linearisation, and
-/// the heading is not weighted near the goal): seen in the dispatcher runs, robots parked 5-7 cm
-/// off their goals for minutes. The controller turns it to face the goal (or away from it, to
-/// reverse) and it arrives.
+/// through an LTV model of its axle (at v = 0 a heading change moves nothing in the
+/// linearisation): seen in the dispatcher runs, robots parked 5-7 cm off their goals for minutes.
+/// The cost on the look-ahead point sees that turning moves it (by `lookahead·ω`), so the robot
+/// turns, drives and arrives, by the same mechanism whether or not anybody is near.
 #[test]
 fn a_robot_parked_beside_its_goal_still_arrives() {
     for (start, goal) in [

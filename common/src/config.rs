@@ -123,6 +123,13 @@ pub struct MpcSettings {
     pub r: [f64; 2],
     /// The heading weight is zero within this distance of the goal (no spinning on the spot).
     pub heading_deweight_radius: f64,
+    /// The position cost and the terminal box act on a point this far ahead of the axle
+    /// (metres, `< goal_tolerance`). A unicycle at rest linearised about `v = 0` cannot move
+    /// sideways, and a cost on the axle alone cannot see that turning would help; the look-ahead
+    /// point moves sideways with `ω` (by `lookahead·ω`), so the linearised model stays
+    /// controllable at rest and the robot turns towards a goal beside it. It parks with the
+    /// look-ahead point on the goal, the axle `lookahead` away, inside the tolerance.
+    pub lookahead: f64,
     /// Terminal guiding box: subgoal at `x + alpha (goal - x)`.
     pub alpha: f64,
     /// Box half-width `eps = clamp(eps_gain * distance_to_goal, eps_min, eps_max)`.
@@ -135,14 +142,17 @@ pub struct MpcSettings {
     pub lambda_terminal: f64,
     /// Separation enforced by the constraint (the scoring threshold `d_safe` is smaller).
     pub d_min: f64,
-    /// A neighbour's constraint is switched on when its predicted distance falls below this.
-    pub d_activate: f64,
+    /// Linearisation margin: the QP's rows ask `d_min + d_margin`, so that the exact rollout of its
+    /// solution (a few mm off the QP's positions) still keeps `d_min` and passes the safety filter
+    /// as it is. The filter itself checks `d_min`.
+    pub d_margin: f64,
     /// Trust region of the linearisation: `|theta_t - nominal theta_t| <= trust_heading` (rad).
     /// Without it the QP uses the `-v dt sin(theta) dtheta` coupling as a lever and plans
     /// physically impossible trajectories (measured: 0.7 m off the unicycle within 2 s); the
     /// nominal itself always satisfies it, so it never makes the QP infeasible.
     pub trust_heading: f64,
-    /// Collision slack: penalty (`lambda_s >> 1`) and upper bound.
+    /// Collision slack of mode `paper` only (the paper's eq. (14)): penalty and upper bound. The
+    /// convex modes have no collision slack: their rows are feasible by construction.
     pub lambda_s: f64,
     pub s_max: f64,
     /// Penalty on the paper's Manhattan auxiliaries (mode `paper` only).
@@ -151,11 +161,14 @@ pub struct MpcSettings {
     pub neighbours: NeighbourMode,
     /// Proximity neighbourhood radius.
     pub neighbour_radius: f64,
-    /// Symmetry breaking: every constraint normal is turned by this angle (degrees,
-    /// counter-clockwise), so that robots pass each other on their right.
+    /// Symmetry breaking: constraint normals are turned counter-clockwise by up to this angle
+    /// (degrees), so that robots pass each other on their right; the turn fades to zero as the
+    /// nominal distance approaches `d_min` (see `agent::collision::yield_angle`).
     pub yield_angle_deg: f64,
     /// Deadlock resolution: a robot that gained less than `stall_progress` metres towards its goal
-    /// over `stall_window` ticks while constrained detours to its right for `detour_ticks`.
+    /// over its stall window while constrained by a robot of higher priority detours to its right
+    /// for `detour_ticks` (see `agent::supervisor`). The window is `stall_window` ticks plus a
+    /// few more per priority rank, so that the robots of a symmetric jam do not all move at once.
     pub stall_window: usize,
     pub stall_progress: f64,
     pub detour_ticks: usize,
@@ -163,6 +176,9 @@ pub struct MpcSettings {
     pub detour_offset: f64,
     /// A robot within this distance of its goal has arrived.
     pub goal_tolerance: f64,
+    /// Clarabel's iteration cap per solve (a solve that hits it is a failed solve: the nominal is
+    /// sent).
+    pub max_iter: u32,
 }
 
 impl Default for MpcSettings {
@@ -176,6 +192,7 @@ impl Default for MpcSettings {
             terminal_weight: 5.0,
             r: [1.0, 0.5],
             heading_deweight_radius: 0.5,
+            lookahead: 0.03,
             alpha: 0.5,
             eps_gain: 0.2,
             eps_min: 0.03,
@@ -184,7 +201,7 @@ impl Default for MpcSettings {
             lambda_terminal: 1e3,
             trust_heading: 0.2,
             d_min: 0.3,
-            d_activate: 1.0,
+            d_margin: 0.01,
             lambda_s: 1e4,
             s_max: 0.5,
             lambda_a: 1.0,
@@ -197,6 +214,7 @@ impl Default for MpcSettings {
             detour_ticks: 30,
             detour_offset: 0.6,
             goal_tolerance: 0.05,
+            max_iter: 100,
         }
     }
 }
@@ -213,7 +231,7 @@ impl MpcSettings {
     /// Checks every field; the first problem found is returned.
     pub fn validate(&self) -> Result<(), SettingsError> {
         let err = |field: &'static str, problem: String| Err(SettingsError { field, problem });
-        let finite: [(&'static str, f64); 23] = [
+        let finite: [(&'static str, f64); 24] = [
             ("v_min", self.v_min),
             ("v_max", self.v_max),
             ("omega_max", self.omega_max),
@@ -229,7 +247,8 @@ impl MpcSettings {
             ("lambda_terminal", self.lambda_terminal),
             ("d_min", self.d_min),
             ("trust_heading", self.trust_heading),
-            ("d_activate", self.d_activate),
+            ("d_margin", self.d_margin),
+            ("lookahead", self.lookahead),
             ("lambda_s", self.lambda_s),
             ("s_max", self.s_max),
             ("lambda_a", self.lambda_a),
@@ -277,8 +296,20 @@ impl MpcSettings {
         if self.eps_min <= 0.0 || self.eps_min > self.eps_max {
             return err("eps_min", "need 0 < eps_min <= eps_max".into());
         }
-        if self.d_min <= 0.0 || self.d_activate < self.d_min {
-            return err("d_activate", "need 0 < d_min <= d_activate".into());
+        if self.d_min <= 0.0 {
+            return err("d_min", "must be > 0".into());
+        }
+        if self.d_margin < 0.0 {
+            return err("d_margin", "must be >= 0".into());
+        }
+        if self.lookahead < 0.0 || self.lookahead >= self.goal_tolerance {
+            return err(
+                "lookahead",
+                format!(
+                    "need 0 <= lookahead < goal_tolerance ({}), got {}",
+                    self.goal_tolerance, self.lookahead
+                ),
+            );
         }
         if self.lambda_s <= 0.0 || self.s_max < 0.0 || self.lambda_terminal <= 0.0 {
             return err("lambda_s", "penalties must be > 0 and s_max >= 0".into());
@@ -286,8 +317,34 @@ impl MpcSettings {
         if self.trust_heading <= 0.0 {
             return err("trust_heading", "must be > 0".into());
         }
+        if self.max_iter == 0 {
+            return err("max_iter", "must be >= 1".into());
+        }
         if self.stall_window == 0 {
             return err("stall_window", "must be >= 1".into());
+        }
+        Ok(())
+    }
+
+    /// The farthest a robot can move within one horizon (m).
+    pub fn horizon_reach(&self, dt: f64) -> f64 {
+        self.v_max.max(-self.v_min) * self.horizon as f64 * dt
+    }
+
+    /// The checks that need the scenario's `dt`: in the proximity neighbourhood, robots farther
+    /// apart than `neighbour_radius` are not checked against each other, which is safe only if
+    /// they cannot meet within a horizon (`neighbour_radius >= d_min + 2 v T dt`).
+    pub fn validate_with_dt(&self, dt: f64) -> Result<(), SettingsError> {
+        self.validate()?;
+        let need = self.d_min + 2.0 * self.horizon_reach(dt);
+        if self.neighbours == NeighbourMode::Proximity && self.neighbour_radius < need {
+            return Err(SettingsError {
+                field: "neighbour_radius",
+                problem: format!(
+                    "must be >= d_min + 2 v_max T dt = {need:.3} m (robots farther apart are never checked against each other), got {}",
+                    self.neighbour_radius
+                ),
+            });
         }
         Ok(())
     }

@@ -111,7 +111,7 @@ pub struct MetricsMsg {
 
 impl PlanMsg {
     /// The plan's poses as seen from `tick` (>= `self.tick`), `len` poses long: dropped from the
-    /// front by the age of the plan and padded by holding the last input, so that a plan made at
+    /// front by the age of the plan and padded by holding the last pose (plans end at rest), so that a plan made at
     /// an older tick lines up with the consumer's own horizon.
     pub fn shifted_poses(&self, tick: u64, len: usize) -> Vec<Pose> {
         let shift = tick.saturating_sub(self.tick) as usize;
@@ -119,11 +119,10 @@ impl PlanMsg {
         if out.is_empty() {
             out.push(*self.poses.last().expect("a plan has at least one pose"));
         }
-        let last_u = self.inputs.last().copied().unwrap_or([0.0, 0.0]);
-        while out.len() < len {
-            let next = crate::model::step_midpoint(out.last().unwrap(), &last_u, self.dt);
-            out.push(next);
-        }
+        // Every plan ends at rest: beyond its horizon the robot stays where the plan ends (its
+        // controller pads its own shifted plan with zero inputs the same way).
+        let last = *out.last().unwrap();
+        out.resize(len, last);
         out
     }
 }

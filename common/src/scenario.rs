@@ -258,7 +258,7 @@ impl ScenarioFile {
                 .map_err(|e: toml::de::Error| err("controller", e.message().to_string()))?;
         }
         controller
-            .validate()
+            .validate_with_dt(dt)
             .map_err(|e| err(&format!("controller.{}", e.field), e.problem))?;
 
         let mut agents = Vec::new();

@@ -81,6 +81,43 @@ enum Command {
         #[command(flatten)]
         zenoh: common::zenoh_args::ZenohArgs,
     },
+    /// The controller on generated scenes beside ORCA (same starts and goals): a table per
+    /// suite on stdout, one CSV line per scene, a PNG of success and makespan against N.
+    Bench {
+        /// Suites to run, comma-separated: paper, circles, random, dir.
+        #[arg(long, value_delimiter = ',', default_value = "paper,circles,random")]
+        suite: Vec<String>,
+        /// Robot counts of the random suites.
+        #[arg(long, value_delimiter = ',', default_value = "8,16,32,64")]
+        sizes: Vec<usize>,
+        /// Robot counts of the circle suite.
+        #[arg(long, value_delimiter = ',', default_value = "4,8,16,32,64")]
+        circles: Vec<usize>,
+        /// Seeds per (density, size) of the random suites.
+        #[arg(long, default_value_t = 20)]
+        seeds: u64,
+        /// First seed (seeds are seed-base .. seed-base + seeds): tune on some, report on others.
+        #[arg(long, default_value_t = 1000)]
+        seed_base: u64,
+        /// Directory of scenario files for the suite `dir`.
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// Collision constraint mode (overrides every scene).
+        #[arg(long, value_enum)]
+        collision: Option<CollisionMode>,
+        /// Scenes run at once [default: the machine's cores].
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Skip the ORCA baseline.
+        #[arg(long)]
+        no_orca: bool,
+        /// Write one line per scene here.
+        #[arg(long, value_name = "FILE.csv")]
+        csv: Option<PathBuf>,
+        /// Draw success % and makespan / bound against N here.
+        #[arg(long, value_name = "FILE.png")]
+        png: Option<PathBuf>,
+    },
     /// Write the QP that agent I solves at cycle K, in standard conic form, as JSON.
     QpExport {
         #[command(flatten)]
@@ -208,6 +245,44 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             print!("{}", result.table());
             write_summary(&summary, &result)?;
             Ok(result.success)
+        }
+        Command::Bench {
+            suite,
+            sizes,
+            circles,
+            seeds,
+            seed_base,
+            dir,
+            collision,
+            jobs,
+            no_orca,
+            csv,
+            png,
+        } => {
+            let spec = fleet::bench::BenchSpec {
+                suites: suite,
+                sizes,
+                circle_sizes: circles,
+                seeds,
+                seed_base,
+                dir,
+                collision,
+            };
+            let scenes = fleet::bench::scenes(&spec).map_err(|e| BadInput(format!("{e:#}")))?;
+            let jobs =
+                jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            eprintln!("fleet bench: {} scenes on {jobs} threads", scenes.len());
+            let results = fleet::bench::run_all(&scenes, jobs, !no_orca);
+            let rows = fleet::bench::suite_rows(&results);
+            print!("{}", fleet::bench::table(&rows));
+            if let Some(path) = &csv {
+                fleet::bench::write_csv(path, &results)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            if let Some(path) = &png {
+                fleet::plot::plot_bench(path, &rows)?;
+            }
+            Ok(true)
         }
         Command::QpExport {
             scenario,

@@ -140,3 +140,82 @@ pub fn trajectory_from_csv(text: &str) -> anyhow::Result<Vec<Vec<[f64; 3]>>> {
     }
     Ok(out)
 }
+
+/// `fleet bench --png`: success % (left) and median makespan / straight-line bound (right)
+/// against N, one line per (suite, controller).
+pub fn plot_bench(path: &Path, rows: &[crate::bench::SuiteRow]) -> anyhow::Result<()> {
+    let e = |e: &dyn std::fmt::Display| anyhow!("plot {}: {e}", path.display());
+    let root = BitMapBackend::new(path, (1400, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|x| e(&x))?;
+    let (left, right) = root.split_horizontally(700);
+    // Rows of sized suites, plus circles (one scene per N, its N in the scene name).
+    // (label, [(N, success %, median makespan ratio)])
+    type Line = (String, Vec<(f64, f64, f64)>);
+    let mut lines: Vec<Line> = Vec::new();
+    for r in rows.iter().filter(|r| r.agents > 0) {
+        let key = format!("{} {}", r.suite, r.controller);
+        let point = (r.agents as f64, r.success_pct, r.median_ratio);
+        match lines.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(point),
+            None => lines.push((key, vec![point])),
+        }
+    }
+    let max_n = lines
+        .iter()
+        .flat_map(|(_, v)| v.iter().map(|p| p.0))
+        .fold(8.0, f64::max);
+    let max_ratio = lines
+        .iter()
+        .flat_map(|(_, v)| v.iter().map(|p| p.2))
+        .filter(|v| v.is_finite())
+        .fold(1.5, f64::max);
+    for (area, title, ymax, pick) in [
+        (&left, "success (%)", 105.0, 1usize),
+        (
+            &right,
+            "median makespan / straight-line bound",
+            max_ratio * 1.1,
+            2,
+        ),
+    ] {
+        let mut chart = ChartBuilder::on(area)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(0.0..max_n * 1.05, 0.0..ymax)
+            .map_err(|x| e(&x))?;
+        chart
+            .configure_mesh()
+            .x_desc("robots")
+            .draw()
+            .map_err(|x| e(&x))?;
+        for (k, (label, pts)) in lines.iter().enumerate() {
+            let c = COLORS[k % COLORS.len()];
+            let dashed = label.ends_with("orca");
+            let data: Vec<(f64, f64)> = pts
+                .iter()
+                .map(|p| (p.0, if pick == 1 { p.1 } else { p.2 }))
+                .filter(|p| p.1.is_finite())
+                .collect();
+            let style = c.stroke_width(if dashed { 1 } else { 3 });
+            chart
+                .draw_series(LineSeries::new(data.clone(), style))
+                .map_err(|x| e(&x))?
+                .label(label.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+            chart
+                .draw_series(data.iter().map(|p| Circle::new(*p, 4, c.filled())))
+                .map_err(|x| e(&x))?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|x| e(&x))?;
+    }
+    root.present().map_err(|x| e(&x))?;
+    Ok(())
+}

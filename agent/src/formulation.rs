@@ -1,0 +1,270 @@
+//! The local QP of one cycle, part by part: cost, dynamics, input bounds, heading trust region,
+//! arena, terminal guiding box, collision rows ([`crate::collision`]). Every part writes through
+//! the same [`VarLayout`]; [`build`] puts them together.
+//!
+//! Everything is linearised about the *nominal*: the robot's previous plan shifted to this tick
+//! (padded at rest) and rolled out with the exact unicycle from the measured state. The nominal
+//! satisfies every hard row (dynamics exactly through the affine term; bounds and collision rows
+//! because their right-hand sides are capped by the nominal's own values), so the QP is always
+//! feasible; only the terminal box is soft.
+
+use crate::collision::{add_collision_rows, step_is_active, CollisionPair};
+use crate::controller::Neighbour;
+use crate::qp::{QpBuilder, QpProblem, VarLayout};
+use crate::safety::usable;
+use common::messages::Pose;
+use common::model::{dist, jacobians_midpoint, wrap_angle, Input};
+use common::scenario::Arena;
+use common::{CollisionMode, MpcSettings};
+
+/// What one cycle's QP is built from.
+#[derive(Debug, Clone, Copy)]
+pub struct Problem<'a> {
+    pub id: u32,
+    pub settings: &'a MpcSettings,
+    pub dt: f64,
+    pub arena: &'a Arena,
+    pub robot_radius: f64,
+    /// The measured state.
+    pub pose: Pose,
+    pub neighbours: &'a [Neighbour],
+    /// The nominal: `T` inputs and their exact rollout (`T + 1` poses, `nominal[0] = pose`).
+    pub nominal_inputs: &'a [Input],
+    pub nominal: &'a [Pose],
+    /// The point the cost and the terminal box pull the look-ahead point towards.
+    pub target: [f64; 2],
+    /// A heading to face (the operator's, once at the final goal).
+    pub facing: Option<f64>,
+}
+
+/// The QP of one cycle, with what it was built from.
+#[derive(Debug, Clone)]
+pub struct LocalQp {
+    pub qp: QpProblem,
+    /// Neighbours with at least one collision row in the QP.
+    pub active: Vec<u32>,
+    /// The point the cost and the terminal box pull towards (goal, or a detour waypoint).
+    pub target: [f64; 2],
+}
+
+/// The variable layout: states `x_0..=x_T`, inputs `u_0..u_T`, the terminal box's slack, and in
+/// mode `paper` the paper's slacks and auxiliaries per (pair, step).
+pub fn layout(t_len: usize, pairs: usize, mode: CollisionMode) -> VarLayout {
+    let n_x = 3 * (t_len + 1);
+    let n_u = 2 * t_len;
+    let paper = mode == CollisionMode::Paper;
+    let n_slack = if paper { pairs * t_len } else { 0 };
+    let n_aux = 2 * n_slack;
+    let s0 = n_x + n_u + 1;
+    VarLayout {
+        x: 0..n_x,
+        u: n_x..n_x + n_u,
+        s_terminal: n_x + n_u,
+        s_collision: s0..s0 + n_slack,
+        aux: s0 + n_slack..s0 + n_slack + n_aux,
+        n: s0 + n_slack + n_aux,
+    }
+}
+
+fn xi(l: &VarLayout, t: usize, k: usize) -> usize {
+    l.x.start + 3 * t + k
+}
+fn ui(l: &VarLayout, t: usize, k: usize) -> usize {
+    l.u.start + 2 * t + k
+}
+
+/// The look-ahead point `h = p + ℓ (cos θ, sin θ)` linearised in θ about the nominal heading:
+/// per coordinate, the terms on `(p_k, θ)` and the constant.
+fn lookahead_terms(
+    l: &VarLayout,
+    t: usize,
+    nominal: &Pose,
+    ell: f64,
+) -> [([(usize, f64); 2], f64); 2] {
+    let th = nominal[2];
+    let (s, c) = th.sin_cos();
+    [
+        (
+            [(xi(l, t, 0), 1.0), (xi(l, t, 2), -ell * s)],
+            ell * (c + s * th),
+        ),
+        (
+            [(xi(l, t, 1), 1.0), (xi(l, t, 2), ell * c)],
+            ell * (s - c * th),
+        ),
+    ]
+}
+
+/// Which neighbours get collision rows: usable predictions with at least one step that could be
+/// violated ([`step_is_active`]).
+pub fn active_pairs<'a>(p: &Problem<'a>) -> Vec<CollisionPair<'a>> {
+    let t_len = p.settings.horizon;
+    p.neighbours
+        .iter()
+        .filter(|n| n.id != p.id && usable(n, t_len))
+        .filter(|n| {
+            (1..=t_len).any(|t| step_is_active(p.settings, p.dt, t, p.nominal[t], n.poses[t]))
+        })
+        .map(|n| CollisionPair {
+            id: n.id,
+            poses: &n.poses,
+        })
+        .collect()
+}
+
+/// Tracking of the target by the look-ahead point on every predicted state (the last one
+/// weighted `terminal_weight` times), heading towards the target (wrapped, de-weighted near it,
+/// or the operator's heading once there), input effort, the terminal slack's penalty.
+pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
+    let s = p.settings;
+    let t_len = s.horizon;
+    for t in 1..=t_len {
+        let w = if t == t_len { s.terminal_weight } else { 1.0 };
+        let nom = p.nominal[t];
+        for (k, (terms, constant)) in lookahead_terms(l, t, &nom, s.lookahead)
+            .into_iter()
+            .enumerate()
+        {
+            b.square(&terms, p.target[k] - constant, w * s.q[k]);
+        }
+        let to_goal = [p.target[0] - nom[0], p.target[1] - nom[1]];
+        let near = to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius;
+        let (heading_w, wanted) = match (near, p.facing) {
+            (false, _) => (s.q[2], to_goal[1].atan2(to_goal[0])),
+            (true, Some(h)) => (s.q[2], h),
+            (true, None) => (0.0, 0.0),
+        };
+        let heading_ref = nom[2] + wrap_angle(wanted - nom[2]);
+        b.square(&[(xi(l, t, 2), 1.0)], heading_ref, w * heading_w);
+    }
+    for t in 0..t_len {
+        b.quadratic(ui(l, t, 0), s.r[0]);
+        b.quadratic(ui(l, t, 1), s.r[1]);
+    }
+    b.linear(l.s_terminal, s.lambda_terminal);
+}
+
+/// Initial condition, then the LTV dynamics with the affine term
+/// `x_{t+1} = A_t x_t + B_t u_t + c_t`, `c_t = f(x̄_t, ū_t) − A_t x̄_t − B_t ū_t`, where `f` is the
+/// exact unicycle (the nominal's own rollout), so the nominal satisfies the dynamics exactly.
+pub fn add_dynamics(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
+    for k in 0..3 {
+        b.equal(&[(xi(l, 0, k), 1.0)], p.pose[k]);
+    }
+    for t in 0..p.settings.horizon {
+        let (xb, ub) = (p.nominal[t], p.nominal_inputs[t]);
+        let (a, bm) = jacobians_midpoint(&xb, &ub, p.dt);
+        let f = p.nominal[t + 1];
+        for r in 0..3 {
+            let c = f[r]
+                - (0..3).map(|j| a[r][j] * xb[j]).sum::<f64>()
+                - (0..2).map(|j| bm[r][j] * ub[j]).sum::<f64>();
+            let mut terms = vec![(xi(l, t + 1, r), 1.0)];
+            terms.extend((0..3).map(|j| (xi(l, t, j), -a[r][j])));
+            terms.extend((0..2).map(|j| (ui(l, t, j), -bm[r][j])));
+            b.equal(&terms, c);
+        }
+    }
+}
+
+/// Input bounds, and the heading trust region `|θ_t − θ̄_t| ≤ trust_heading`. Without the trust
+/// region the QP uses the `−v dt sin θ̄ δθ` coupling as a lever and plans trajectories no unicycle
+/// can drive (measured: 0.7 m off within 2 s).
+pub fn add_input_bounds(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
+    let s = p.settings;
+    for t in 0..s.horizon {
+        b.bounds(ui(l, t, 0), s.v_min, s.v_max);
+        b.bounds(ui(l, t, 1), -s.omega_max, s.omega_max);
+    }
+    for t in 1..=s.horizon {
+        let th = p.nominal[t][2];
+        b.bounds(xi(l, t, 2), th - s.trust_heading, th + s.trust_heading);
+    }
+}
+
+/// The arena shrunk by the robot's radius (and `d_margin`, for the linearisation error), never
+/// tighter than the nominal at that step. A wall the robot cannot reach by step `t` needs no row.
+pub fn add_arena_rows(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
+    let s = p.settings;
+    let r = p.robot_radius + s.d_margin;
+    for t in 1..=s.horizon {
+        let reach = s.v_max.max(-s.v_min) * p.dt * t as f64 + 1e-9;
+        for k in 0..2 {
+            let lo = (p.arena.min[k] + r).min(p.nominal[t][k]);
+            let hi = (p.arena.max[k] - r).max(p.nominal[t][k]);
+            if p.pose[k] - reach < lo {
+                b.at_most(&[(xi(l, t, k), -1.0)], -lo);
+            }
+            if p.pose[k] + reach > hi {
+                b.at_most(&[(xi(l, t, k), 1.0)], hi);
+            }
+        }
+    }
+}
+
+/// Subgoal `h + alpha (target − h)` from the look-ahead point `h`, clamped to what the robot can
+/// reach within the horizon, and the box half-width `eps(k)`, shrinking with the distance to the
+/// target, clamped.
+pub fn terminal_box(p: &Problem) -> ([f64; 2], f64) {
+    let s = p.settings;
+    let h = lookahead_point(&p.pose, s.lookahead);
+    let d = dist(&h, &p.target);
+    let reach = s.reach_fraction * s.v_max * s.horizon as f64 * p.dt;
+    let step = (s.alpha * d).min(reach);
+    let sub = if d > 1e-12 {
+        [
+            h[0] + step * (p.target[0] - h[0]) / d,
+            h[1] + step * (p.target[1] - h[1]) / d,
+        ]
+    } else {
+        p.target
+    };
+    (sub, (s.eps_gain * d).clamp(s.eps_min, s.eps_max))
+}
+
+/// The point `lookahead` ahead of the axle.
+pub fn lookahead_point(pose: &Pose, ell: f64) -> [f64; 2] {
+    [pose[0] + ell * pose[2].cos(), pose[1] + ell * pose[2].sin()]
+}
+
+/// The soft terminal guiding box on the look-ahead point at step `T`: it guides, it never makes
+/// the QP infeasible (slack, penalised by `lambda_terminal`).
+pub fn add_terminal_box(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
+    let s = p.settings;
+    let t_len = s.horizon;
+    let (sub, eps) = terminal_box(p);
+    for (k, (terms, constant)) in lookahead_terms(l, t_len, &p.nominal[t_len], s.lookahead)
+        .into_iter()
+        .enumerate()
+    {
+        let (st, up, down) = (l.s_terminal, sub[k] + eps, sub[k] - eps);
+        b.at_most(&[terms[0], terms[1], (st, -1.0)], up - constant);
+        b.at_most(
+            &[
+                (terms[0].0, -terms[0].1),
+                (terms[1].0, -terms[1].1),
+                (st, -1.0),
+            ],
+            -(down - constant),
+        );
+    }
+    b.at_most(&[(l.s_terminal, -1.0)], 0.0);
+}
+
+/// The whole QP of one cycle.
+pub fn build(p: &Problem) -> LocalQp {
+    let pairs = active_pairs(p);
+    let l = layout(p.settings.horizon, pairs.len(), p.settings.collision);
+    let mut b = QpBuilder::new(l.clone());
+    add_cost(&mut b, &l, p);
+    add_dynamics(&mut b, &l, p);
+    add_input_bounds(&mut b, &l, p);
+    add_arena_rows(&mut b, &l, p);
+    add_terminal_box(&mut b, &l, p);
+    add_collision_rows(&mut b, p.settings, p.dt, &l, p.nominal, &p.pose, &pairs);
+    LocalQp {
+        active: pairs.iter().map(|c| c.id).collect(),
+        qp: b.finish(),
+        target: p.target,
+    }
+}

@@ -1,0 +1,218 @@
+//! The safety filter: no plan leaves a controller unless its *real* rollout keeps every neighbour
+//! as far away as the robot's own shifted previous plan already does (capped at `d_min`). The QP
+//! only proposes; this module decides.
+//!
+//! # Why this is safe (proof sketch)
+//!
+//! Notation: at tick `k` robot `i` has a *nominal* `p̄ᵢ` = its last published plan shifted by one
+//! step and padded with a zero input (the plan ends at rest; neighbours pad the same way, see
+//! `PlanMsg::shifted_poses`), rolled out with the exact unicycle from the measured state. In
+//! lockstep the measured state is the plan's own pose (the world integrates the same exact model),
+//! so `p̄ᵢ` *is* the old plan, step for step.
+//!
+//! Every published plan `pᵢ` satisfies, for every neighbour `j` whose predicted poses `qⱼ` it was
+//! given and every step `t = 1..=T`,
+//!
+//! ```text
+//!     ‖pᵢ,ₜ − qⱼ,ₜ‖ ≥ ρᵢⱼ,ₜ := min(d_min, ‖p̄ᵢ,ₜ − qⱼ,ₜ‖)                     (C)
+//! ```
+//!
+//! and stays inside the arena wherever its nominal does. (C) always has a solution, the nominal
+//! itself: [`certify`] tries the QP's inputs `u*`, then `ū + α(u* − ū)` for shrinking `α`, and
+//! ends at `α = 0`, which reproduces `p̄ᵢ` bit for bit. So the filter never fails and never needs a
+//! slack.
+//!
+//! Sequential order (Algorithm 1): in cycle `k` the robots solve one after the other; robot `i`
+//! is given the cycle-`k` plan of every neighbour before it and the cycle-`(k−1)` plan (shifted)
+//! of every neighbour after it. Take any pair; let `j` be the one of the two that solved last. Its
+//! plan was checked by (C) against the other's *current* plan, and the other has not re-planned
+//! since. When the other, `i`, re-plans next, its nominal is its current plan shifted, and `j`'s
+//! current plan is exactly what `i` is given (shifted the same way), so `‖p̄ᵢ,ₜ − qⱼ,ₜ‖` is the
+//! distance (C) guaranteed at `j`'s solve. By induction over solves, for every pair and every
+//! future instant the distance between the two current plans never drops below
+//! `min(d_min, the distance at the start)`; and each robot executes the first input of its current
+//! plan, so the *robots* keep that distance. Both plans end at rest, so the step that the shift
+//! brings into the horizon repeats the last checked one.
+//!
+//! Robots that are not neighbours (farther than `neighbour_radius` now) cannot meet within the
+//! horizon: each moves at most `v·T·dt`, so with `neighbour_radius ≥ d_min + 2·v_max·T·dt`
+//! (checked when a scenario is loaded) their plans stay `d_min` apart at every step.
+//!
+//! What the argument does not cover, stated so that nobody relies on it: a neighbour without a
+//! plan (predicted at constant velocity from its state) or one that does not follow its plan
+//! (a stranger's commands, a dead agent before the simulator's watchdog); real time, where a late
+//! plan is a different plan; the paper's own constraint mode (`paper`), which is reproduced
+//! without this filter on purpose. The world integrates the exact unicycle, so in lockstep the
+//! plans are where the robots will be; the QP's linearisation error (mm) only costs `α < 1`.
+
+use crate::controller::Neighbour;
+use common::messages::Pose;
+use common::model::{dist, rollout_exact, Input};
+use common::scenario::Arena;
+
+/// What the filter checks a candidate plan against, derived from the nominal.
+#[derive(Debug, Clone)]
+pub struct ClearanceBounds<'a> {
+    neighbours: Vec<(&'a [Pose], Vec<f64>)>,
+    /// Per step `t = 1..=T`, per coordinate: the allowed `[lo, hi]` (the arena shrunk by the
+    /// robot's radius, widened to the nominal where the nominal is already outside).
+    arena: Vec<[[f64; 2]; 2]>,
+}
+
+impl<'a> ClearanceBounds<'a> {
+    /// `ρⱼ,ₜ = min(d_min, ‖p̄ₜ − qⱼ,ₜ‖)` for every usable neighbour (T + 1 finite poses) and step.
+    pub fn new(
+        nominal: &[Pose],
+        neighbours: &'a [Neighbour],
+        d_min: f64,
+        arena: &Arena,
+        radius: f64,
+    ) -> Self {
+        let t_len = nominal.len() - 1;
+        let neighbours = neighbours
+            .iter()
+            .filter(|n| usable(n, t_len))
+            .map(|n| {
+                let rho = (0..=t_len)
+                    .map(|t| d_min.min(dist(&nominal[t], &n.poses[t])))
+                    .collect();
+                (n.poses.as_slice(), rho)
+            })
+            .collect();
+        let arena = nominal
+            .iter()
+            .map(|p| {
+                let mut b = [[0.0; 2]; 2];
+                for k in 0..2 {
+                    b[k] = [
+                        (arena.min[k] + radius).min(p[k]),
+                        (arena.max[k] - radius).max(p[k]),
+                    ];
+                }
+                b
+            })
+            .collect();
+        ClearanceBounds { neighbours, arena }
+    }
+
+    /// Whether `poses` (T + 1, `poses[0]` the current state) keeps every bound at `t = 1..=T`.
+    pub fn admits(&self, poses: &[Pose]) -> bool {
+        let inside =
+            poses.iter().zip(&self.arena).skip(1).all(|(p, b)| {
+                (0..2).all(|k| p[k].is_finite() && p[k] >= b[k][0] && p[k] <= b[k][1])
+            });
+        inside
+            && self
+                .neighbours
+                .iter()
+                .all(|(q, rho)| (1..poses.len()).all(|t| dist(&poses[t], &q[t]) >= rho[t]))
+    }
+
+    /// The smallest distance from `poses` to any checked neighbour at `t = 1` (infinite if none).
+    pub fn first_step_clearance(&self, poses: &[Pose]) -> f64 {
+        self.neighbours
+            .iter()
+            .map(|(q, _)| dist(&poses[1], &q[1]))
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// A neighbour's prediction that the filter (and the QP) can use: one finite pose per step.
+pub fn usable(n: &Neighbour, t_len: usize) -> bool {
+    n.poses.len() == t_len + 1 && n.poses.iter().flatten().all(|v| v.is_finite())
+}
+
+/// The fractions of the step from the nominal to the proposal that [`certify`] tries, largest
+/// first; the last is the nominal itself.
+const STEP_FRACTIONS: [f64; 6] = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.0];
+
+/// The certified plan: inputs, their exact rollout, and the fraction of the proposal kept.
+#[derive(Debug, Clone)]
+pub struct Certified {
+    pub inputs: Vec<Input>,
+    pub poses: Vec<Pose>,
+    /// 1 = the proposal as it is, 0 = the nominal.
+    pub alpha: f64,
+}
+
+/// The first of `ū + α (u* − ū)`, `α` in [`STEP_FRACTIONS`], whose exact rollout from `x0` the
+/// bounds admit. `α = 0` is the nominal, which they admit by construction; it is returned even if
+/// (through a caller's mistake) they do not, since no other plan is known to be safer.
+pub fn certify(
+    x0: &Pose,
+    nominal_inputs: &[Input],
+    proposal: &[Input],
+    bounds: &ClearanceBounds,
+    dt: f64,
+) -> Certified {
+    for alpha in STEP_FRACTIONS {
+        let inputs: Vec<Input> = if alpha == 1.0 {
+            proposal.to_vec()
+        } else {
+            nominal_inputs
+                .iter()
+                .zip(proposal)
+                .map(|(n, p)| [n[0] + alpha * (p[0] - n[0]), n[1] + alpha * (p[1] - n[1])])
+                .collect()
+        };
+        let poses = rollout_exact(x0, &inputs, dt);
+        if alpha == 0.0 || bounds.admits(&poses) {
+            return Certified {
+                inputs,
+                poses,
+                alpha,
+            };
+        }
+    }
+    unreachable!("the last fraction is 0")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arena() -> Arena {
+        Arena {
+            min: [-5.0, -5.0],
+            max: [5.0, 5.0],
+        }
+    }
+
+    #[test]
+    fn a_proposal_into_a_neighbour_is_cut_back_and_the_nominal_always_passes() {
+        // We stand at the origin; a neighbour stands 0.4 m ahead. Driving at it would close the gap
+        // to 0.4 - 0.22*2 < 0 within the horizon.
+        let x0 = [0.0, 0.0, 0.0];
+        let nominal_inputs = vec![[0.0, 0.0]; 20];
+        let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
+        let other = Neighbour {
+            id: 1,
+            poses: vec![[0.4, 0.0, 0.0]; 21],
+        };
+        let nbrs = [other];
+        let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena(), 0.105);
+        let c = certify(&x0, &nominal_inputs, &[[0.22, 0.0]; 20], &bounds, 0.1);
+        assert!(c.alpha < 1.0);
+        assert!(bounds.admits(&c.poses));
+        assert!(c.poses.iter().all(|p| dist(p, &[0.4, 0.0]) >= 0.3 - 1e-12));
+        // Away from it is fine as proposed.
+        let c = certify(&x0, &nominal_inputs, &[[-0.22, 0.0]; 20], &bounds, 0.1);
+        assert_eq!(c.alpha, 1.0);
+    }
+
+    #[test]
+    fn a_neighbour_already_too_close_may_not_come_closer() {
+        let x0 = [0.0, 0.0, 0.0];
+        let nominal_inputs = vec![[0.0, 0.0]; 20];
+        let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
+        let nbrs = [Neighbour {
+            id: 1,
+            poses: vec![[0.2, 0.0, 0.0]; 21],
+        }];
+        let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena(), 0.105);
+        let c = certify(&x0, &nominal_inputs, &[[0.05, 0.0]; 20], &bounds, 0.1);
+        assert_eq!(c.alpha, 0.0);
+        let c = certify(&x0, &nominal_inputs, &[[-0.05, 0.0]; 20], &bounds, 0.1);
+        assert_eq!(c.alpha, 1.0);
+    }
+}

@@ -1,0 +1,441 @@
+//! `fleet bench`: the controller on hundreds of generated scenes, beside ORCA on the same starts
+//! and goals. Every scene runs through the reference loop (deterministic, no network), scenes in
+//! parallel across cores.
+//!
+//! Suites: `paper` (the paper's two cases, shipped in `scenarios/`), `circles` (antipodal swaps,
+//! 0.55 m between neighbours on the circle, at least 1.2 m radius), `random` (starts and goals
+//! drawn ≥ 0.5 m apart, at about one robot per 0.8 m² and per 0.5 m², `seeds` seeds per size),
+//! `dir` (every `*.toml` of a directory).
+
+use crate::orca::{self, OrcaRun};
+use crate::reference::ReferenceLoop;
+use common::model::dist;
+use common::{CollisionMode, Scenario};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// One scene of a suite.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    pub suite: String,
+    pub scenario: Scenario,
+}
+
+/// What a bench run covers.
+#[derive(Debug, Clone)]
+pub struct BenchSpec {
+    pub suites: Vec<String>,
+    pub sizes: Vec<usize>,
+    pub circle_sizes: Vec<usize>,
+    pub seeds: u64,
+    pub seed_base: u64,
+    pub dir: Option<PathBuf>,
+    pub collision: Option<CollisionMode>,
+}
+
+/// Our controller's outcome on one scene.
+#[derive(Debug, Clone)]
+pub struct MpcRun {
+    pub success: bool,
+    pub arrived: usize,
+    pub collisions: usize,
+    pub contacts: usize,
+    pub min_distance: f64,
+    pub makespan_s: f64,
+    pub path_ratio: f64,
+    pub solve_p50_us: u64,
+    pub solve_p99_us: u64,
+    pub fallbacks: u64,
+    pub filtered: u64,
+    pub detours: u64,
+    pub wall_s: f64,
+}
+
+/// Both controllers on one scene.
+#[derive(Debug, Clone)]
+pub struct SceneResult {
+    pub suite: String,
+    pub scene: String,
+    pub agents: usize,
+    /// Straight-line lower bound on the makespan: the longest start-to-goal distance at `v_max`.
+    pub bound_s: f64,
+    pub mpc: MpcRun,
+    pub orca: Option<OrcaRun>,
+}
+
+fn parse(text: &str, name: &str) -> Scenario {
+    Scenario::parse(text, name, name).unwrap_or_else(|e| panic!("generated scene {name}: {e}"))
+}
+
+/// A circle of `n` robots with 0.55 m between neighbours (radius at least 1.2 m).
+pub fn circle(n: usize) -> Scenario {
+    let r = (0.55 * n as f64 / std::f64::consts::TAU).max(1.2);
+    let bound = 2.0 * r / 0.22;
+    let text = format!(
+        "name = \"circle{n}\"\nmax_time = {:.1}\narena = {{ min = [{m}, {m}], max = [{p}, {p}] }}\n[circle]\nn = {n}\nradius = {r}\n",
+        60.0 + 3.0 * bound,
+        m = -(r + 1.0),
+        p = r + 1.0,
+    );
+    parse(&text, &format!("circle{n}"))
+}
+
+/// `n` robots, random starts and goals ≥ 0.5 m apart, in a square of `area_per_robot · n` m².
+pub fn random(n: usize, area_per_robot: f64, seed: u64) -> Scenario {
+    let side = (area_per_robot * n as f64).sqrt();
+    let bound = side * std::f64::consts::SQRT_2 / 0.22;
+    let name = format!("random{n}-a{area_per_robot}-s{seed}");
+    let text = format!(
+        "name = \"{name}\"\nmax_time = {:.1}\narena = {{ min = [0, 0], max = [{side}, {side}] }}\n[random]\nn = {n}\nseed = {seed}\nmin_separation = 0.5\nmargin = 0.2\n",
+        60.0 + 3.0 * bound,
+    );
+    parse(&text, &name)
+}
+
+/// The scenes of `spec`, in a fixed order.
+pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
+    let mut out = Vec::new();
+    let mut push = |suite: &str, mut scenario: Scenario| {
+        if let Some(c) = spec.collision {
+            scenario.controller.collision = c;
+        }
+        out.push(Scene {
+            suite: suite.to_string(),
+            scenario,
+        });
+    };
+    for suite in &spec.suites {
+        match suite.as_str() {
+            "paper" => {
+                for (name, text) in [
+                    ("crossing2", include_str!("../../scenarios/crossing2.toml")),
+                    (
+                        "intersection4",
+                        include_str!("../../scenarios/intersection4.toml"),
+                    ),
+                ] {
+                    push("paper", parse(text, name));
+                }
+            }
+            "circles" => {
+                for &n in &spec.circle_sizes {
+                    push("circles", circle(n));
+                }
+            }
+            "random" => {
+                for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
+                    for &n in &spec.sizes {
+                        for seed in spec.seed_base..spec.seed_base + spec.seeds {
+                            push(label, random(n, area, seed));
+                        }
+                    }
+                }
+            }
+            "dir" => {
+                let dir = spec
+                    .dir
+                    .as_ref()
+                    .ok_or_else(|| anyhow::anyhow!("suite dir needs --dir DIR"))?;
+                let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+                    .collect();
+                files.sort();
+                for f in files {
+                    let s = Scenario::load(&f).map_err(|e| anyhow::anyhow!("{e}"))?;
+                    if s.agents.iter().all(|a| !a.route.is_empty()) {
+                        push("dir", s);
+                    }
+                }
+            }
+            other => anyhow::bail!("unknown suite {other:?} (paper, circles, random, dir)"),
+        }
+    }
+    Ok(out)
+}
+
+/// The straight-line lower bound on a scenario's makespan.
+pub fn straight_line_bound(s: &Scenario) -> f64 {
+    s.agents
+        .iter()
+        .filter_map(|a| a.route.last().map(|g| dist(&a.start, g)))
+        .fold(0.0, f64::max)
+        / s.controller.v_max
+}
+
+/// Our controller on one scene, through the reference loop.
+pub fn run_mpc(scenario: &Scenario) -> MpcRun {
+    let started = Instant::now();
+    let mut r = ReferenceLoop::new(scenario);
+    let summary = r.run();
+    let contact = 2.0 * scenario.robot_radius;
+    let mut touched = std::collections::BTreeSet::new();
+    for poses in &r.trajectory {
+        for i in 0..poses.len() {
+            for j in i + 1..poses.len() {
+                if dist(&poses[i], &poses[j]) < contact {
+                    touched.insert((i, j));
+                }
+            }
+        }
+    }
+    MpcRun {
+        success: summary.success,
+        arrived: summary.arrived,
+        collisions: summary.collisions,
+        contacts: touched.len(),
+        min_distance: summary.min_distance,
+        makespan_s: if summary.arrived == summary.agents {
+            summary.makespan_s
+        } else {
+            summary.ticks as f64 * scenario.dt
+        },
+        path_ratio: summary.path_length_ratio,
+        solve_p50_us: summary.solve_us.p50,
+        solve_p99_us: summary.solve_us.p99,
+        fallbacks: summary.fallbacks,
+        filtered: r.controllers.iter().map(|c| c.filtered()).sum(),
+        detours: summary.detours,
+        wall_s: started.elapsed().as_secs_f64(),
+    }
+}
+
+/// Runs every scene on `jobs` threads (largest first, so the long ones do not come last),
+/// reporting progress on stderr. Results come back in the scenes' order.
+pub fn run_all(scenes: &[Scene], jobs: usize, with_orca: bool) -> Vec<SceneResult> {
+    let mut order: Vec<usize> = (0..scenes.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(scenes[i].scenario.agents.len()));
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<SceneResult>>> = Mutex::new(vec![None; scenes.len()]);
+    let started = Instant::now();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.max(1) {
+            scope.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::SeqCst);
+                let Some(&i) = order.get(k) else { break };
+                let scene = &scenes[i];
+                let mpc = run_mpc(&scene.scenario);
+                let orca = with_orca.then(|| orca::run(&scene.scenario));
+                let result = SceneResult {
+                    suite: scene.suite.clone(),
+                    scene: scene.scenario.name.clone(),
+                    agents: scene.scenario.agents.len(),
+                    bound_s: straight_line_bound(&scene.scenario),
+                    mpc,
+                    orca,
+                };
+                let finished = done.fetch_add(1, Ordering::SeqCst) + 1;
+                eprintln!(
+                    "[{finished:>4}/{}] {:>6.0} s  {:<24} {}",
+                    scenes.len(),
+                    started.elapsed().as_secs_f64(),
+                    result.scene,
+                    if result.mpc.success { "ok" } else { "FAILED" }
+                );
+                results.lock().unwrap()[i] = Some(result);
+            });
+        }
+    });
+    results
+        .into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.expect("every scene ran"))
+        .collect()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// One row of the per-suite table, for one controller.
+#[derive(Debug, Clone)]
+pub struct SuiteRow {
+    pub suite: String,
+    pub agents: usize,
+    pub scenes: usize,
+    pub controller: &'static str,
+    pub success_pct: f64,
+    pub contact_free_pct: f64,
+    pub arrived_pct: f64,
+    pub median_ratio: f64,
+    pub worst_ratio: f64,
+    pub min_distance: f64,
+}
+
+/// Per (suite, size, controller): success %, contact-free %, median and worst makespan / bound
+/// (over the scenes where everyone arrived).
+pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
+    let mut keys: Vec<(String, usize)> = results
+        .iter()
+        .map(|r| {
+            let sized = r.suite.starts_with("random") || r.suite == "circles";
+            (r.suite.clone(), if sized { r.agents } else { 0 })
+        })
+        .collect();
+    keys.dedup();
+    let mut seen = Vec::new();
+    keys.retain(|k| {
+        let new = !seen.contains(k);
+        seen.push(k.clone());
+        new
+    });
+    let mut rows = Vec::new();
+    for (suite, n) in keys {
+        let group: Vec<&SceneResult> = results
+            .iter()
+            .filter(|r| r.suite == suite && (n == 0 || r.agents == n))
+            .collect();
+        let scenes = group.len();
+        let pct = |k: usize| 100.0 * k as f64 / scenes.max(1) as f64;
+        let mpc_success = group.iter().filter(|r| r.mpc.success).count();
+        let mpc_clear = group.iter().filter(|r| r.mpc.contacts == 0).count();
+        let mpc_arrived: usize = group.iter().map(|r| r.mpc.arrived).sum();
+        let agents: usize = group.iter().map(|r| r.agents).sum();
+        let mut mpc_ratios: Vec<f64> = group
+            .iter()
+            .filter(|r| r.mpc.arrived == r.agents)
+            .map(|r| r.mpc.makespan_s / r.bound_s)
+            .collect();
+        let worst = mpc_ratios.iter().cloned().fold(f64::NAN, f64::max);
+        rows.push(SuiteRow {
+            suite: suite.clone(),
+            agents: n,
+            scenes,
+            controller: "dmpc",
+            success_pct: pct(mpc_success),
+            contact_free_pct: pct(mpc_clear),
+            arrived_pct: 100.0 * mpc_arrived as f64 / agents.max(1) as f64,
+            median_ratio: median(&mut mpc_ratios),
+            worst_ratio: worst,
+            min_distance: group
+                .iter()
+                .map(|r| r.mpc.min_distance)
+                .fold(f64::INFINITY, f64::min),
+        });
+        let orca: Vec<&OrcaRun> = group.iter().filter_map(|r| r.orca.as_ref()).collect();
+        if orca.len() == scenes {
+            let success = orca
+                .iter()
+                .filter(|o| o.arrived == o.agents && o.collisions == 0)
+                .count();
+            let clear = orca.iter().filter(|o| o.contacts == 0).count();
+            let arrived: usize = orca.iter().map(|o| o.arrived).sum();
+            let mut ratios: Vec<f64> = group
+                .iter()
+                .filter_map(|r| r.orca.as_ref().map(|o| (r, o)))
+                .filter(|(_, o)| o.arrived == o.agents)
+                .map(|(r, o)| o.makespan_s / r.bound_s)
+                .collect();
+            let worst = ratios.iter().cloned().fold(f64::NAN, f64::max);
+            rows.push(SuiteRow {
+                suite,
+                agents: n,
+                scenes,
+                controller: "orca",
+                success_pct: pct(success),
+                contact_free_pct: pct(clear),
+                arrived_pct: 100.0 * arrived as f64 / agents.max(1) as f64,
+                median_ratio: median(&mut ratios),
+                worst_ratio: worst,
+                min_distance: orca
+                    .iter()
+                    .map(|o| o.min_distance)
+                    .fold(f64::INFINITY, f64::min),
+            });
+        }
+    }
+    rows
+}
+
+/// The per-suite table as Markdown (what the README shows).
+pub fn table(rows: &[SuiteRow]) -> String {
+    let mut out = String::from(
+        "| suite | N | scenes | controller | success | contact-free | arrived | makespan/bound median | worst | min distance (m) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let n = if r.agents == 0 {
+            "—".to_string()
+        } else {
+            r.agents.to_string()
+        };
+        let f = |v: f64| {
+            if v.is_nan() {
+                "—".to_string()
+            } else {
+                format!("{v:.2}×")
+            }
+        };
+        out += &format!(
+            "| {} | {} | {} | {} | {:.0} % | {:.0} % | {:.1} % | {} | {} | {:.3} |\n",
+            r.suite,
+            n,
+            r.scenes,
+            r.controller,
+            r.success_pct,
+            r.contact_free_pct,
+            r.arrived_pct,
+            f(r.median_ratio),
+            f(r.worst_ratio),
+            r.min_distance
+        );
+    }
+    out
+}
+
+/// One CSV line per scene, both controllers.
+pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
+    let mut out = String::from("suite,scene,agents,bound_s,success,arrived,collisions,contacts,min_distance,makespan_s,makespan_ratio,path_ratio,solve_p50_us,solve_p99_us,fallbacks,filtered,detours,wall_s,orca_arrived,orca_collisions,orca_contacts,orca_min_distance,orca_makespan_s,orca_makespan_ratio,orca_path_ratio\n");
+    for r in results {
+        let m = &r.mpc;
+        out += &format!(
+            "{},{},{},{:.2},{},{},{},{},{:.4},{:.1},{:.3},{:.3},{},{},{},{},{},{:.1}",
+            r.suite,
+            r.scene,
+            r.agents,
+            r.bound_s,
+            m.success,
+            m.arrived,
+            m.collisions,
+            m.contacts,
+            m.min_distance,
+            m.makespan_s,
+            m.makespan_s / r.bound_s,
+            m.path_ratio,
+            m.solve_p50_us,
+            m.solve_p99_us,
+            m.fallbacks,
+            m.filtered,
+            m.detours,
+            m.wall_s
+        );
+        match &r.orca {
+            Some(o) => {
+                out += &format!(
+                    ",{},{},{},{:.4},{:.1},{:.3},{:.3}\n",
+                    o.arrived,
+                    o.collisions,
+                    o.contacts,
+                    o.min_distance,
+                    o.makespan_s,
+                    o.makespan_s / r.bound_s,
+                    o.path_ratio
+                )
+            }
+            None => out += ",,,,,,,\n",
+        }
+    }
+    std::fs::write(path, out)
+}

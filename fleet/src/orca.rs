@@ -1,0 +1,153 @@
+//! The ORCA baseline of `fleet bench`: the RVO2 algorithm (the `dodgy_2d` crate), on exactly the
+//! scenario's starts and goals. **Holonomic discs**, not unicycles: radius = the scenario's robot
+//! radius, speed ≤ `v_max`, no heading, no arena walls. Scored like our runs (d_safe pairs,
+//! contacts, arrival within the goal tolerance, makespan), so the two columns compare.
+//!
+//! Each tick every disc computes its velocity from everyone's current position and velocity
+//! (neighbours within 2.5 m, time horizon 2 s), then all move. The preferred velocity points at
+//! the goal at `v_max` (slower in the last step) and is nudged by 0.01 m/s to its left, as is
+//! usual with RVO2: without it, symmetric swaps stall (velocity obstacles cancel exactly).
+
+use common::model::dist;
+use common::Scenario;
+use dodgy_2d::{Agent, AvoidanceOptions, Vec2};
+use std::borrow::Cow;
+
+/// The outcome of one ORCA run, in the bench's terms.
+#[derive(Debug, Clone)]
+pub struct OrcaRun {
+    pub arrived: usize,
+    pub agents: usize,
+    /// Distinct pairs that came closer than d_safe.
+    pub collisions: usize,
+    /// Distinct pairs that came closer than two footprint radii (physical contact).
+    pub contacts: usize,
+    pub min_distance: f64,
+    /// Time the last robot arrived (the run's length if some never did).
+    pub makespan_s: f64,
+    /// Driven path over the straight line, summed over robots.
+    pub path_ratio: f64,
+}
+
+/// Runs ORCA on `scenario` until every disc is home or `max_time`.
+pub fn run(scenario: &Scenario) -> OrcaRun {
+    let s = &scenario.controller;
+    let dt = scenario.dt;
+    let n = scenario.agents.len();
+    let goals: Vec<[f64; 2]> = scenario
+        .agents
+        .iter()
+        .map(|a| a.route.last().copied().unwrap_or([a.start[0], a.start[1]]))
+        .collect();
+    let mut pos: Vec<[f64; 2]> = scenario
+        .agents
+        .iter()
+        .map(|a| [a.start[0], a.start[1]])
+        .collect();
+    let mut vel = vec![[0.0f64; 2]; n];
+    let mut path = vec![0.0; n];
+    let straight: f64 = (0..n).map(|i| dist(&pos[i], &goals[i])).sum();
+    let mut arrived_at: Vec<Option<f64>> = vec![None; n];
+    let mut bad = std::collections::BTreeSet::new();
+    let mut touched = std::collections::BTreeSet::new();
+    let mut min_distance = f64::INFINITY;
+    let options = AvoidanceOptions {
+        obstacle_margin: 0.0,
+        time_horizon: 2.0,
+        obstacle_time_horizon: 2.0,
+    };
+    let radius = scenario.robot_radius as f32;
+    let max_ticks = scenario.max_ticks();
+    let mut tick = 0;
+    while tick < max_ticks {
+        let agents: Vec<Agent> = (0..n)
+            .map(|i| Agent {
+                position: Vec2::new(pos[i][0] as f32, pos[i][1] as f32),
+                velocity: Vec2::new(vel[i][0] as f32, vel[i][1] as f32),
+                radius,
+                avoidance_responsibility: 1.0,
+            })
+            .collect();
+        let mut next = vel.clone();
+        for i in 0..n {
+            let to_goal = [goals[i][0] - pos[i][0], goals[i][1] - pos[i][1]];
+            let d = to_goal[0].hypot(to_goal[1]);
+            let speed = s.v_max.min(d / dt);
+            let mut pref = if d > 1e-9 {
+                [to_goal[0] / d * speed, to_goal[1] / d * speed]
+            } else {
+                [0.0, 0.0]
+            };
+            if d > s.goal_tolerance {
+                pref[0] += -0.01 * to_goal[1] / d;
+                pref[1] += 0.01 * to_goal[0] / d;
+            }
+            let neighbours: Vec<Cow<Agent>> = (0..n)
+                .filter(|&j| j != i && dist(&pos[i], &pos[j]) < 2.5)
+                .map(|j| Cow::Borrowed(&agents[j]))
+                .collect();
+            let v = agents[i].compute_avoiding_velocity(
+                &neighbours,
+                &[],
+                Vec2::new(pref[0] as f32, pref[1] as f32),
+                s.v_max as f32,
+                dt as f32,
+                &options,
+            );
+            next[i] = [v.x as f64, v.y as f64];
+        }
+        vel = next;
+        for i in 0..n {
+            let p = [pos[i][0] + vel[i][0] * dt, pos[i][1] + vel[i][1] * dt];
+            path[i] += dist(&pos[i], &p);
+            pos[i] = p;
+        }
+        tick += 1;
+        for i in 0..n {
+            for j in i + 1..n {
+                let d = dist(&pos[i], &pos[j]);
+                min_distance = min_distance.min(d);
+                if d < scenario.d_safe {
+                    bad.insert((i, j));
+                }
+                if d < 2.0 * scenario.robot_radius {
+                    touched.insert((i, j));
+                }
+            }
+        }
+        let t = tick as f64 * dt;
+        let mut all = true;
+        for i in 0..n {
+            let home = dist(&pos[i], &goals[i]) <= s.goal_tolerance;
+            match (home, arrived_at[i]) {
+                (true, None) => arrived_at[i] = Some(t),
+                (false, Some(_)) => arrived_at[i] = None,
+                _ => {}
+            }
+            all &= home;
+        }
+        if all {
+            break;
+        }
+    }
+    let arrived = arrived_at.iter().filter(|a| a.is_some()).count();
+    let end = tick as f64 * dt;
+    let makespan_s = if arrived == n {
+        arrived_at.iter().flatten().cloned().fold(0.0, f64::max)
+    } else {
+        end
+    };
+    OrcaRun {
+        arrived,
+        agents: n,
+        collisions: bad.len(),
+        contacts: touched.len(),
+        min_distance,
+        makespan_s,
+        path_ratio: if straight > 0.0 {
+            path.iter().sum::<f64>() / straight
+        } else {
+            1.0
+        },
+    }
+}

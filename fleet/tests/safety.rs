@@ -1,0 +1,132 @@
+//! The safety argument of `agent::safety`, tested where it could break: small random scenes run
+//! through the reference loop (the paper's sequential order), and after every tick every pair of
+//! neighbours' current plans must keep `d_min − 1 mm` at every step, and the robots themselves
+//! too. Plus one regression test per failure mode that issue 9 found.
+
+use common::model::dist;
+use common::Scenario;
+use fleet::reference::ReferenceLoop;
+use proptest::prelude::*;
+
+fn scene(n: usize, side: f64, seed: u64) -> Scenario {
+    let text = format!(
+        "name = \"prop\"\nmax_time = 12\narena = {{ min = [0, 0], max = [{side}, {side}] }}\n[random]\nn = {n}\nseed = {seed}\nmin_separation = 0.35\nmargin = 0.15\n"
+    );
+    Scenario::parse(&text, "prop", "prop").unwrap()
+}
+
+/// Every pair of plans of robots within `neighbour_radius` keeps `d_min − 1 mm` at every step,
+/// and no two robots come closer than that. Returns the closest plan distance seen.
+fn check_plans_keep_clear(s: &Scenario) -> Result<f64, TestCaseError> {
+    let d_min = s.controller.d_min;
+    let mut r = ReferenceLoop::new(s);
+    let mut closest = f64::INFINITY;
+    while !r.world.done() {
+        let tick = r.world.tick();
+        r.step();
+        let plans: Vec<_> = r.plans.values().collect();
+        for (a, p) in plans.iter().enumerate() {
+            for q in &plans[a + 1..] {
+                if dist(&p.poses[0], &q.poses[0]) > s.controller.neighbour_radius {
+                    continue;
+                }
+                for t in 0..p.poses.len() {
+                    let d = dist(&p.poses[t], &q.poses[t]);
+                    closest = closest.min(d);
+                    prop_assert!(
+                        d >= d_min - 1e-3,
+                        "tick {tick}: plans of {} and {} are {d:.4} m apart at step {t}",
+                        p.id,
+                        q.id
+                    );
+                }
+            }
+        }
+        let states = r.world.states();
+        for (a, x) in states.iter().enumerate() {
+            for y in &states[a + 1..] {
+                let d = dist(&x.pose, &y.pose);
+                prop_assert!(
+                    d >= d_min - 1e-3,
+                    "tick {tick}: robots {} and {} {d:.4} m apart",
+                    x.id,
+                    y.id
+                );
+            }
+        }
+    }
+    Ok(closest)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, ..ProptestConfig::default() })]
+    /// Dense small scenes (3 to 6 robots on 2 × 2 to 2.6 × 2.6 m), starts and goals 0.35 m apart.
+    #[test]
+    fn neighbours_plans_never_come_closer_than_d_min(n in 3usize..=6, side in 2.0f64..2.6, seed in 0u64..10_000) {
+        let s = scene(n, side, seed);
+        check_plans_keep_clear(&s)?;
+    }
+}
+
+/// Without the filter the same check must fail somewhere: the paper's own constraint mode, on a
+/// head-on swap, drives the robots through each other (so the check above can fail).
+#[test]
+fn the_check_catches_the_papers_constraint() {
+    let mut s = Scenario::parse("name='head_on'\nmax_time=20\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1.2,0,0]\ngoal=[1.2,0]\n[[agents]]\nstart=[1.2,0,3.141592653589793]\ngoal=[-1.2,0]\n", "x", "x").unwrap();
+    s.controller.collision = common::CollisionMode::Paper;
+    assert!(check_plans_keep_clear(&s).is_err());
+}
+
+/// A robot parked 7 cm beside its goal, facing across it, with a neighbour standing 0.6 m away
+/// (issue 9: such robots stood still 5–8 cm off for the rest of the run).
+#[test]
+fn a_robot_beside_its_goal_arrives_with_a_neighbour_near() {
+    let s = Scenario::parse("name='parked'\nmax_time=30\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[0,0,1.5707963]\ngoal=[0.07,0]\n[[agents]]\nstart=[0.6,0.1,0]\ngoal=[0.6,0.1]\n", "x", "x").unwrap();
+    let sum = ReferenceLoop::new(&s).run();
+    assert!(sum.success, "{}", sum.table());
+}
+
+/// The 32-robot antipodal circle (0.55 m between neighbours): issue 9 measured a pair at 0.178 m.
+#[test]
+fn a_32_robot_circle_keeps_d_safe_and_arrives() {
+    let s = fleet::bench::circle(32);
+    let mut r = ReferenceLoop::new(&s);
+    let sum = r.run();
+    assert_eq!(sum.collisions, 0, "{}", sum.table());
+    assert!(
+        sum.min_distance >= s.controller.d_min - 1e-3,
+        "{}",
+        sum.table()
+    );
+    assert!(sum.success, "{}", sum.table());
+}
+
+/// A robot whose solves keep failing runs its last solved plan out (it ends at rest) and stops:
+/// it never drives an arc nobody checked.
+#[test]
+fn a_solve_that_keeps_failing_ends_in_a_stop() {
+    let s = Scenario::parse("name='fail'\nmax_time=30\narena={min=[-3,-3],max=[3,3]}\n[[agents]]\nstart=[-2,0,0]\ngoal=[2,0]\n", "x", "x").unwrap();
+    let mut r = ReferenceLoop::new(&s);
+    for _ in 0..20 {
+        r.step();
+    }
+    assert!(
+        r.world.states()[0].vel[0] > 0.1,
+        "moving before the failure"
+    );
+    r.controllers[0].settings_mut().max_iter = 1;
+    let before = r.world.states()[0].pose;
+    let horizon = s.controller.horizon;
+    for _ in 0..horizon + 5 {
+        let out = r.step();
+        assert_ne!(out[0].plan.status, common::ControlStatus::Solved);
+    }
+    let states = r.world.states();
+    assert_eq!(states[0].vel, [0.0, 0.0], "stopped once the plan ran out");
+    let driven = dist(&before, &states[0].pose);
+    assert!(
+        driven <= s.controller.v_max * horizon as f64 * s.dt + 1e-9,
+        "{driven}"
+    );
+    assert!(r.controllers[0].fallbacks() >= horizon as u64);
+}
