@@ -34,6 +34,7 @@ fn case(n: usize) -> (Controller, [f64; 3], Vec<Neighbour>) {
                 a + std::f64::consts::PI,
             ];
             Neighbour {
+                en_route: false,
                 id: k as u32 + 1,
                 poses: rollout_midpoint(&start, &[[0.15, 0.0]; 20], 0.1),
             }

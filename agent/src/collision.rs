@@ -30,6 +30,10 @@ use common::{CollisionMode, MpcSettings};
 pub struct CollisionPair<'a> {
     pub id: u32,
     pub poses: &'a [Pose],
+    /// The neighbour stands still over the whole prediction: its rows are not turned (a turned
+    /// half-plane is a worse stand-in for a disc, and there is no encounter to break the symmetry
+    /// of — measured: turned rows of two parked robots closed a 0.74 m gap for good).
+    pub standing: bool,
 }
 
 /// The unit separation direction at one step: from the neighbour's prediction to our nominal,
@@ -153,7 +157,20 @@ pub fn add_collision_rows(
                 [pair.poses[0][0], pair.poses[0][1]],
             );
             let distance = dist(&nom, &q);
-            let dir = rotate(unit, yield_angle(distance, d, s.yield_angle_deg));
+            // Turn only as much as the pair is closing in: full for a head-on encounter at full
+            // speed, none for a robot that stands, follows or moves away.
+            let closing = if pair.standing || t == 0 {
+                0.0
+            } else {
+                let q0 = pair.poses[t - 1];
+                let rel = [
+                    (q[0] - q0[0]) - (nominal[t][0] - nominal[t - 1][0]),
+                    (q[1] - q0[1]) - (nominal[t][1] - nominal[t - 1][1]),
+                ];
+                ((rel[0] * unit[0] + rel[1] * unit[1]) / (2.0 * s.v_max * dt)).clamp(0.0, 1.0)
+            };
+            let turn = closing * yield_angle(distance, d, s.yield_angle_deg);
+            let dir = rotate(unit, turn);
             let (normal, want) = match s.collision {
                 CollisionMode::Manhattan => {
                     let (sx, sy) = manhattan_face([nom[0] - q[0], nom[1] - q[1]], dir);

@@ -29,6 +29,9 @@ use std::time::Instant;
 pub struct Neighbour {
     pub id: u32,
     pub poses: Vec<Pose>,
+    /// It has a goal it has not reached (its plan says so): a robot parked at its own goal gives
+    /// way to such a neighbour when it is in its way (see `crate::supervisor`).
+    pub en_route: bool,
 }
 
 /// What the controller sees at the start of a cycle.
@@ -72,6 +75,9 @@ pub struct Controller {
     fallbacks: u64,
     /// Cycles in which the safety filter cut the QP's proposal (`alpha < 1`).
     filtered: u64,
+    /// A neighbour standing still within `d_min` of the final goal (the goal cannot be reached
+    /// while it stays).
+    blocked_by: Option<u32>,
     keep_last_qp: bool,
     last_qp: Option<(LocalQp, Option<QpSolution>)>,
 }
@@ -95,6 +101,7 @@ impl Controller {
             cycle: 0,
             fallbacks: 0,
             filtered: 0,
+            blocked_by: None,
             keep_last_qp: false,
             last_qp: None,
         }
@@ -121,6 +128,11 @@ impl Controller {
     /// Cycles in which the safety filter sent less than the QP proposed.
     pub fn filtered(&self) -> u64 {
         self.filtered
+    }
+    /// The robot standing on this robot's final goal (within `d_min`), if any, as of the last
+    /// cycle: the goal cannot be reached while it stays there.
+    pub fn blocked_by(&self) -> Option<u32> {
+        self.blocked_by
     }
     /// How many times the supervisor sent the robot on a detour.
     pub fn detours(&self) -> u64 {
@@ -193,12 +205,11 @@ impl Controller {
             );
             return self.finish(obs, out, ControlStatus::Idle, vec![], started, 0.0, 0);
         };
+        self.blocked_by = self.goal_blocked_by(obs, goal);
         let target =
             self.supervisor
                 .target(obs, goal, &self.arena, self.robot_radius, &self.settings);
         let local = formulation::build(&self.problem(obs, target, &nominal_inputs, &nominal));
-        self.supervisor
-            .note_constraints(obs.tick, &local.active, &self.settings);
         let (solution, accepted) = self.solve(&local.qp);
         let iterations = solution.as_ref().map_or(0, |s| s.iterations);
         if self.keep_last_qp {
@@ -242,6 +253,26 @@ impl Controller {
             violation,
             iterations,
         )
+    }
+
+    /// A neighbour that stands still (its prediction moves less than 1 cm over the horizon) within
+    /// `d_min` of the final goal while this robot is not there.
+    fn goal_blocked_by(&self, obs: &Observation, goal: [f64; 2]) -> Option<u32> {
+        let s = &self.settings;
+        if !self.supervisor.on_final_waypoint()
+            || common::model::dist(&obs.pose, &goal) <= s.goal_tolerance
+        {
+            return None;
+        }
+        obs.neighbours
+            .iter()
+            .filter(|n| crate::safety::usable(n, s.horizon))
+            .find(|n| {
+                let (first, last) = (&n.poses[0], &n.poses[s.horizon]);
+                common::model::dist(first, last) < 0.01
+                    && common::model::dist(first, &goal) < s.d_min
+            })
+            .map(|n| n.id)
     }
 
     /// The QP this controller would solve for `obs` right now (no state change).
@@ -358,6 +389,27 @@ impl Controller {
             poses,
             alpha,
         } = out;
+        // Neighbours this plan is pressed against (within 5 cm of d_min at some step): the
+        // company a jam needs. Rows that are present but slack do not count.
+        let pressing: Vec<u32> = obs
+            .neighbours
+            .iter()
+            .filter(|n| crate::safety::usable(n, poses.len() - 1))
+            .filter(|n| {
+                (1..poses.len()).any(|t| {
+                    common::model::dist(&poses[t], &n.poses[t]) < self.settings.d_min + 0.05
+                })
+            })
+            .map(|n| n.id)
+            .collect();
+        let travellers: Vec<u32> = obs
+            .neighbours
+            .iter()
+            .filter(|n| n.en_route && pressing.contains(&n.id))
+            .map(|n| n.id)
+            .collect();
+        self.supervisor
+            .note_pressure(obs.tick, &pressing, &travellers, &self.settings);
         let cmd = CmdMsg {
             id: self.id,
             tick: obs.tick,
@@ -379,6 +431,9 @@ impl Controller {
             barrier_timeouts: 0,
             fallbacks: self.fallbacks,
             detours: self.supervisor.detours(),
+            en_route: self
+                .supervisor
+                .en_route(&obs.pose, self.settings.goal_tolerance),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -108,6 +108,7 @@ pub fn active_pairs<'a>(p: &Problem<'a>) -> Vec<CollisionPair<'a>> {
         .map(|n| CollisionPair {
             id: n.id,
             poses: &n.poses,
+            standing: crate::planner::is_standing(n),
         })
         .collect()
 }

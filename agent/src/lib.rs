@@ -2,6 +2,7 @@
 //!
 //! * [`controller`]: the pure per-cycle step (`Controller::step(&Observation) -> StepOutput`);
 //! * [`supervisor`]: route, progress, jam resolution by priority (what to steer for);
+//! * [`planner`]: the way to the goal around robots that stand still;
 //! * [`formulation`]: the local QP part by part (cost, dynamics, bounds, terminal box);
 //! * [`collision`]: the on-demand collision rows in the modes `paper`, `manhattan`, `hyperplane`;
 //! * [`safety`]: the filter every plan passes, and the argument why the fleet keeps `d_min`;
@@ -18,6 +19,7 @@ pub mod controller;
 pub mod formulation;
 pub mod neighbours;
 pub mod node;
+pub mod planner;
 pub mod qp;
 pub mod safety;
 pub mod supervisor;

@@ -38,6 +38,24 @@ pub fn select(
     }
 }
 
+/// What a controller is told about neighbour `id` at `tick`: its prediction ([`predict`]) and
+/// whether it is on its way somewhere. The one rule both the reference loop and the Zenoh node
+/// use, so that they give the controller the same observation.
+pub fn observe(
+    id: u32,
+    plan: Option<&common::PlanMsg>,
+    state: &common::StateMsg,
+    tick: u64,
+    horizon: usize,
+    dt: f64,
+) -> crate::Neighbour {
+    crate::Neighbour {
+        id,
+        poses: predict(plan, state, tick, horizon, dt),
+        en_route: plan.is_some_and(|p| p.en_route),
+    }
+}
+
 /// A neighbour's predicted poses at our steps `0..=horizon` of `tick`: its plan shifted to `tick`
 /// when it has one, else a constant-velocity prediction from its latest state (a robot without a
 /// plan, never started or crashed, is still in the world and still avoided).

@@ -290,6 +290,8 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     let mut last_tick: Option<u64> = None;
     // Waypoints of the current route already reported as reached.
     let mut reached = 0usize;
+    // The robot standing on this robot's goal, as last reported.
+    let mut blocked_by: Option<u32> = None;
     loop {
         let sample = tokio::select! {
             s = ticks.recv_async() => match s { Ok(s) => s, Err(_) => break },
@@ -423,10 +425,14 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 .filter_map(|&(j, cy)| {
                     let state = tick.states.iter().find(|s| s.id == j)?;
                     let plan = cy.and_then(|cy| c.get(&(j, cy)));
-                    Some(Neighbour {
-                        id: j,
-                        poses: neighbours::predict(plan, state, k, settings.horizon, scenario.dt),
-                    })
+                    Some(neighbours::observe(
+                        j,
+                        plan,
+                        state,
+                        k,
+                        settings.horizon,
+                        scenario.dt,
+                    ))
                 })
                 .collect();
             // Keep the cache small: nothing older than k−1 is ever needed again.
@@ -457,6 +463,23 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 serde_json::json!(out.plan.status),
             )
             .await;
+        }
+        if controller.blocked_by() != blocked_by {
+            // Said once when it starts and once when it ends: never a silent wait.
+            let (kind, by) = match controller.blocked_by() {
+                Some(j) => ("goal_blocked", Some(j)),
+                None => ("goal_unblocked", blocked_by),
+            };
+            put_event(
+                &session,
+                &keys,
+                id,
+                k,
+                kind,
+                serde_json::json!({ "by": by }),
+            )
+            .await;
+            blocked_by = controller.blocked_by();
         }
         report_progress(
             &session,

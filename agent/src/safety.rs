@@ -186,6 +186,7 @@ mod tests {
         let nominal_inputs = vec![[0.0, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let other = Neighbour {
+            en_route: false,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
         };
@@ -206,6 +207,7 @@ mod tests {
         let nominal_inputs = vec![[0.0, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let nbrs = [Neighbour {
+            en_route: false,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
         }];

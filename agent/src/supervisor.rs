@@ -16,6 +16,7 @@
 //! filter, so no detour can cost safety.
 
 use crate::controller::{Neighbour, Observation};
+use crate::planner;
 use common::messages::Pose;
 use common::model::dist;
 use common::scenario::Arena;
@@ -40,14 +41,17 @@ pub struct Supervisor {
     /// robot turns to `final_heading`. (Weighting the heading any earlier parks a unicycle
     /// sideways, short of its goal: measured 6 cm.)
     at_final_goal: bool,
-    /// Distance to the current waypoint over the last stall window.
-    progress: VecDeque<f64>,
+    /// Distance to the current waypoint, and position, over the last stall window.
+    progress: VecDeque<(f64, [f64; 2])>,
     detour: Option<Detour>,
-    /// Ids of the neighbours whose rows were in the QP during the last stall window, with the
-    /// tick they last were.
+    /// Ids of the neighbours the robot's plans were pressed against (within a few cm of `d_min`)
+    /// during the last stall window, with the tick they last were.
     constrained_by: Vec<(u32, u64)>,
     /// Consecutive stall windows without progress.
     stalls: u32,
+    /// A robot on its way somewhere that this robot's plans have been pressed against since the
+    /// given tick, without a break.
+    pressed_by_traveller: Option<(u32, u64)>,
     detours: u64,
 }
 
@@ -63,12 +67,18 @@ impl Supervisor {
             detour: None,
             constrained_by: Vec::new(),
             stalls: 0,
+            pressed_by_traveller: None,
             detours: 0,
         }
     }
 
     pub fn current_goal(&self) -> Option<[f64; 2]> {
         self.route.get(self.waypoint).copied()
+    }
+
+    /// Whether the current waypoint is the last of the route.
+    pub fn on_final_waypoint(&self) -> bool {
+        self.waypoint + 1 == self.route.len()
     }
 
     pub fn detours(&self) -> u64 {
@@ -126,8 +136,32 @@ impl Supervisor {
         })
     }
 
-    /// Records which neighbours constrained this cycle's QP.
-    pub fn note_constraints(&mut self, tick: u64, active: &[u32], s: &MpcSettings) {
+    /// Whether the robot has somewhere to go that it has not reached.
+    pub fn en_route(&self, pose: &Pose, tolerance: f64) -> bool {
+        match self.current_goal() {
+            Some(g) => !(self.on_final_waypoint() && dist(pose, &g) <= tolerance),
+            None => false,
+        }
+    }
+
+    /// Records which neighbours this cycle's plan is pressed against, and which of those are on
+    /// their way somewhere.
+    pub fn note_pressure(
+        &mut self,
+        tick: u64,
+        pressing: &[u32],
+        travellers: &[u32],
+        s: &MpcSettings,
+    ) {
+        self.pressed_by_traveller = match (self.pressed_by_traveller, travellers.first()) {
+            (Some((id, since)), _) if travellers.contains(&id) => Some((id, since)),
+            (_, Some(&id)) => Some((id, tick)),
+            (_, None) => None,
+        };
+        self.note_constraints(tick, pressing, s);
+    }
+
+    fn note_constraints(&mut self, tick: u64, active: &[u32], s: &MpcSettings) {
         let window = self.window(s) as u64;
         self.constrained_by
             .retain(|(id, at)| tick.saturating_sub(*at) <= window && !active.contains(id));
@@ -160,27 +194,64 @@ impl Supervisor {
         }
         let window = self.window(s);
         let d_goal = dist(pose, &goal);
-        self.progress.push_back(d_goal);
+        // Parked at its goal in the way of a robot that is going somewhere: give way for a while
+        // (a parked robot is the one member of a jam that has nothing to lose by moving).
+        if let Some((id, since)) = self.pressed_by_traveller {
+            let parked = self.on_final_waypoint() && d_goal <= 2.0 * s.goal_tolerance;
+            if parked && tick >= since + (window / 2) as u64 {
+                let from = obs
+                    .neighbours
+                    .iter()
+                    .find(|n| n.id == id)
+                    .map(|n| n.poses[0]);
+                if let Some(from) = from {
+                    let away = (pose[1] - from[1]).atan2(pose[0] - from[0]);
+                    let point =
+                        clear_point(pose, away, &GIVE_WAY, obs.neighbours, arena, radius, s);
+                    self.pressed_by_traveller = None;
+                    self.detour = Some(Detour {
+                        point,
+                        until_tick: tick + s.detour_ticks as u64,
+                    });
+                    self.detours += 1;
+                    return point;
+                }
+            }
+        }
+        // The way to the goal around robots that stand still (the goal itself when clear).
+        let steer = planner::target(
+            pose,
+            goal,
+            &planner::standing(obs.neighbours),
+            arena,
+            radius,
+            s.d_min,
+        )
+        .unwrap_or(goal);
+        self.progress.push_back((d_goal, [pose[0], pose[1]]));
         while self.progress.len() > window + 1 {
             self.progress.pop_front();
         }
         if self.progress.len() <= window {
-            return goal;
+            return steer;
         }
-        let gained = self.progress.front().unwrap() - d_goal;
-        if gained >= s.stall_progress || d_goal <= 2.0 * s.goal_tolerance {
+        let (d_then, p_then) = *self.progress.front().unwrap();
+        // Progress is getting closer, or going somewhere (the way around a parked robot may lead
+        // away from the goal for a while).
+        let moving = dist(&p_then, pose) >= 2.0 * s.stall_progress;
+        if d_then - d_goal >= s.stall_progress || moving || d_goal <= 2.0 * s.goal_tolerance {
             self.stalls = 0;
-            return goal;
+            return steer;
         }
         if self.constrained_by.is_empty() {
             // Slow but alone (turning towards a goal behind it, say): not a jam.
-            return goal;
+            return steer;
         }
         self.stalls += 1;
         self.progress.clear();
         let outranked = self.constrained_by.iter().any(|(id, _)| *id < self.id);
         if !outranked && self.stalls < 2 {
-            return goal;
+            return steer;
         }
         self.stalls = 0;
         let point = detour_point(pose, goal, obs.neighbours, arena, radius, s);
@@ -206,10 +277,30 @@ fn detour_point(
     s: &MpcSettings,
 ) -> [f64; 2] {
     let heading = (goal[1] - pose[1]).atan2(goal[0] - pose[0]);
+    clear_point(pose, heading, &DETOUR, neighbours, arena, radius, s)
+}
+
+/// Directions (degrees from the goal direction) a stalled robot tries: right first.
+const DETOUR: [f64; 7] = [-90.0, -135.0, 180.0, 135.0, 90.0, -45.0, 45.0];
+/// Directions (degrees from straight away from the robot in the way) a parked robot tries.
+const GIVE_WAY: [f64; 7] = [0.0, -45.0, 45.0, -90.0, 90.0, -135.0, 135.0];
+
+/// The first point `detour_offset` away from `pose`, in direction `heading + deg` for `deg` in
+/// `directions`, that is inside the arena and clear of every neighbour by `d_min + 0.15`;
+/// failing that, the clearest one inside the arena.
+fn clear_point(
+    pose: &Pose,
+    heading: f64,
+    directions: &[f64],
+    neighbours: &[Neighbour],
+    arena: &Arena,
+    radius: f64,
+    s: &MpcSettings,
+) -> [f64; 2] {
     let lo = [arena.min[0] + radius, arena.min[1] + radius];
     let hi = [arena.max[0] - radius, arena.max[1] - radius];
     let mut best = ([pose[0], pose[1]], f64::NEG_INFINITY);
-    for deg in [-90.0f64, -135.0, 180.0, 135.0, 90.0, -45.0, 45.0] {
+    for deg in directions {
         let a = heading + deg.to_radians();
         let p = [
             pose[0] + s.detour_offset * a.cos(),

@@ -66,6 +66,9 @@ pub struct PlanMsg {
     pub fallbacks: u64,
     #[serde(default)]
     pub detours: u64,
+    /// The robot has a goal it has not reached yet (parked robots give way to such robots).
+    #[serde(default)]
+    pub en_route: bool,
     /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
     /// for measuring the barrier hop across processes on one host.
     #[serde(default)]
@@ -140,6 +143,10 @@ pub struct AgentSummary {
     /// route it finished.
     #[serde(default)]
     pub goals_reached: u32,
+    /// Not arrived, and its goal is within `d_min` of a robot standing still: it cannot get there
+    /// while that robot stays (reported, never a silent wait).
+    #[serde(default)]
+    pub blocked: bool,
 }
 
 /// Percentiles of the QP solve time, microseconds.
@@ -228,8 +235,18 @@ impl Summary {
                 .unwrap_or_else(|| "-".into());
             let _ = writeln!(
                 s,
-                "{:>4} {:>8} {:>9} {:>8.2} {:>9.3} {:>6}",
-                a.id, a.arrived, t, a.path_m, a.min_distance, a.goals_reached
+                "{:>4} {:>8} {:>9} {:>8.2} {:>9.3} {:>6}{}",
+                a.id,
+                a.arrived,
+                t,
+                a.path_m,
+                a.min_distance,
+                a.goals_reached,
+                if a.blocked {
+                    "  blocked: its goal is occupied"
+                } else {
+                    ""
+                }
             );
         }
         s
@@ -263,6 +280,7 @@ mod tests {
             barrier_timeouts: 0,
             fallbacks: 0,
             detours: 0,
+            en_route: false,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

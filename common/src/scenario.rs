@@ -454,6 +454,19 @@ impl ScenarioFile {
                         ),
                     ));
                 }
+                if let (Some(ga), Some(gb)) = (a.route.last(), b.route.last()) {
+                    let d = (ga[0] - gb[0]).hypot(ga[1] - gb[1]);
+                    if d < controller.d_min {
+                        return Err(err(
+                            &format!("{}.goal", pb.trim_end_matches('.')),
+                            format!(
+                                "{d:.3} m from the goal of {}: closer than d_min ({}), so both robots can never be at their goals",
+                                pa.trim_end_matches('.'),
+                                controller.d_min
+                            ),
+                        ));
+                    }
+                }
             }
         }
         let mut agents: Vec<AgentSpec> = agents.into_iter().map(|(_, a)| a).collect();
@@ -516,6 +529,14 @@ waypoints = [[0, 1], [-1, 0]]
             ("bad.toml", "agents[0].start")
         );
         assert!(e.to_string().contains("missing"), "{e}");
+    }
+
+    #[test]
+    fn goals_closer_than_d_min_are_refused() {
+        let text = "arena = { min = [-3, -3], max = [3, 3] }\n[[agents]]\nstart = [0, 0, 0]\ngoal = [1, 1]\n[[agents]]\nstart = [1, 0, 0]\ngoal = [1.2, 1]\n";
+        let e = bad(text);
+        assert_eq!(e.field, "agents[1].goal", "{e}");
+        assert!(e.problem.contains("d_min"), "{e}");
     }
 
     #[test]

@@ -118,6 +118,11 @@ enum Command {
         #[arg(long, value_name = "FILE.png")]
         png: Option<PathBuf>,
     },
+    /// Print the validated scenario as JSON: generators expanded, every controller setting.
+    Show {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+    },
     /// Write the QP that agent I solves at cycle K, in standard conic form, as JSON.
     QpExport {
         #[command(flatten)]
@@ -282,6 +287,10 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             if let Some(path) = &png {
                 fleet::plot::plot_bench(path, &rows)?;
             }
+            Ok(true)
+        }
+        Command::Show { scenario } => {
+            println!("{}", serde_json::to_string_pretty(&load(&scenario)?)?);
             Ok(true)
         }
         Command::QpExport {

@@ -69,16 +69,14 @@ impl ReferenceLoop {
         .into_iter()
         .filter_map(|id| {
             let st = states.iter().find(|st| st.id == id)?;
-            Some(Neighbour {
+            Some(neighbours::observe(
                 id,
-                poses: neighbours::predict(
-                    self.plans.get(&id),
-                    st,
-                    tick,
-                    s.horizon,
-                    self.world.scenario().dt,
-                ),
-            })
+                self.plans.get(&id),
+                st,
+                tick,
+                s.horizon,
+                self.world.scenario().dt,
+            ))
         })
         .collect()
     }

@@ -130,3 +130,26 @@ fn a_solve_that_keeps_failing_ends_in_a_stop() {
     );
     assert!(r.controllers[0].fallbacks() >= horizon as u64);
 }
+
+/// A goal another robot occupies cannot be reached: the run says so (`blocked`), for that robot
+/// only, and the controller names the robot in the way.
+#[test]
+fn an_occupied_goal_is_reported_blocked() {
+    // Robot 1 is idle (no goal) and stands 0.2 m from robot 0's goal.
+    let s = Scenario::parse("name='occupied'\nmax_time=15\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1,0,0]\ngoal=[1,0]\n[[agents]]\nstart=[1.2,0,0]\n", "x", "x").unwrap();
+    let mut r = ReferenceLoop::new(&s);
+    let sum = r.run();
+    assert!(!sum.success);
+    assert!(
+        sum.per_agent[0].blocked && !sum.per_agent[1].blocked,
+        "{}",
+        sum.table()
+    );
+    assert_eq!(r.controllers[0].blocked_by(), Some(1));
+    assert!(sum.table().contains("blocked"));
+    assert!(
+        sum.min_distance >= s.controller.d_min - 1e-3,
+        "{}",
+        sum.table()
+    );
+}

@@ -223,6 +223,20 @@ impl World {
             .count()
     }
 
+    /// Whether `r` has a goal it has not reached that another robot, standing still, occupies
+    /// (within `d_min`): no plan can take it there while that robot stays.
+    fn blocked(&self, r: &Robot) -> bool {
+        let Some(goal) = r.final_goal else {
+            return false;
+        };
+        r.arrived_at.is_none()
+            && self.robots.iter().any(|o| {
+                o.id != r.id
+                    && o.vel == [0.0, 0.0]
+                    && dist(&o.pose, &goal) < self.scenario.controller.d_min
+            })
+    }
+
     pub fn all_arrived(&self) -> bool {
         self.robots.iter().all(|r| r.arrived_at.is_some())
     }
@@ -252,6 +266,7 @@ impl World {
                 path_m: r.path_m,
                 min_distance: r.min_distance,
                 goals_reached: r.goals_reached,
+                blocked: self.blocked(r),
             })
             .collect();
         let arrived = per_agent.iter().filter(|a| a.arrived).count();
