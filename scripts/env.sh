@@ -1,12 +1,7 @@
-# Shared by scripts/demo and scripts/test-all: one target directory outside the clone, reused
-# across clones (a cold build of zenoh + clarabel takes ~15 min on 2 cores).
-if [ -z "${CARGO_TARGET_DIR:-}" ]; then
-  if [ -d /work/target ]; then
-    export CARGO_TARGET_DIR=/work/target
-  else
-    export CARGO_TARGET_DIR="$HOME/.cache/dmpc-fleet/target"
-  fi
-fi
+# Shared by scripts/demo and scripts/test-all: one per-user target directory outside the clone,
+# reused across clones (a cold build of zenoh + rerun + clarabel takes ~25 min on 2 cores).
+# CARGO_TARGET_DIR, when set, wins.
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/dmpc-fleet/target}"
 mkdir -p "$CARGO_TARGET_DIR"
 
 # System packages the build needs (plotters draws text through fontconfig); installed only when

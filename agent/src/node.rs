@@ -1,6 +1,6 @@
 //! The agent on Zenoh: one robot's controller taking part in the sequence barrier.
 //!
-//! Per tick k (DESIGN.md, "The sequence barrier"):
+//! Per tick k (docs/design.md, "The sequence barrier"):
 //! 1. `sim/tick` delivers every robot's state at tick k;
 //! 2. the order is the alive agents (liveliness) sorted by id; unless we are the head we
 //!    `get(agent/{pred}/plan?cycle=k)`, which the predecessor's queryable holds until its cycle-k

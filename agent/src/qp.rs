@@ -5,7 +5,7 @@
 //! ```
 //!
 //! built row by row through [`QpBuilder`], solved by [`QpProblem::solve`], checked by
-//! [`QpProblem::max_violation`], and exported (DESIGN.md's JSON) by [`QpProblem::export_json`].
+//! [`QpProblem::max_violation`], and exported (docs/design.md's JSON) by [`QpProblem::export_json`].
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -268,7 +268,7 @@ impl QpProblem {
         quad + self.q.iter().zip(z).map(|(a, b)| a * b).sum::<f64>()
     }
 
-    /// DESIGN.md's export format (Clarabel's CSC field names), with the optimum Clarabel found.
+    /// docs/design.md's export format (Clarabel's CSC field names), with the optimum Clarabel found.
     pub fn export_json(&self, solution: Option<&QpSolution>) -> serde_json::Value {
         let mat = |m: &CscMatrix<f64>| json!({"m": m.m, "n": m.n, "colptr": m.colptr, "rowval": m.rowval, "nzval": m.nzval});
         let cones: Vec<_> = self

@@ -189,7 +189,7 @@ fn accepted_solutions_satisfy_their_constraints() {
     }
 }
 
-/// DESIGN.md's argument, checked on the QP itself: in mode `paper`, a trajectory that drives
+/// docs/design.md's argument, checked on the QP itself: in mode `paper`, a trajectory that drives
 /// straight through a parked neighbour is feasible (a_x = max(|dx|, d_min), a_y = |dy|, s = 0),
 /// while the hyperplane and Manhattan modes exclude it.
 #[test]

@@ -1,5 +1,5 @@
 //! Key expressions: the neighbourhood lives in the keys an agent subscribes to.
-//! Every key is `dmpc/{fleet}/...` (DESIGN.md).
+//! Every key is `dmpc/{fleet}/...` (docs/design.md).
 
 /// Builds the keys of one fleet.
 #[derive(Debug, Clone, PartialEq, Eq)]

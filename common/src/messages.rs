@@ -1,4 +1,4 @@
-//! Every message on the wire, as JSON (serde). Field names are DESIGN.md's; they are what `z_sub`
+//! Every message on the wire, as JSON (serde). Field names are docs/design.md's; they are what `z_sub`
 //! prints and what a three-line Python script writes.
 
 use serde::{Deserialize, Serialize};

@@ -129,7 +129,7 @@ fn reference_loop_is_deterministic() {
     }
 }
 
-/// Mode `paper` runs to the end, and does what DESIGN.md's argument predicts: its constraint
+/// Mode `paper` runs to the end, and does what docs/design.md's argument predicts: its constraint
 /// restricts nothing, so robots that cross drive (almost) through each other — closer than d_safe.
 /// (Checked here so that a change that silently made `paper` separate would be noticed.)
 #[test]

@@ -15,7 +15,7 @@ pub fn binary(name: &str) -> PathBuf {
     let p = exe.parent().unwrap().parent().unwrap().join(name);
     assert!(
         p.exists(),
-        "{} not built (cargo build --workspace)",
+        "{} not built (cargo test --workspace --no-run)",
         p.display()
     );
     p
