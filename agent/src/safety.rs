@@ -5,10 +5,12 @@
 //! # Why this is safe (proof sketch)
 //!
 //! Notation: at tick `k` robot `i` has a *nominal* `p̄ᵢ` = its last published plan shifted by one
-//! step and padded with a zero input (the plan ends at rest; neighbours pad the same way, see
-//! `PlanMsg::shifted_poses`), rolled out with the exact unicycle from the measured state. In
-//! lockstep the measured state is the plan's own pose (the world integrates the same exact model),
-//! so `p̄ᵢ` *is* the old plan, step for step.
+//! step and padded with a zero input (beyond its horizon a plan is at rest: the robot pads its own
+//! shifted plan with zero inputs, neighbours pad it by holding its last pose, see
+//! `PlanMsg::shifted_poses`, and a zero input holds the pose exactly), rolled out with the exact
+//! unicycle from the measured state. In lockstep the measured state is the plan's own pose (the
+//! world integrates the same exact model; it stores the heading wrapped, which changes the
+//! positions by rounding only, ~1e-16 m), so `p̄ᵢ` is the old plan, step for step.
 //!
 //! Every published plan `pᵢ` satisfies, for every neighbour `j` whose predicted poses `qⱼ` it was
 //! given and every step `t = 1..=T`,
@@ -36,9 +38,14 @@
 //!
 //! Robots that are not neighbours (farther than `neighbour_radius` now) cannot meet within the
 //! horizon: each moves at most `v·T·dt`, so with `neighbour_radius ≥ d_min + 2·v_max·T·dt`
-//! (checked when a scenario is loaded) their plans stay `d_min` apart at every step.
+//! (checked when a scenario is loaded, and again after command-line overrides) their plans stay
+//! `d_min` apart at every step. A neighbour whose prediction is unusable (wrong length, not
+//! finite) cannot be checked and is left out; the reference loop and the node never produce one.
 //!
-//! What the argument does not cover, stated so that nobody relies on it: a neighbour without a
+//! What the argument does not cover, stated so that nobody relies on it: the `ring` neighbourhood
+//! (robots that are not ring neighbours are never checked against each other, however close);
+//! the instants between ticks (two robots `d` apart at two consecutive ticks can be closer in
+//! between by up to `d − √(d² − (v·dt)²)`, 0.8 mm at the defaults); a neighbour without a
 //! plan (predicted at constant velocity from its state) or one that does not follow its plan
 //! (a stranger's commands, a dead agent before the simulator's watchdog); real time, where a late
 //! plan is a different plan; the paper's own constraint mode (`paper`), which is reproduced
@@ -216,5 +223,61 @@ mod tests {
         assert_eq!(c.alpha, 0.0);
         let c = certify(&x0, &nominal_inputs, &[[-0.05, 0.0]; 20], &bounds, 0.1);
         assert_eq!(c.alpha, 1.0);
+    }
+}
+
+#[cfg(test)]
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn input() -> impl Strategy<Value = Input> {
+        (-0.22f64..=0.22, -2.84f64..=2.84).prop_map(|(v, w)| [v, w])
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+        /// Whatever the proposal (here: arbitrary inputs, including ones that drive straight into
+        /// a neighbour), the certified plan keeps every moving neighbour at least as far as the
+        /// nominal does (capped at d_min) at every step, and stays where the nominal allows in
+        /// the arena. A filter that passed proposals through would fail this.
+        #[test]
+        fn the_certified_plan_never_comes_closer_than_the_nominal(
+            x0 in (-1.0f64..1.0, -1.0f64..1.0, -3.14f64..3.14),
+            nominal_inputs in proptest::collection::vec(input(), 20),
+            proposal in proptest::collection::vec(input(), 20),
+            others in proptest::collection::vec(((-1.5f64..1.5, -1.5f64..1.5, -3.14f64..3.14), proptest::collection::vec(input(), 20)), 1..4),
+        ) {
+            let arena = Arena { min: [-1.6, -1.6], max: [1.6, 1.6] };
+            let x0 = [x0.0, x0.1, x0.2];
+            let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
+            let nbrs: Vec<Neighbour> = others
+                .iter()
+                .enumerate()
+                .map(|(i, (s, u))| Neighbour {
+                    en_route: true,
+                    id: i as u32 + 1,
+                    poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
+                })
+                .collect();
+            let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena, 0.105);
+            let c = certify(&x0, &nominal_inputs, &proposal, &bounds, 0.1);
+            prop_assert_eq!(c.poses.len(), 21);
+            for n in &nbrs {
+                for t in 1..=20 {
+                    let want = 0.3f64.min(dist(&nominal[t], &n.poses[t]));
+                    prop_assert!(dist(&c.poses[t], &n.poses[t]) >= want, "step {} alpha {}", t, c.alpha);
+                }
+            }
+            for t in 1..=20 {
+                for k in 0..2 {
+                    prop_assert!(c.poses[t][k] >= (arena.min[k] + 0.105).min(nominal[t][k]));
+                    prop_assert!(c.poses[t][k] <= (arena.max[k] - 0.105).max(nominal[t][k]));
+                }
+            }
+            if c.alpha == 0.0 {
+                prop_assert_eq!(&c.poses, &nominal);
+            }
+        }
     }
 }

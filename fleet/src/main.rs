@@ -154,6 +154,11 @@ fn load(args: &ScenarioArgs) -> anyhow::Result<Scenario> {
     if let Some(n) = args.neighbours {
         s.controller.neighbours = n;
     }
+    // The overrides can make settings that the file's validation never saw (a proximity
+    // neighbourhood with a ring's small radius, say).
+    s.controller
+        .validate_with_dt(s.dt)
+        .map_err(|e| BadInput(format!("{}: {e}", args.scenario.display())))?;
     Ok(s)
 }
 

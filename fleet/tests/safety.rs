@@ -21,6 +21,7 @@ fn check_plans_keep_clear(s: &Scenario) -> Result<f64, TestCaseError> {
     let d_min = s.controller.d_min;
     let mut r = ReferenceLoop::new(s);
     let mut closest = f64::INFINITY;
+    let mut previous = r.plans.clone();
     while !r.world.done() {
         let tick = r.world.tick();
         r.step();
@@ -29,6 +30,23 @@ fn check_plans_keep_clear(s: &Scenario) -> Result<f64, TestCaseError> {
             for q in &plans[a + 1..] {
                 if dist(&p.poses[0], &q.poses[0]) > s.controller.neighbour_radius {
                     continue;
+                }
+                // The induction step of the proof: the pair's new plans are at least as far apart
+                // at step t as their previous plans were at t + 1 (capped at d_min), to rounding.
+                if let (Some(pp), Some(pq)) = (previous.get(&p.id), previous.get(&q.id)) {
+                    for t in 0..p.poses.len() {
+                        let before = dist(
+                            pp.poses.get(t + 1).unwrap_or(pp.poses.last().unwrap()),
+                            pq.poses.get(t + 1).unwrap_or(pq.poses.last().unwrap()),
+                        );
+                        let now = dist(&p.poses[t], &q.poses[t]);
+                        prop_assert!(
+                            now >= d_min.min(before) - 1e-9,
+                            "tick {tick}: {} and {} at step {t}: {now:.6} m, {before:.6} m before",
+                            p.id,
+                            q.id
+                        );
+                    }
                 }
                 for t in 0..p.poses.len() {
                     let d = dist(&p.poses[t], &q.poses[t]);
@@ -42,6 +60,7 @@ fn check_plans_keep_clear(s: &Scenario) -> Result<f64, TestCaseError> {
                 }
             }
         }
+        previous = r.plans.clone();
         let states = r.world.states();
         for (a, x) in states.iter().enumerate() {
             for y in &states[a + 1..] {
