@@ -254,7 +254,18 @@ impl Supervisor {
             return steer;
         }
         self.stalls = 0;
-        let point = detour_point(pose, goal, obs.neighbours, arena, radius, s);
+        // Out of the way of the robot that goes first: sideways to the line towards it (in a
+        // head-on jam, backing off along that line only leads it on, measured: a pair of
+        // robots swapped back and forth 0.5 m for 100 s). Alone in the jam's lead, sideways to the
+        // goal direction.
+        let first = self
+            .constrained_by
+            .iter()
+            .filter(|(id, _)| *id < self.id)
+            .min_by_key(|(id, _)| *id)
+            .and_then(|(id, _)| obs.neighbours.iter().find(|n| n.id == *id))
+            .map(|n| [n.poses[0][0], n.poses[0][1]]);
+        let point = detour_point(pose, first.unwrap_or(goal), obs.neighbours, arena, radius, s);
         self.detour = Some(Detour {
             point,
             until_tick: tick + s.detour_ticks as u64,
@@ -264,24 +275,25 @@ impl Supervisor {
     }
 }
 
-/// Where to go to get out of a jam: `detour_offset` away, in the first direction (relative to the
-/// goal direction: right, back-right, back, back-left, left, front-right, front-left) whose end
-/// point is inside the arena and clear of every neighbour by `d_min + 0.15`; failing that, the
-/// clearest one. Right first, so that jammed robots circulate the same way as the rows' turn.
+/// Where to go to get out of a jam: `detour_offset` away, in the first direction of [`DETOUR`]
+/// (relative to the direction towards `towards`) whose end point is inside the arena and clear of
+/// every neighbour by `d_min + 0.15`; failing that, the clearest one. Right first, so that jammed
+/// robots circulate the same way as the rows' turn.
 fn detour_point(
     pose: &Pose,
-    goal: [f64; 2],
+    towards: [f64; 2],
     neighbours: &[Neighbour],
     arena: &Arena,
     radius: f64,
     s: &MpcSettings,
 ) -> [f64; 2] {
-    let heading = (goal[1] - pose[1]).atan2(goal[0] - pose[0]);
+    let heading = (towards[1] - pose[1]).atan2(towards[0] - pose[0]);
     clear_point(pose, heading, &DETOUR, neighbours, arena, radius, s)
 }
 
-/// Directions (degrees from the goal direction) a stalled robot tries: right first.
-const DETOUR: [f64; 7] = [-90.0, -135.0, 180.0, 135.0, 90.0, -45.0, 45.0];
+/// Directions (degrees from the direction it is blocked in) a stalled robot tries: right first,
+/// then left, then sideways and back, straight back last.
+const DETOUR: [f64; 7] = [-90.0, 90.0, -60.0, 60.0, -120.0, 120.0, 180.0];
 /// Directions (degrees from straight away from the robot in the way) a parked robot tries.
 const GIVE_WAY: [f64; 7] = [0.0, -45.0, 45.0, -90.0, 90.0, -135.0, 135.0];
 
