@@ -177,12 +177,22 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     // exactly the one the reference loop would use.
     let cache = Arc::new(Mutex::new(BTreeMap::<(u32, u64), PlanMsg>::new()));
     let cache_cb = cache.clone();
+    let horizon = settings.horizon;
     let _plan_sub = session
         .declare_subscriber(keys.plans())
         .callback(move |s| {
+            // Only a plan of the right shape (T + 1 finite poses, T inputs) and of a cycle that
+            // could still be used is kept: a stranger's plan of cycle 2^64 - 1 once made every
+            // agent panic on `cycle + 1`.
             if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
-                let mut c = cache_cb.lock().unwrap();
-                c.insert((p.id, p.cycle), p);
+                if p.poses.len() == horizon + 1
+                    && p.inputs.len() == horizon
+                    && p.poses.iter().flatten().all(|v| v.is_finite())
+                    && p.cycle < u64::MAX / 2
+                {
+                    let mut c = cache_cb.lock().unwrap();
+                    c.insert((p.id, p.cycle), p);
+                }
             }
         })
         .await
@@ -436,7 +446,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 })
                 .collect();
             // Keep the cache small: nothing older than k−1 is ever needed again.
-            c.retain(|&(_, cy), _| cy + 1 >= k);
+            c.retain(|&(_, cy), _| cy.saturating_add(1) >= k);
             out
         };
 

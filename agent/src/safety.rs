@@ -243,10 +243,10 @@ mod properties {
         /// the arena. A filter that passed proposals through would fail this.
         #[test]
         fn the_certified_plan_never_comes_closer_than_the_nominal(
-            x0 in (-1.0f64..1.0, -1.0f64..1.0, -3.14f64..3.14),
+            x0 in (-1.0f64..1.0, -1.0f64..1.0, -std::f64::consts::PI..std::f64::consts::PI),
             nominal_inputs in proptest::collection::vec(input(), 20),
             proposal in proptest::collection::vec(input(), 20),
-            others in proptest::collection::vec(((-1.5f64..1.5, -1.5f64..1.5, -3.14f64..3.14), proptest::collection::vec(input(), 20)), 1..4),
+            others in proptest::collection::vec(((-1.5f64..1.5, -1.5f64..1.5, -std::f64::consts::PI..std::f64::consts::PI), proptest::collection::vec(input(), 20)), 1..4),
         ) {
             let arena = Arena { min: [-1.6, -1.6], max: [1.6, 1.6] };
             let x0 = [x0.0, x0.1, x0.2];

@@ -265,7 +265,14 @@ impl Supervisor {
             .min_by_key(|(id, _)| *id)
             .and_then(|(id, _)| obs.neighbours.iter().find(|n| n.id == *id))
             .map(|n| [n.poses[0][0], n.poses[0][1]]);
-        let point = detour_point(pose, first.unwrap_or(goal), obs.neighbours, arena, radius, s);
+        let point = detour_point(
+            pose,
+            first.unwrap_or(goal),
+            obs.neighbours,
+            arena,
+            radius,
+            s,
+        );
         self.detour = Some(Detour {
             point,
             until_tick: tick + s.detour_ticks as u64,
