@@ -309,3 +309,45 @@ fn every_binary_answers_help() {
         "agent without --id is bad input"
     );
 }
+
+/// A stranger on the mesh puts plans that no agent may use — cycle 2⁶⁴ − 1 (which once made every
+/// agent panic on `cycle + 1`), poses of the wrong length — every 20 ms on robot 1's plan key.
+/// The run neither crashes nor changes: it equals the reference loop.
+#[tokio::test(flavor = "multi_thread")]
+async fn hostile_plans_change_nothing() {
+    let (_, s) = scenario("intersection4.toml");
+    let (ref_sum, _) = reference(&s);
+    let port = free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let opts = RunOptions::new(
+        "it-hostile",
+        ZenohArgs::loopback(vec![endpoint.clone()], vec![]),
+    );
+    let stranger = tokio::spawn(async move {
+        let z = loop {
+            match common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()]))
+                .await
+            {
+                Ok(z) => break z,
+                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        };
+        let pose = "[0.0,0.0,0.0]";
+        let poses21 = vec![pose; 21].join(",");
+        let inputs20 = vec!["[0.0,0.0]"; 20].join(",");
+        let huge_cycle = format!(
+            r#"{{"id":1,"cycle":18446744073709551615,"tick":0,"dt":0.1,"poses":[{poses21}],"inputs":[{inputs20}],"active":[],"solve_us":0,"status":"solved"}}"#
+        );
+        let short = r#"{"id":1,"cycle":3,"tick":3,"dt":0.1,"poses":[[0,0,0]],"inputs":[],"active":[],"solve_us":0,"status":"solved"}"#;
+        loop {
+            for payload in [huge_cycle.as_str(), short] {
+                let _ = z.put("dmpc/it-hostile/agent/1/plan", payload).await;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    });
+    let (sum, _) = run_embedded(&s, &opts).await.unwrap();
+    stranger.abort();
+    assert!(sum.success, "{}", sum.table());
+    same_result(&sum, &ref_sum);
+}
