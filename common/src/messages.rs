@@ -284,11 +284,12 @@ mod tests {
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };
+        // Shifted by one tick; beyond its end the plan is at rest (its last pose, not its last
+        // input driven on: that would be an arc nobody checked).
         let s = plan.shifted_poses(4, 3);
-        assert_eq!(s.len(), 3);
-        assert!((s[0][0] - 0.1).abs() < 1e-12 && (s[2][0] - 0.3).abs() < 1e-12);
+        assert_eq!(s, vec![plan.poses[1], plan.poses[2], plan.poses[2]]);
         let s = plan.shifted_poses(10, 2);
-        assert!((s[0][0] - 0.2).abs() < 1e-12);
+        assert_eq!(s, vec![plan.poses[2], plan.poses[2]]);
     }
 
     #[test]

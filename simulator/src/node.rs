@@ -147,10 +147,24 @@ pub async fn run_simulator(
         .map_err(z)?;
     let stats = Arc::new(Mutex::new(PlanStats::default()));
     let stats_cb = stats.clone();
+    let plan_tick = tick_now.clone();
+    let horizon = scenario.controller.horizon;
+    let plan_ids = scenario.ids();
     let _plan_sub = session
         .declare_subscriber(keys.plans())
         .callback(move |s| {
+            // Only a plan of this tick (or the one before), of a robot of the scenario, with the
+            // horizon's shape counts: a stranger's plan of cycle 2^64 - 1 once reset a robot's
+            // running totals in the summary.
             if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                let now = plan_tick.load(Ordering::SeqCst);
+                if !plan_ids.contains(&p.id)
+                    || p.poses.len() != horizon + 1
+                    || p.cycle > now
+                    || p.cycle.saturating_add(1) < now
+                {
+                    return;
+                }
                 let mut st = stats_cb.lock().unwrap();
                 st.solve_us.push(p.solve_us);
                 st.totals
