@@ -275,86 +275,96 @@ pub struct SuiteRow {
     pub min_distance: f64,
 }
 
-/// Per (suite, size, controller): success %, contact-free %, median and worst makespan / bound
-/// (over the scenes where everyone arrived).
-pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
-    let mut keys: Vec<(String, usize)> = results
-        .iter()
-        .map(|r| {
-            let sized = r.suite.starts_with("random") || r.suite == "circles";
-            (r.suite.clone(), if sized { r.agents } else { 0 })
+/// What a suite row needs of one controller's run of one scene.
+#[derive(Debug, Clone, Copy)]
+struct Outcome {
+    success: bool,
+    contacts: usize,
+    arrived: usize,
+    agents: usize,
+    makespan_s: f64,
+    bound_s: f64,
+    min_distance: f64,
+}
+
+impl SceneResult {
+    fn mpc_outcome(&self) -> Outcome {
+        Outcome {
+            success: self.mpc.success,
+            contacts: self.mpc.contacts,
+            arrived: self.mpc.arrived,
+            agents: self.agents,
+            makespan_s: self.mpc.makespan_s,
+            bound_s: self.bound_s,
+            min_distance: self.mpc.min_distance,
+        }
+    }
+
+    fn orca_outcome(&self) -> Option<Outcome> {
+        self.orca.as_ref().map(|o| Outcome {
+            success: o.arrived == o.agents && o.collisions == 0,
+            contacts: o.contacts,
+            arrived: o.arrived,
+            agents: o.agents,
+            makespan_s: o.makespan_s,
+            bound_s: self.bound_s,
+            min_distance: o.min_distance,
         })
+    }
+}
+
+/// One controller's row over the scenes of a group.
+fn row(suite: &str, agents: usize, controller: &'static str, runs: &[Outcome]) -> SuiteRow {
+    let scenes = runs.len();
+    let pct = |k: usize| 100.0 * k as f64 / scenes.max(1) as f64;
+    let mut ratios: Vec<f64> = runs
+        .iter()
+        .filter(|o| o.arrived == o.agents)
+        .map(|o| o.makespan_s / o.bound_s)
         .collect();
-    keys.dedup();
-    let mut seen = Vec::new();
-    keys.retain(|k| {
-        let new = !seen.contains(k);
-        seen.push(k.clone());
-        new
-    });
+    let worst = ratios.iter().cloned().fold(f64::NAN, f64::max);
+    let robots: usize = runs.iter().map(|o| o.agents).sum();
+    SuiteRow {
+        suite: suite.to_string(),
+        agents,
+        scenes,
+        controller,
+        success_pct: pct(runs.iter().filter(|o| o.success).count()),
+        contact_free_pct: pct(runs.iter().filter(|o| o.contacts == 0).count()),
+        arrived_pct: 100.0 * runs.iter().map(|o| o.arrived).sum::<usize>() as f64
+            / robots.max(1) as f64,
+        median_ratio: median(&mut ratios),
+        worst_ratio: worst,
+        min_distance: runs
+            .iter()
+            .map(|o| o.min_distance)
+            .fold(f64::INFINITY, f64::min),
+    }
+}
+
+/// Per (suite, size, controller): success %, contact-free %, median and worst makespan / bound
+/// (over the scenes where everyone arrived). Sizes are told apart for the random and circle
+/// suites; ORCA's row is there when every scene of the group has an ORCA run.
+pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
+    let mut keys: Vec<(String, usize)> = Vec::new();
+    for r in results {
+        let sized = r.suite.starts_with("random") || r.suite == "circles";
+        let key = (r.suite.clone(), if sized { r.agents } else { 0 });
+        if !keys.contains(&key) {
+            keys.push(key);
+        }
+    }
     let mut rows = Vec::new();
     for (suite, n) in keys {
         let group: Vec<&SceneResult> = results
             .iter()
             .filter(|r| r.suite == suite && (n == 0 || r.agents == n))
             .collect();
-        let scenes = group.len();
-        let pct = |k: usize| 100.0 * k as f64 / scenes.max(1) as f64;
-        let mpc_success = group.iter().filter(|r| r.mpc.success).count();
-        let mpc_clear = group.iter().filter(|r| r.mpc.contacts == 0).count();
-        let mpc_arrived: usize = group.iter().map(|r| r.mpc.arrived).sum();
-        let agents: usize = group.iter().map(|r| r.agents).sum();
-        let mut mpc_ratios: Vec<f64> = group
-            .iter()
-            .filter(|r| r.mpc.arrived == r.agents)
-            .map(|r| r.mpc.makespan_s / r.bound_s)
-            .collect();
-        let worst = mpc_ratios.iter().cloned().fold(f64::NAN, f64::max);
-        rows.push(SuiteRow {
-            suite: suite.clone(),
-            agents: n,
-            scenes,
-            controller: "dmpc",
-            success_pct: pct(mpc_success),
-            contact_free_pct: pct(mpc_clear),
-            arrived_pct: 100.0 * mpc_arrived as f64 / agents.max(1) as f64,
-            median_ratio: median(&mut mpc_ratios),
-            worst_ratio: worst,
-            min_distance: group
-                .iter()
-                .map(|r| r.mpc.min_distance)
-                .fold(f64::INFINITY, f64::min),
-        });
-        let orca: Vec<&OrcaRun> = group.iter().filter_map(|r| r.orca.as_ref()).collect();
-        if orca.len() == scenes {
-            let success = orca
-                .iter()
-                .filter(|o| o.arrived == o.agents && o.collisions == 0)
-                .count();
-            let clear = orca.iter().filter(|o| o.contacts == 0).count();
-            let arrived: usize = orca.iter().map(|o| o.arrived).sum();
-            let mut ratios: Vec<f64> = group
-                .iter()
-                .filter_map(|r| r.orca.as_ref().map(|o| (r, o)))
-                .filter(|(_, o)| o.arrived == o.agents)
-                .map(|(r, o)| o.makespan_s / r.bound_s)
-                .collect();
-            let worst = ratios.iter().cloned().fold(f64::NAN, f64::max);
-            rows.push(SuiteRow {
-                suite,
-                agents: n,
-                scenes,
-                controller: "orca",
-                success_pct: pct(success),
-                contact_free_pct: pct(clear),
-                arrived_pct: 100.0 * arrived as f64 / agents.max(1) as f64,
-                median_ratio: median(&mut ratios),
-                worst_ratio: worst,
-                min_distance: orca
-                    .iter()
-                    .map(|o| o.min_distance)
-                    .fold(f64::INFINITY, f64::min),
-            });
+        let mpc: Vec<Outcome> = group.iter().map(|r| r.mpc_outcome()).collect();
+        rows.push(row(&suite, n, "dmpc", &mpc));
+        let orca: Vec<Outcome> = group.iter().filter_map(|r| r.orca_outcome()).collect();
+        if orca.len() == group.len() {
+            rows.push(row(&suite, n, "orca", &orca));
         }
     }
     rows
@@ -438,4 +448,65 @@ pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
         }
     }
     std::fs::write(path, out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(suite: &str, agents: usize, success: bool, makespan_s: f64) -> SceneResult {
+        SceneResult {
+            suite: suite.into(),
+            scene: "s".into(),
+            agents,
+            bound_s: 10.0,
+            mpc: MpcRun {
+                success,
+                arrived: if success { agents } else { agents - 1 },
+                collisions: 0,
+                contacts: 0,
+                min_distance: 0.31,
+                makespan_s,
+                path_ratio: 1.0,
+                solve_p50_us: 0,
+                solve_p99_us: 0,
+                fallbacks: 0,
+                filtered: 0,
+                detours: 0,
+                wall_s: 0.0,
+            },
+            orca: Some(OrcaRun {
+                arrived: agents,
+                agents,
+                collisions: 0,
+                contacts: 1,
+                min_distance: 0.205,
+                makespan_s: 10.0,
+                path_ratio: 1.0,
+            }),
+        }
+    }
+
+    #[test]
+    fn suite_rows_count_what_their_scenes_say() {
+        let results = [
+            result("random-0.8", 8, true, 12.0),
+            result("random-0.8", 8, false, 40.0),
+            result("random-0.8", 8, true, 16.0),
+            result("random-0.8", 16, true, 20.0),
+        ];
+        let rows = suite_rows(&results);
+        assert_eq!(rows.len(), 4, "{rows:?}");
+        let r8 = &rows[0];
+        assert_eq!((r8.agents, r8.scenes, r8.controller), (8, 3, "dmpc"));
+        assert!((r8.success_pct - 200.0 / 3.0).abs() < 1e-9);
+        assert!((r8.arrived_pct - 100.0 * 23.0 / 24.0).abs() < 1e-9);
+        // Makespan ratios only where everyone arrived: 1.2 and 1.6.
+        assert!((r8.median_ratio - 1.4).abs() < 1e-9 && (r8.worst_ratio - 1.6).abs() < 1e-9);
+        let o8 = &rows[1];
+        assert_eq!(o8.controller, "orca");
+        assert_eq!((o8.success_pct, o8.contact_free_pct), (100.0, 0.0));
+        assert_eq!(rows[2].agents, 16);
+        assert!(table(&rows).contains("| random-0.8 | 8 | 3 | dmpc | 67 % |"));
+    }
 }
