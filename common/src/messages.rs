@@ -211,12 +211,24 @@ impl Summary {
             "scenario {}  agents {}  mode {}  neighbours {}",
             self.scenario, self.agents, self.mode, self.neighbours
         );
-        let _ = writeln!(
-            s,
-            "success {}  arrived {}/{}  collisions {}  min_distance {:.3} m  makespan {:.1} s  sum_time {:.1} s  path_ratio {:.3}",
-            self.success, self.arrived, self.agents, self.collisions, self.min_distance,
-            self.makespan_s, self.sum_time_s, self.path_length_ratio
-        );
+        if self.ended == "all_arrived" || self.ended.is_empty() {
+            let _ = writeln!(
+                s,
+                "success {}  arrived {}/{}  collisions {}  min_distance {:.3} m  makespan {:.1} s  sum_time {:.1} s  path_ratio {:.3}",
+                self.success, self.arrived, self.agents, self.collisions, self.min_distance,
+                self.makespan_s, self.sum_time_s, self.path_length_ratio
+            );
+        } else {
+            // A run that ended at max time or when stopped (operators, a dispatcher): what the
+            // robots finished, not an arrival makespan that may not apply.
+            let goals: u32 = self.per_agent.iter().map(|a| a.goals_reached).sum();
+            let _ = writeln!(
+                s,
+                "success {}  goals_finished {goals}  at_goal_now {}/{}  collisions {}  min_distance {:.3} m  path_ratio {:.3}",
+                self.success, self.arrived, self.agents, self.collisions, self.min_distance,
+                self.path_length_ratio
+            );
+        }
         let _ = writeln!(
             s,
             "ticks {}  ended {}  wall {:.2} s  barrier_timeouts {}  late_commands {}  fallbacks {}  detours {}  solve p50 {} us  p99 {} us  max {} us",

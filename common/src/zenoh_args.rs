@@ -144,7 +144,11 @@ pub async fn alive_set(
 pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+            // zenoh warns "Scouting delay elapsed before start conditions are met" whenever a
+            // peer opens with multicast scouting off and nobody listening yet — every normal
+            // start of a fleet. It says nothing wrong, so it is hidden unless RUST_LOG asks.
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error".into()),
         )
         .with_writer(std::io::stderr)
         .init();
