@@ -24,7 +24,8 @@ pub struct VarLayout {
     pub u: Range<usize>,
     /// The terminal guiding box's slack.
     pub s_terminal: usize,
-    /// Collision slacks, one per (active neighbour, step `t = 1..=T`).
+    /// Collision slacks of mode `paper`, one per (active neighbour, step `t = 1..=T`); empty in
+    /// the convex modes, whose rows need none.
     pub s_collision: Range<usize>,
     /// The paper's Manhattan auxiliaries `a_x, a_y` (mode `paper` only), two per slack.
     pub aux: Range<usize>,
@@ -295,7 +296,7 @@ impl QpProblem {
                 "x": {"range": [l.x.start, l.x.end], "layout": "x_t = [px, py, theta] for t = 0..=T"},
                 "u": {"range": [l.u.start, l.u.end], "layout": "u_t = [v, omega] for t = 0..T"},
                 "s_terminal": l.s_terminal,
-                "s_collision": {"range": [l.s_collision.start, l.s_collision.end], "layout": "per active neighbour, t = 1..=T"},
+                "s_collision": {"range": [l.s_collision.start, l.s_collision.end], "layout": "paper mode only: per active neighbour, t = 1..=T"},
                 "aux": {"range": [l.aux.start, l.aux.end], "layout": "paper mode: [a_x, a_y] per collision slack"},
                 "n": l.n,
             },
