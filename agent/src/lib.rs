@@ -18,6 +18,7 @@ pub mod collision;
 pub mod controller;
 pub mod formulation;
 pub mod neighbours;
+#[cfg(feature = "net")]
 pub mod node;
 pub mod planner;
 pub mod qp;

@@ -6,7 +6,8 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 
 /// How a neighbour's predicted trajectory becomes a constraint on our own.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "net", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum CollisionMode {
     /// The paper's Manhattan form (13)–(14) taken literally: auxiliaries `a_x >= |dx|`,
@@ -32,7 +33,8 @@ impl fmt::Display for CollisionMode {
 }
 
 /// Which robots an agent treats as neighbours.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "net", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum NeighbourMode {
     /// The paper's ring: the predecessor and the successor in the sequence order.
@@ -54,7 +56,8 @@ impl fmt::Display for NeighbourMode {
 
 /// When a run ends. Every run also ends, with a summary, when it is stopped (SIGINT/SIGTERM to
 /// the simulator or `fleet run`, or a get on `sim/stop`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "net", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum RunEnd {
     /// When every robot has reached its final goal, or at the scenario's `max_time` (the
@@ -68,6 +71,7 @@ pub enum RunEnd {
 }
 
 /// The clock flags shared by `fleet run` and `simulator`.
+#[cfg(feature = "net")]
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ClockArgs {
     /// Step on the wall clock instead of lockstep; runs until stopped unless --until says
@@ -80,6 +84,7 @@ pub struct ClockArgs {
     pub until: Option<RunEnd>,
 }
 
+#[cfg(feature = "net")]
 impl ClockArgs {
     /// `--until`, or what a run does when nobody says: lockstep runs end, real-time runs wait
     /// for operators.
@@ -326,6 +331,36 @@ impl MpcSettings {
         Ok(())
     }
 
+    /// These settings with `key=value` overrides (the command line's `--set`), each value read as
+    /// TOML (`0.5`, `[10, 10, 0.5]`, `"ring"`; a bare word is taken as a string). The result is
+    /// validated like a scenario's `[controller]` table.
+    pub fn with_overrides(&self, overrides: &[String]) -> Result<MpcSettings, SettingsError> {
+        let bad = |problem: String| SettingsError {
+            field: "set",
+            problem,
+        };
+        let mut table = toml::Table::try_from(self).expect("settings serialise");
+        for item in overrides {
+            let (key, raw) = item
+                .split_once('=')
+                .ok_or_else(|| bad(format!("{item:?}: expected KEY=VALUE")))?;
+            let key = key.trim().trim_start_matches("controller.");
+            let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
+            if !table.contains_key(key) {
+                return Err(bad(format!("{key:?}: no such controller setting")));
+            }
+            table.insert(key.to_string(), value);
+        }
+        let out: MpcSettings = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+        out.validate()?;
+        Ok(out)
+    }
+
     /// The farthest a robot can move within one horizon (m).
     pub fn horizon_reach(&self, dt: f64) -> f64 {
         self.v_max.max(-self.v_min) * self.horizon as f64 * dt
@@ -357,6 +392,40 @@ mod tests {
     #[test]
     fn defaults_are_valid() {
         MpcSettings::default().validate().unwrap();
+    }
+
+    #[test]
+    fn overrides_are_typed_and_checked() {
+        let base = MpcSettings::default();
+        let s = base
+            .with_overrides(&[
+                "alpha=0.8".into(),
+                "collision=manhattan".into(),
+                "q=[1,2,0.5]".into(),
+            ])
+            .unwrap();
+        assert_eq!(
+            (s.alpha, s.collision, s.q),
+            (0.8, CollisionMode::Manhattan, [1.0, 2.0, 0.5])
+        );
+        assert_eq!(
+            base.with_overrides(&["nope=1".into()]).unwrap_err().field,
+            "set"
+        );
+        assert_eq!(
+            base.with_overrides(&["alpha".into()]).unwrap_err().field,
+            "set"
+        );
+        assert_eq!(
+            base.with_overrides(&["alpha=2".into()]).unwrap_err().field,
+            "alpha"
+        );
+        assert_eq!(
+            base.with_overrides(&["horizon=x".into()])
+                .unwrap_err()
+                .field,
+            "set"
+        );
     }
 
     #[test]

@@ -33,6 +33,8 @@ pub struct BenchSpec {
     pub seed_base: u64,
     pub dir: Option<PathBuf>,
     pub collision: Option<CollisionMode>,
+    /// `key=value` controller settings for every scene (`--set`).
+    pub overrides: Vec<String>,
 }
 
 /// Our controller's outcome on one scene.
@@ -97,14 +99,17 @@ pub fn random(n: usize, area_per_robot: f64, seed: u64) -> Scenario {
 /// The scenes of `spec`, in a fixed order.
 pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
     let mut out = Vec::new();
-    let mut push = |suite: &str, mut scenario: Scenario| {
+    let mut push = |suite: &str, mut scenario: Scenario| -> anyhow::Result<()> {
         if let Some(c) = spec.collision {
             scenario.controller.collision = c;
         }
+        scenario.controller = scenario.controller.with_overrides(&spec.overrides)?;
+        scenario.controller.validate_with_dt(scenario.dt)?;
         out.push(Scene {
             suite: suite.to_string(),
             scenario,
         });
+        Ok(())
     };
     for suite in &spec.suites {
         match suite.as_str() {
@@ -116,19 +121,19 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                         include_str!("../../scenarios/intersection4.toml"),
                     ),
                 ] {
-                    push("paper", parse(text, name));
+                    push("paper", parse(text, name))?;
                 }
             }
             "circles" => {
                 for &n in &spec.circle_sizes {
-                    push("circles", circle(n));
+                    push("circles", circle(n))?;
                 }
             }
             "random" => {
                 for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
                     for &n in &spec.sizes {
                         for seed in spec.seed_base..spec.seed_base + spec.seeds {
-                            push(label, random(n, area, seed));
+                            push(label, random(n, area, seed))?;
                         }
                     }
                 }
@@ -146,7 +151,7 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                 for f in files {
                     let s = Scenario::load(&f).map_err(|e| anyhow::anyhow!("{e}"))?;
                     if s.agents.iter().all(|a| !a.route.is_empty()) {
-                        push("dir", s);
+                        push("dir", s)?;
                     }
                 }
             }

@@ -165,20 +165,25 @@ pub async fn run_embedded(
     Ok(result)
 }
 
-fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
+/// A workspace binary next to the running executable (or one directory up, for test and bench
+/// executables, which cargo puts in `deps/`).
+pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe()?;
     let dir = exe
         .parent()
         .ok_or_else(|| anyhow!("no parent directory of {}", exe.display()))?;
-    let p = dir.join(name);
-    if !p.exists() {
-        bail!(
-            "{} not found next to {} (build the workspace: cargo build)",
-            name,
-            exe.display()
-        );
-    }
-    Ok(p)
+    let candidates = [Some(dir.join(name)), dir.parent().map(|d| d.join(name))];
+    candidates
+        .into_iter()
+        .flatten()
+        .find(|p| p.exists())
+        .ok_or_else(|| {
+            anyhow!(
+                "{} not found next to {} (build the workspace: cargo test --workspace --no-run)",
+                name,
+                exe.display()
+            )
+        })
 }
 
 /// Children in their own process group: a terminal's Ctrl-C reaches only the launcher, which

@@ -30,6 +30,10 @@ struct ScenarioArgs {
     /// Neighbourhood (overrides the scenario).
     #[arg(long, value_enum)]
     neighbours: Option<NeighbourMode>,
+    /// Any controller setting, as in the scenario's [controller] table (repeatable):
+    /// `--set alpha=0.8 --set q=[10,10,0.5]`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 // `Run` carries every flag of the launcher; the enum is built once per process.
@@ -105,6 +109,9 @@ enum Command {
         /// Collision constraint mode (overrides every scene).
         #[arg(long, value_enum)]
         collision: Option<CollisionMode>,
+        /// Any controller setting, for every scene (repeatable): `--set alpha=0.8`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
         /// Scenes run at once [default: the machine's cores].
         #[arg(long)]
         jobs: Option<usize>,
@@ -154,6 +161,10 @@ fn load(args: &ScenarioArgs) -> anyhow::Result<Scenario> {
     if let Some(n) = args.neighbours {
         s.controller.neighbours = n;
     }
+    s.controller = s
+        .controller
+        .with_overrides(&args.set)
+        .map_err(|e| BadInput(format!("--set: {e}")))?;
     // The overrides can make settings that the file's validation never saw (a proximity
     // neighbourhood with a ring's small radius, say).
     s.controller
@@ -205,8 +216,12 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             zenoh,
         } => {
             let s = load(&scenario)?;
-            if processes && (scenario.collision.is_some() || scenario.neighbours.is_some()) {
-                return Err(BadInput("--collision/--neighbours with --processes: put them in the scenario's [controller] table".into()).into());
+            if processes
+                && (scenario.collision.is_some()
+                    || scenario.neighbours.is_some()
+                    || !scenario.set.is_empty())
+            {
+                return Err(BadInput("--collision/--neighbours/--set with --processes: put them in the scenario's [controller] table".into()).into());
             }
             let mut opts = fleet::launcher::RunOptions::new(&fleet, zenoh);
             opts.realtime = clock.realtime;
@@ -264,6 +279,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             seed_base,
             dir,
             collision,
+            set,
             jobs,
             no_orca,
             csv,
@@ -277,6 +293,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 seed_base,
                 dir,
                 collision,
+                overrides: set,
             };
             let scenes = fleet::bench::scenes(&spec).map_err(|e| BadInput(format!("{e:#}")))?;
             let jobs =

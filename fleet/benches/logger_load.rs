@@ -2,7 +2,7 @@
 //! without a logger, then with the `viewer` binary recording to an `.rrd` file — reporting the
 //! fleet's wall time both ways, their ratio, and the logger's peak RSS (VmHWM) and file size.
 //!
-//! `cargo bench -p viewer --bench logger_load [-- SIM_SECONDS]` (default 60 simulated seconds).
+//! `cargo bench -p fleet --bench logger_load [-- SIM_SECONDS]` (default 60 simulated seconds).
 
 use agent::node::{run_agent, AgentOptions};
 use common::zenoh_args::{open, ZenohArgs};
@@ -36,7 +36,7 @@ async fn run(s: &Scenario, fleet: &str, log: bool) -> (f64, u64, Option<u64>, Op
     o.startup_timeout = Duration::from_secs(60);
     let rrd = std::env::temp_dir().join(format!("logger-load-{}.rrd", std::process::id()));
     let mut viewer = log.then(|| {
-        Command::new(env!("CARGO_BIN_EXE_viewer"))
+        Command::new(fleet::launcher::sibling_binary("viewer").expect("viewer built"))
             .arg("--save")
             .arg(&rrd)
             .args(["--fleet", fleet, "-e", &ep, "--no-multicast-scouting"])
@@ -80,7 +80,7 @@ fn main() {
     let (wall_off, ticks, _, _) = rt.block_on(run(&s, "load-off", false));
     let (wall_on, ticks_on, rss, size) = rt.block_on(run(&s, "load-on", true));
     println!(
-        "\n64 robots, lockstep, {sim_s} simulated s (cargo bench -p viewer --bench logger_load)"
+        "\n64 robots, lockstep, {sim_s} simulated s (cargo bench -p fleet --bench logger_load)"
     );
     println!(
         "{:>14} {:>8} {:>10} {:>16} {:>12}",
