@@ -80,6 +80,11 @@ pub struct Controller {
     blocked_by: Option<u32>,
     keep_last_qp: bool,
     last_qp: Option<(LocalQp, Option<QpSolution>)>,
+    /// The spec's start pose.
+    start: Pose,
+    /// The last finite measured pose: where a broken (non-finite) measurement's stop plan is
+    /// published, so that neighbours keep avoiding the robot where it was last seen.
+    last_pose: Option<Pose>,
 }
 
 impl Controller {
@@ -104,6 +109,8 @@ impl Controller {
             blocked_by: None,
             keep_last_qp: false,
             last_qp: None,
+            last_pose: None,
+            start: spec.start,
         }
     }
 
@@ -167,9 +174,10 @@ impl Controller {
         let started = Instant::now();
         let t_len = self.settings.horizon;
         if obs.pose.iter().any(|v| !v.is_finite()) {
-            // Nothing sensible can be planned from a broken state: stop.
+            // Nothing sensible can be planned from a broken state: stop, and tell the neighbours
+            // the robot stands where it was last seen (its spec's start before any measurement).
             let stop = vec![[0.0, 0.0]; t_len];
-            let poses = rollout_exact(&[0.0, 0.0, 0.0], &stop, self.dt);
+            let poses = rollout_exact(&self.last_pose.unwrap_or(self.start), &stop, self.dt);
             let out = Certified {
                 inputs: stop,
                 poses,
@@ -185,6 +193,7 @@ impl Controller {
                 0,
             );
         }
+        self.last_pose = Some(obs.pose);
         let nominal_inputs = self.nominal_inputs(obs.tick);
         let nominal = rollout_exact(&obs.pose, &nominal_inputs, self.dt);
         let bounds = ClearanceBounds::new(

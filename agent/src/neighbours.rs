@@ -56,9 +56,17 @@ pub fn observe(
     }
 }
 
+/// How far (m) a neighbour may be from where its own plan puts it at this tick for the plan to
+/// still be its prediction. In lockstep a robot is exactly on its plan (the simulator applies the
+/// plan's first input with the same exact integrator); a robot that is not is not following it —
+/// held by the simulator's watchdog after its agent died, or late in real time — and its plan says
+/// nothing about where it goes.
+pub const PLAN_TRUST_M: f64 = 0.05;
+
 /// A neighbour's predicted poses at our steps `0..=horizon` of `tick`: its plan shifted to `tick`
-/// when it has one, else a constant-velocity prediction from its latest state (a robot without a
-/// plan, never started or crashed, is still in the world and still avoided).
+/// when it has one that it is following (within [`PLAN_TRUST_M`] of its measured state), else a
+/// constant-velocity prediction from its latest state (a robot without a plan, never started,
+/// crashed or held, is still in the world and still avoided).
 pub fn predict(
     plan: Option<&common::PlanMsg>,
     state: &common::StateMsg,
@@ -66,20 +74,57 @@ pub fn predict(
     horizon: usize,
     dt: f64,
 ) -> Vec<common::Pose> {
-    match plan {
-        Some(p) if p.tick <= tick && !p.poses.is_empty() && (tick - p.tick) as usize <= horizon => {
-            p.shifted_poses(tick, horizon + 1)
-        }
-        _ => {
-            let inputs = vec![state.vel; horizon];
-            common::model::rollout_midpoint(&state.pose, &inputs, dt)
-        }
-    }
+    let followed = plan
+        .filter(|p| p.tick <= tick && !p.poses.is_empty() && (tick - p.tick) as usize <= horizon)
+        .map(|p| p.shifted_poses(tick, horizon + 1))
+        .filter(|poses| common::model::dist(&poses[0], &state.pose) <= PLAN_TRUST_M);
+    followed.unwrap_or_else(|| {
+        let inputs = vec![state.vel; horizon];
+        common::model::rollout_midpoint(&state.pose, &inputs, dt)
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A plan its robot follows is its prediction; one it has left (a held robot) is not.
+    #[test]
+    fn a_plan_counts_only_while_its_robot_follows_it() {
+        let inputs = vec![[0.2, 0.0]; 5];
+        let poses = common::model::rollout_exact(&[0.0, 0.0, 0.0], &inputs, 0.1);
+        let plan = common::PlanMsg {
+            id: 1,
+            cycle: 10,
+            tick: 10,
+            dt: 0.1,
+            poses: poses.clone(),
+            inputs,
+            active: vec![],
+            solve_us: 0,
+            status: common::ControlStatus::Solved,
+            barrier_wait_us: 0,
+            barrier_timeouts: 0,
+            fallbacks: 0,
+            detours: 0,
+            en_route: true,
+            solve_started_unix_us: 0,
+            published_unix_us: 0,
+        };
+        let mut state = common::StateMsg {
+            id: 1,
+            tick: 12,
+            t: 1.2,
+            pose: poses[2],
+            vel: [0.2, 0.0],
+        };
+        assert_eq!(predict(Some(&plan), &state, 12, 4, 0.1)[0], poses[2]);
+        // Held since tick 10: still at the plan's first pose, standing.
+        state.pose = poses[0];
+        state.vel = [0.0, 0.0];
+        let held = predict(Some(&plan), &state, 13, 4, 0.1);
+        assert!(held.iter().all(|p| *p == poses[0]), "{held:?}");
+    }
 
     #[test]
     fn ring_and_proximity() {

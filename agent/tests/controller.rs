@@ -301,7 +301,8 @@ proptest! {
 /// Broken inputs: a NaN state brakes; a neighbour plan with NaN or of the wrong length is ignored.
 #[test]
 fn broken_inputs_never_give_unsafe_commands() {
-    let mut c = controller([0.0, 0.0, 0.0], [1.0, 0.0], MpcSettings::default());
+    let start = [0.4, -0.2, 0.0];
+    let mut c = controller(start, [1.0, 0.0], MpcSettings::default());
     let out = c.step(&Observation {
         tick: 0,
         pose: [f64::NAN, 0.0, 0.0],
@@ -309,6 +310,22 @@ fn broken_inputs_never_give_unsafe_commands() {
     });
     assert_eq!(out.plan.status, ControlStatus::FallbackBrake);
     assert_eq!((out.cmd.v, out.cmd.omega), (0.0, 0.0));
+    // The stop plan stands where the robot was last seen (here: its start), not at the origin,
+    // so that neighbours keep avoiding it.
+    assert!(out.plan.poses.iter().all(|p| *p == start));
+    let seen = [0.5, -0.1, 0.3];
+    c.step(&Observation {
+        tick: 1,
+        pose: seen,
+        neighbours: &[],
+    });
+    let out = c.step(&Observation {
+        tick: 2,
+        pose: [0.0, f64::INFINITY, 0.0],
+        neighbours: &[],
+    });
+    assert_eq!((out.cmd.v, out.cmd.omega), (0.0, 0.0));
+    assert!(out.plan.poses.iter().all(|p| *p == seen));
     let bad = [
         Neighbour {
             en_route: false,
@@ -322,7 +339,7 @@ fn broken_inputs_never_give_unsafe_commands() {
         },
     ];
     let out = c.step(&Observation {
-        tick: 1,
+        tick: 3,
         pose: [0.0, 0.0, 0.0],
         neighbours: &bad,
     });

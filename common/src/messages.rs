@@ -184,6 +184,14 @@ pub struct Summary {
     /// summed over robots and ticks.
     #[serde(default)]
     pub late_commands: u64,
+    /// Real time: robot-ticks in which the simulator held a robot because its latest command was
+    /// older than the watchdog (a dead, hung or cut-off agent).
+    #[serde(default)]
+    pub watchdog_holds: u64,
+    /// Commands the simulator dropped: malformed, an id not of the scenario or not of its key, a
+    /// tick in the future or too old, or a non-finite input.
+    #[serde(default)]
+    pub rejected_commands: u64,
     /// Why the run ended: `all_arrived`, `max_time` or `stopped`.
     #[serde(default)]
     pub ended: String,
@@ -198,6 +206,8 @@ impl Summary {
             solve_us: SolveStats::default(),
             barrier_timeouts: 0,
             late_commands: 0,
+            watchdog_holds: 0,
+            rejected_commands: 0,
             ..self.clone()
         }
     }
@@ -235,6 +245,13 @@ impl Summary {
             self.ticks, self.ended, self.wall_s, self.barrier_timeouts, self.late_commands, self.fallbacks, self.detours,
             self.solve_us.p50, self.solve_us.p99, self.solve_us.max
         );
+        if self.watchdog_holds > 0 || self.rejected_commands > 0 {
+            let _ = writeln!(
+                s,
+                "watchdog_holds {}  rejected_commands {}",
+                self.watchdog_holds, self.rejected_commands
+            );
+        }
         let _ = writeln!(
             s,
             "{:>4} {:>8} {:>9} {:>8} {:>9} {:>6}",

@@ -39,6 +39,10 @@ struct Args {
     /// Lockstep: longest wait for one tick's commands, milliseconds.
     #[arg(long, default_value_t = 2000)]
     cmd_timeout_ms: u64,
+    /// Real time: hold a robot (zero input) once its latest command is more than this many ticks
+    /// old, as a robot base does when its command stream goes quiet.
+    #[arg(long, default_value_t = 3)]
+    watchdog_ticks: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -60,6 +64,7 @@ async fn main() -> ExitCode {
     common::shutdown::stop_on_signal(opts.stop.clone());
     opts.wait_observers = args.wait_observers;
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
+    opts.watchdog_ticks = args.watchdog_ticks;
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
     let result = async {
         let session = open(&args.zenoh).await?;

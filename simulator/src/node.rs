@@ -9,10 +9,11 @@
 //! When the run ends is [`RunEnd`]'s choice; a stop (the [`SimOptions::stop`] flag, set by the
 //! binaries on SIGINT/SIGTERM, or a get on `sim/stop`) always ends it with a summary.
 
+use crate::commands::CommandGate;
 use crate::World;
 use anyhow::anyhow;
 use common::keys::Keys;
-use common::messages::{CmdMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::messages::{MetricsMsg, PlanMsg, Summary, TickMsg};
 use common::{RunEnd, Scenario};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -37,6 +38,10 @@ pub struct SimOptions {
     /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
     /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
     pub max_missed_ticks: u32,
+    /// Real time: a robot whose latest command is more than this many ticks old is held (zero
+    /// input) until its agent sends again — a dead or cut-off agent stops its robot (see
+    /// [`crate::commands::CommandGate`]).
+    pub watchdog_ticks: u64,
     /// Wait (within `startup_timeout`) for this many observers (`alive/observer/*` tokens:
     /// loggers, scripts) before the first tick, so that they miss nothing.
     pub wait_observers: usize,
@@ -52,6 +57,7 @@ impl SimOptions {
             startup_timeout: Duration::from_secs(20),
             cmd_timeout: Duration::from_secs(2),
             max_missed_ticks: 3,
+            watchdog_ticks: 3,
             wait_observers: 0,
         }
     }
@@ -225,9 +231,7 @@ pub async fn run_simulator(
     let started = Instant::now();
     let mut world = World::new(&scenario);
     let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
-    let mut latest: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
-    let mut rogue = 0u64;
-    let mut late_commands = 0u64;
+    let mut gate = CommandGate::new(ids.iter().copied(), opts.realtime, opts.watchdog_ticks);
     let mut missed: BTreeMap<u32, u32> = BTreeMap::new();
     let dt = Duration::from_secs_f64(scenario.dt);
     let mut next_wall = Instant::now();
@@ -271,7 +275,6 @@ pub async fn run_simulator(
 
         // Gather commands: all alive agents' for tick k (lockstep), or whatever came in by the
         // next wall-clock tick (real time).
-        let mut got: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
         let wait_until = if opts.realtime {
             next_wall += dt;
             // Behind the clock by more than a tick (a stall, a suspended process): drop the
@@ -294,7 +297,7 @@ pub async fn run_simulator(
                     .copied()
                     .filter(|i| missed.get(i).copied().unwrap_or(0) < opts.max_missed_ticks)
                     .collect();
-                if expected.iter().all(|i| got.contains_key(i)) {
+                if gate.has_all(&expected) {
                     break;
                 }
             }
@@ -304,22 +307,9 @@ pub async fn run_simulator(
             }
             match tokio::time::timeout(remaining, cmds.recv_async()).await {
                 Ok(Ok(sample)) => {
-                    match serde_json::from_slice::<CmdMsg>(&sample.payload().to_bytes()) {
-                        Ok(c)
-                            if ids.contains(&c.id)
-                                && keys.agent_id_of(sample.key_expr().as_str()) == Some(c.id) =>
-                        {
-                            if opts.realtime {
-                                latest.insert(c.id, [c.v, c.omega]);
-                                if c.tick == k {
-                                    got.insert(c.id, [c.v, c.omega]);
-                                }
-                            } else if c.tick == k {
-                                got.insert(c.id, [c.v, c.omega]);
-                            }
-                        }
-                        _ => rogue += 1, // malformed, unknown id, or an id that does not match its key
-                    }
+                    let key_id = keys.agent_id_of(sample.key_expr().as_str());
+                    // Rejections are counted by reason and reported once, at the end.
+                    let _ = gate.offer(key_id, &sample.payload().to_bytes(), k);
                 }
                 Ok(Err(_)) => break,
                 Err(_) => break,
@@ -327,7 +317,7 @@ pub async fn run_simulator(
         }
         if !opts.realtime {
             for &i in &ids {
-                if got.contains_key(&i) {
+                if gate.has(i) {
                     missed.remove(&i);
                 } else if alive.lock().unwrap().contains(&i) {
                     let m = missed.entry(i).or_insert(0);
@@ -365,20 +355,8 @@ pub async fn run_simulator(
                 }
             }
         }
-        if opts.realtime {
-            // Alive robots whose command for this tick did not come in time: they get their
-            // previous one again.
-            let alive_now = alive.lock().unwrap();
-            late_commands += ids
-                .iter()
-                .filter(|i| alive_now.contains(i) && !got.contains_key(i))
-                .count() as u64;
-        }
-        let applied: Vec<(u32, [f64; 2])> = if opts.realtime {
-            latest.iter().map(|(i, u)| (*i, *u)).collect()
-        } else {
-            got.into_iter().collect()
-        };
+        let alive_now = alive.lock().unwrap().clone();
+        let applied = gate.take(k, &alive_now);
         world.step(&applied);
         trajectory.push(world.states().iter().map(|s| s.pose).collect());
         metrics_pub
@@ -386,8 +364,8 @@ pub async fn run_simulator(
             .await
             .map_err(z)?;
     }
-    if rogue > 0 {
-        tracing::warn!(rogue, "ignored malformed or rogue command messages");
+    if gate.rejected_total() > 0 {
+        tracing::warn!(rejected = ?gate.rejected, "ignored commands (malformed, wrong id, wrong tick)");
     }
     for st in world.states() {
         state_pubs[&st.id]
@@ -415,7 +393,9 @@ pub async fn run_simulator(
             // A run without an end of its own succeeds when nobody came too close.
             s.success = s.collisions == 0;
         }
-        s.late_commands = late_commands;
+        s.late_commands = gate.late;
+        s.watchdog_holds = gate.held;
+        s.rejected_commands += gate.rejected_total();
         if !finished(&world) {
             s.ended = "stopped".into();
         } else if opts.until == RunEnd::MaxTime {

@@ -297,6 +297,8 @@ impl World {
                 max: solve_us.iter().copied().max().unwrap_or(0),
             },
             late_commands: 0,
+            watchdog_holds: 0,
+            rejected_commands: self.rejected_commands,
             ended: if self.all_arrived() {
                 "all_arrived"
             } else if self.tick >= self.scenario.max_ticks() {

@@ -399,3 +399,115 @@ async fn sim_stop_ends_a_run_with_a_summary() {
         sum.ticks
     );
 }
+
+/// The pid of `agent --id {id} --fleet {fleet}` (Linux /proc).
+fn agent_pid(fleet: &str, id: u32) -> Option<i32> {
+    std::fs::read_dir("/proc")
+        .ok()?
+        .flatten()
+        .find_map(|entry| {
+            let cmd = std::fs::read(entry.path().join("cmdline")).ok()?;
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            let argv0 = cmd.split(' ').next()?;
+            (argv0.ends_with("/agent") && cmd.contains(&format!("--id {id} --fleet {fleet} ")))
+                .then(|| entry.file_name().to_str()?.parse().ok())
+                .flatten()
+        })
+}
+
+/// Real time, processes: SIGKILL one agent while its robot drives. The simulator's watchdog
+/// holds the robot within a few ticks (it does not drive on along its last command); the other
+/// robot carries on; the same agent started again joins the running fleet and its robot
+/// reaches its goal, and the run ends with everyone arrived and nobody too close.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
+    let fleet = "it-rt-rejoin";
+    let summary = tmp("rt-rejoin.json");
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        "crossing2.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--processes", "--until", "arrived"],
+    );
+    let keys = Keys::new(fleet);
+    let session = connect(&endpoint).await;
+    let seen: Seen = Arc::default();
+    let sink = seen.clone();
+    let _states = session
+        .declare_subscriber(keys.states())
+        .callback(move |s| {
+            if let Ok(st) = serde_json::from_slice::<StateMsg>(&s.payload().to_bytes()) {
+                sink.lock()
+                    .unwrap()
+                    .entry(st.tick)
+                    .or_default()
+                    .insert(st.id, st);
+            }
+        })
+        .await
+        .unwrap();
+    let latest = |id: u32| {
+        let seen = seen.lock().unwrap();
+        seen.iter()
+            .rev()
+            .find_map(|(k, s)| s.get(&id).map(|st| (*k, st.pose)))
+    };
+    // Wait until robot 1 is under way (1 s of driving).
+    let deadline = Instant::now() + Duration::from_secs(40);
+    while latest(1).is_none_or(|(k, _)| k < 10) {
+        assert!(Instant::now() < deadline, "robot 1 never moved");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let pid = agent_pid(fleet, 1).expect("agent 1's process");
+    // SAFETY: kill(2) on a process this test's fleet started.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let (killed_at, pose_at_kill) = latest(1).unwrap();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let (k_later, pose_later) = latest(1).unwrap();
+    assert!(
+        k_later >= killed_at + 15,
+        "the clock kept running: {killed_at} -> {k_later}"
+    );
+    // At most the watchdog's 3 ticks, the tick in flight and the states still on their way, at
+    // v_max (0.022 m a tick); without the watchdog it drives on (0.44 m in these 2 s).
+    let drift = dist(&pose_at_kill, &pose_later);
+    eprintln!("killed {pid} at tick {killed_at} {pose_at_kill:?}; tick {k_later} {pose_later:?}: drift {drift:.3}");
+    assert!(
+        drift <= 7.0 * 0.022,
+        "robot 1 drove {drift:.3} m after its agent died"
+    );
+    let (_, still) = latest(1).unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(
+        latest(1).unwrap().1,
+        still,
+        "a robot without a controller stands still"
+    );
+    // Start the same agent again: it joins the running fleet.
+    let mut again = fleet_tests::ChildGuard(
+        std::process::Command::new(fleet_tests::binary("agent"))
+            .args(["--id", "1", "--fleet", fleet, "--barrier-timeout-ms", "50"])
+            .args(["-e", &endpoint, "--no-multicast-scouting"])
+            .spawn()
+            .unwrap(),
+    );
+    let status = tokio::task::spawn_blocking(move || {
+        let s = run.wait_for(Duration::from_secs(90));
+        (s, run)
+    })
+    .await
+    .unwrap()
+    .0
+    .expect("the run did not end after agent 1 came back");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    assert_eq!((sum.arrived, sum.collisions), (2, 0), "{}", sum.table());
+    assert!(sum.watchdog_holds >= 10, "{}", sum.table());
+    assert!(
+        again.wait_for(Duration::from_secs(10)).is_some(),
+        "the restarted agent ended too"
+    );
+}
