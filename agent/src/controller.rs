@@ -264,6 +264,28 @@ impl Controller {
         )
     }
 
+    /// Keeps the previous plan, shifted to this tick (it runs out at rest), instead of solving:
+    /// what an agent sends when a neighbour's plan that this cycle must be checked against is
+    /// late. The kept plan is the one every neighbour has already been checked against, so it
+    /// cannot conflict with a plan that neighbour publishes late (see `crate::node`).
+    pub fn hold(&mut self, obs: &Observation) -> StepOutput {
+        let started = Instant::now();
+        let nominal_inputs = self.nominal_inputs(obs.tick);
+        let pose = if obs.pose.iter().all(|v| v.is_finite()) {
+            obs.pose
+        } else {
+            self.last_pose.unwrap_or(self.start)
+        };
+        let poses = rollout_exact(&pose, &nominal_inputs, self.dt);
+        self.fallbacks += 1;
+        let out = Certified {
+            inputs: nominal_inputs,
+            poses,
+            alpha: 0.0,
+        };
+        self.finish(obs, out, ControlStatus::Held, vec![], started, 0.0, 0)
+    }
+
     /// A neighbour that stands still (its prediction moves less than 1 cm over the horizon) within
     /// `d_min` of the final goal while this robot is not there.
     fn goal_blocked_by(&self, obs: &Observation, goal: [f64; 2]) -> Option<u32> {

@@ -54,6 +54,8 @@ impl AgentOptions {
 pub struct AgentReport {
     pub cycles: u64,
     pub barrier_timeouts: u64,
+    /// Cycles in which a late neighbour made the agent keep its previous plan.
+    pub holds: u64,
     pub fallbacks: u64,
 }
 
@@ -178,17 +180,28 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     let cache = Arc::new(Mutex::new(BTreeMap::<(u32, u64), PlanMsg>::new()));
     let cache_cb = cache.clone();
     let horizon = settings.horizon;
+    // The tick of the latest cycle (for the plan cache's window, and for events raised outside
+    // the cycle, such as rejected goals).
+    let current_tick = Arc::new(AtomicU64::new(0));
+    let cache_tick = current_tick.clone();
+    let scenario_ids = scenario.ids();
+    let keys_cb = keys.clone();
     let _plan_sub = session
         .declare_subscriber(keys.plans())
         .callback(move |s| {
-            // Only a plan of the right shape (T + 1 finite poses, T inputs) and of a cycle that
-            // could still be used is kept: a stranger's plan of cycle 2^64 - 1 once made every
-            // agent panic on `cycle + 1`.
+            // Only a plan of the right shape (T + 1 finite poses, T inputs), of a robot of the
+            // scenario, put on its own key, and of a cycle that could still be used (k − 2 ..= k + 1)
+            // is kept: the cache holds at most 4 plans per robot whatever peers send (a stranger's
+            // plan of cycle 2^64 − 1 once made every agent panic on `cycle + 1`).
+            let now = cache_tick.load(Ordering::SeqCst);
             if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
                 if p.poses.len() == horizon + 1
                     && p.inputs.len() == horizon
                     && p.poses.iter().flatten().all(|v| v.is_finite())
-                    && p.cycle < u64::MAX / 2
+                    && scenario_ids.contains(&p.id)
+                    && keys_cb.agent_id_of(s.key_expr().as_str()) == Some(p.id)
+                    && p.cycle.saturating_add(2) >= now
+                    && p.cycle <= now.saturating_add(1)
                 {
                     let mut c = cache_cb.lock().unwrap();
                     c.insert((p.id, p.cycle), p);
@@ -211,8 +224,6 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         .await
         .map_err(|e| anyhow!("goal subscriber: {e}"))?;
     let (arena, margin) = (scenario.arena, scenario.robot_radius);
-    // The tick of the latest cycle, for events raised outside it (rejected goals).
-    let current_tick = Arc::new(AtomicU64::new(0));
     let goal_tasks = {
         let (s1, k1, tx1) = (session.clone(), keys.clone(), goal_tx.clone());
         let (t1, t2) = (current_tick.clone(), current_tick.clone());
@@ -376,7 +387,12 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 }
                 None => {
                     report.barrier_timeouts += 1;
-                    tracing::warn!(id, pred = p, tick = k, "barrier timeout");
+                    // Logged at the 1st, 2nd, 4th, 8th, … timeout: an overloaded fleet times out
+                    // every tick, and the count is in every plan and the summary anyway.
+                    let n = report.barrier_timeouts;
+                    if n.is_power_of_two() {
+                        tracing::warn!(id, pred = p, tick = k, timeouts = n, "barrier timeout");
+                    }
                 }
             }
         }
@@ -425,7 +441,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             opts.barrier_timeout.min(Duration::from_millis(500)),
         )
         .await;
-        let neighbours: Vec<Neighbour> = {
+        let neighbours: (Vec<Neighbour>, Vec<u32>) = {
             let mut c = cache.lock().unwrap();
             for p in fetched.into_iter().flatten() {
                 c.insert((p.id, p.cycle), p);
@@ -445,17 +461,41 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                     ))
                 })
                 .collect();
-            // Keep the cache small: nothing older than k−1 is ever needed again.
-            c.retain(|&(_, cy), _| cy.saturating_add(1) >= k);
-            out
+            // A neighbour that is alive and working (its plan of the cycle before the wanted one
+            // is here) but whose wanted plan is not: it is late, and will publish a plan checked
+            // against our previous one. Solving now would make a plan checked against its old
+            // one: two new plans that never saw each other, driven at once (how a real-time
+            // fleet whose cycles no longer fit in dt used to collide). Keep our previous plan.
+            let late: Vec<u32> = wanted
+                .iter()
+                .filter_map(|&(j, cy)| {
+                    let cy = cy?;
+                    let lagging = order.contains(&j)
+                        && !c.contains_key(&(j, cy))
+                        && cy.checked_sub(1).is_some_and(|prev| c.contains_key(&(j, prev)));
+                    lagging.then_some(j)
+                })
+                .collect();
+            // Nothing older than k − 2 is needed again (k − 2 tells a late neighbour from a
+            // dead one at the next cycle).
+            c.retain(|&(_, cy), _| cy.saturating_add(2) >= k);
+            (out, late)
         };
+        let (neighbours, late) = neighbours;
 
         let solve_started = common::messages::unix_us();
-        let mut out = controller.step(&Observation {
+        let obs = Observation {
             tick: k,
             pose: me.pose,
             neighbours: &neighbours,
-        });
+        };
+        let mut out = if late.is_empty() {
+            controller.step(&obs)
+        } else {
+            report.holds += 1;
+            tracing::debug!(id, tick = k, ?late, "neighbours late: previous plan kept");
+            controller.hold(&obs)
+        };
         out.plan.solve_started_unix_us = solve_started;
         out.plan.barrier_wait_us = barrier_wait_us;
         out.plan.barrier_timeouts = report.barrier_timeouts;
@@ -540,6 +580,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         id,
         cycles = report.cycles,
         barrier_timeouts = report.barrier_timeouts,
+        holds = report.holds,
         "agent done"
     );
     Ok(report)

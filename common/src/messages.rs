@@ -39,6 +39,10 @@ pub enum ControlStatus {
     FallbackBrake,
     /// The robot holds still on purpose (no goal, or cancelled).
     Idle,
+    /// A neighbour that is working but late had not published the plan this cycle must be
+    /// checked against: the previous plan, shifted, was kept instead of solving, so that two
+    /// plans that never saw each other are never driven at once (see `agent::node`).
+    Held,
 }
 
 /// `dmpc/{fleet}/agent/{id}/plan`: the predicted trajectory of cycle `cycle`, made at `tick`.

@@ -146,9 +146,15 @@ pub fn init_logging() {
         .with_env_filter(
             // zenoh warns "Scouting delay elapsed before start conditions are met" whenever a
             // peer opens with multicast scouting off and nobody listening yet — every normal
-            // start of a fleet. It says nothing wrong, so it is hidden unless RUST_LOG asks.
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,zenoh::net::runtime::orchestrator=error".into()),
+            // start of a fleet — and twice per query that times out ("Didn't receive final
+            // reply", "ResponseFinal for unknown Request"): a barrier wait or plan fetch that
+            // gave up, which the agents count and report themselves (1 million such lines in
+            // a minute of an overloaded real-time fleet). Hidden unless RUST_LOG asks.
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                "warn,zenoh::net::runtime::orchestrator=error,\
+                 zenoh::net::routing::dispatcher::queries=error,zenoh::api::session=error"
+                    .into()
+            }),
         )
         .with_writer(std::io::stderr)
         .init();
