@@ -14,7 +14,7 @@ use crate::{neighbours, Controller, Neighbour, Observation};
 use anyhow::anyhow;
 use common::goal::{parse_goal, GoalRequest};
 use common::keys::{cycle_param, Keys};
-use common::messages::{PlanMsg, TickMsg};
+use common::messages::{EventKind, PlanMsg, TickMsg};
 use common::zenoh_args::fetch_scenario;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -254,7 +254,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                             &k1,
                             id,
                             t1.load(Ordering::Relaxed),
-                            "goal_rejected",
+                            EventKind::GoalRejected,
                             serde_json::json!(e.to_string()),
                         )
                         .await;
@@ -275,7 +275,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                             &k2,
                             id,
                             t2.load(Ordering::Relaxed),
-                            "goal_rejected",
+                            EventKind::GoalRejected,
                             serde_json::json!(e.to_string()),
                         )
                         .await
@@ -360,14 +360,22 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                         &keys,
                         id,
                         k,
-                        "goal_accepted",
+                        EventKind::GoalAccepted,
                         serde_json::json!({ "waypoints": waypoints, "heading": heading }),
                     )
                     .await;
                 }
                 GoalRequest::Cancel => {
                     controller.set_route(vec![], None);
-                    put_event(&session, &keys, id, k, "cancelled", serde_json::Value::Null).await;
+                    put_event(
+                        &session,
+                        &keys,
+                        id,
+                        k,
+                        EventKind::Cancelled,
+                        serde_json::Value::Null,
+                    )
+                    .await;
                 }
             }
         }
@@ -472,7 +480,9 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                     let cy = cy?;
                     let lagging = order.contains(&j)
                         && !c.contains_key(&(j, cy))
-                        && cy.checked_sub(1).is_some_and(|prev| c.contains_key(&(j, prev)));
+                        && cy
+                            .checked_sub(1)
+                            .is_some_and(|prev| c.contains_key(&(j, prev)));
                     lagging.then_some(j)
                 })
                 .collect();
@@ -509,7 +519,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 &keys,
                 id,
                 k,
-                "fallback",
+                EventKind::Fallback,
                 serde_json::json!(out.plan.status),
             )
             .await;
@@ -517,8 +527,8 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         if controller.blocked_by() != blocked_by {
             // Said once when it starts and once when it ends: never a silent wait.
             let (kind, by) = match controller.blocked_by() {
-                Some(j) => ("goal_blocked", Some(j)),
-                None => ("goal_unblocked", blocked_by),
+                Some(j) => (EventKind::GoalBlocked, Some(j)),
+                None => (EventKind::GoalUnblocked, blocked_by),
             };
             put_event(
                 &session,
@@ -592,13 +602,13 @@ async fn put_event(
     keys: &Keys,
     id: u32,
     tick: u64,
-    kind: &str,
+    kind: EventKind,
     detail: serde_json::Value,
 ) {
     let ev = common::messages::EventMsg {
         id,
         tick,
-        kind: kind.into(),
+        kind,
         detail,
     };
     if let Err(e) = session
@@ -625,7 +635,7 @@ async fn report_progress(
             keys,
             id,
             tick,
-            "goal_reached",
+            EventKind::GoalReached,
             serde_json::json!({ "waypoint": *reached }),
         )
         .await;
@@ -636,7 +646,7 @@ async fn report_progress(
                 keys,
                 id,
                 tick,
-                "route_finished",
+                EventKind::RouteFinished,
                 serde_json::Value::Null,
             )
             .await;

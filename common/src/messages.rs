@@ -93,13 +93,57 @@ pub struct TickMsg {
     pub done: bool,
 }
 
+/// What an event says happened; on the wire the snake_case name (`"goal_accepted"`), so that a
+/// Python client reads and matches plain strings. An event of any other kind does not decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// A goal or route was taken (detail: `{waypoints, heading}`).
+    GoalAccepted,
+    /// A put on `goal` was refused (detail: the reason).
+    GoalRejected,
+    /// A waypoint was reached (detail: `{waypoint}`, its index).
+    GoalReached,
+    /// The last waypoint of the route was reached.
+    RouteFinished,
+    /// The route was cancelled: the robot holds still.
+    Cancelled,
+    /// A cycle ended without a solved plan (detail: the `ControlStatus`).
+    Fallback,
+    /// The final goal is occupied by a standing robot (detail: `{by}`).
+    GoalBlocked,
+    /// It no longer is (detail: `{by}`, who was in the way).
+    GoalUnblocked,
+}
+
+impl EventKind {
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EventKind::GoalAccepted => "goal_accepted",
+            EventKind::GoalRejected => "goal_rejected",
+            EventKind::GoalReached => "goal_reached",
+            EventKind::RouteFinished => "route_finished",
+            EventKind::Cancelled => "cancelled",
+            EventKind::Fallback => "fallback",
+            EventKind::GoalBlocked => "goal_blocked",
+            EventKind::GoalUnblocked => "goal_unblocked",
+        }
+    }
+}
+
+impl std::fmt::Display for EventKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// `dmpc/{fleet}/agent/{id}/event`: what happened to an agent's goals and plans.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EventMsg {
     pub id: u32,
     pub tick: u64,
-    /// `goal_accepted`, `goal_rejected`, `goal_reached`, `route_finished`, `cancelled`, `fallback`.
-    pub kind: String,
+    pub kind: EventKind,
     /// The accepted route, the reason of a rejection, the reached waypoint, the fallback status.
     pub detail: serde_json::Value,
 }
@@ -296,6 +340,31 @@ pub fn unix_us() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Events are typed in Rust and plain strings on the wire (what the Python clients match).
+    #[test]
+    fn event_kinds_are_their_wire_names() {
+        use EventKind::*;
+        for k in [
+            GoalAccepted,
+            GoalRejected,
+            GoalReached,
+            RouteFinished,
+            Cancelled,
+            Fallback,
+            GoalBlocked,
+            GoalUnblocked,
+        ] {
+            assert_eq!(serde_json::to_value(k).unwrap(), k.as_str());
+        }
+        let ev = r#"{"id": 1, "tick": 2, "kind": "goal_reached", "detail": {"waypoint": 0}}"#;
+        assert_eq!(
+            serde_json::from_str::<EventMsg>(ev).unwrap().kind,
+            GoalReached
+        );
+        let rogue = r#"{"id": 1, "tick": 2, "kind": "self_destruct", "detail": null}"#;
+        assert!(serde_json::from_str::<EventMsg>(rogue).is_err());
+    }
 
     #[test]
     fn plan_shift_drops_and_pads() {

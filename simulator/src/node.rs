@@ -13,7 +13,7 @@ use crate::commands::CommandGate;
 use crate::World;
 use anyhow::anyhow;
 use common::keys::Keys;
-use common::messages::{MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::messages::{EventKind, MetricsMsg, PlanMsg, Summary, TickMsg};
 use common::{RunEnd, Scenario};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -342,15 +342,15 @@ pub async fn run_simulator(
                 if !own_key || !ids.contains(&ev.id) {
                     continue;
                 }
-                match ev.kind.as_str() {
-                    "goal_accepted" => {
+                match ev.kind {
+                    EventKind::GoalAccepted => {
                         if let Ok(route) =
                             serde_json::from_value::<Vec<[f64; 2]>>(ev.detail["waypoints"].clone())
                         {
                             world.set_route(ev.id, &route);
                         }
                     }
-                    "cancelled" => world.set_route(ev.id, &[]),
+                    EventKind::Cancelled => world.set_route(ev.id, &[]),
                     _ => {}
                 }
             }

@@ -240,7 +240,11 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
 
     // Events: three waypoints and a finished route for robot 1, the bad put rejected.
     let ev = events.lock().unwrap();
-    let of = |id: u32, kind: &str| ev.iter().filter(|e| e.id == id && e.kind == kind).count();
+    let of = |id: u32, kind: &str| {
+        ev.iter()
+            .filter(|e| e.id == id && e.kind.as_str() == kind)
+            .count()
+    };
     assert_eq!(of(1, "goal_reached"), 3, "{arrivals:?} {ev:?}");
     assert_eq!(of(1, "route_finished"), 1);
     assert!(of(1, "goal_rejected") >= 7, "{ev:?}");

@@ -23,7 +23,7 @@
 
 use anyhow::{anyhow, Context};
 use common::keys::Keys;
-use common::messages::{EventMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::messages::{EventKind, EventMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
 use common::Scenario;
 use rerun::RecordingStream;
 use std::collections::BTreeMap;
@@ -314,8 +314,8 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
                     // row of its own when the recording is read back as a table.
                     report.events += 1;
                     rec.set_time_sequence("event", report.events as i64);
-                    let level = match ev.kind.as_str() {
-                        "goal_rejected" | "fallback" => rerun::TextLogLevel::WARN,
+                    let level = match ev.kind {
+                        EventKind::GoalRejected | EventKind::Fallback => rerun::TextLogLevel::WARN,
                         _ => rerun::TextLogLevel::INFO,
                     };
                     rec.log(
@@ -324,11 +324,11 @@ fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -
                             .with_level(level),
                     )?;
                     rec.disable_timeline("event");
-                    let new_route = match ev.kind.as_str() {
-                        "goal_accepted" => {
+                    let new_route = match ev.kind {
+                        EventKind::GoalAccepted => {
                             Some(serde_json::from_value(ev.detail["waypoints"].clone())?)
                         }
-                        "cancelled" => Some(vec![]),
+                        EventKind::Cancelled => Some(vec![]),
                         _ => None,
                     };
                     if let Some(r) = new_route {
