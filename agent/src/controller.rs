@@ -177,7 +177,7 @@ impl Controller {
             // Nothing sensible can be planned from a broken state: stop, and tell the neighbours
             // the robot stands where it was last seen (its spec's start before any measurement).
             let stop = vec![[0.0, 0.0]; t_len];
-            let poses = rollout_exact(&self.last_pose.unwrap_or(self.start), &stop, self.dt);
+            let poses = rollout_exact(&self.last_seen(), &stop, self.dt);
             let out = Certified {
                 inputs: stop,
                 poses,
@@ -274,7 +274,7 @@ impl Controller {
         let pose = if obs.pose.iter().all(|v| v.is_finite()) {
             obs.pose
         } else {
-            self.last_pose.unwrap_or(self.start)
+            self.last_seen()
         };
         let poses = rollout_exact(&pose, &nominal_inputs, self.dt);
         self.fallbacks += 1;
@@ -284,6 +284,11 @@ impl Controller {
             alpha: 0.0,
         };
         self.finish(obs, out, ControlStatus::Held, vec![], started, 0.0, 0)
+    }
+
+    /// The last finite measured pose, or the spec's start before any.
+    fn last_seen(&self) -> Pose {
+        self.last_pose.unwrap_or(self.start)
     }
 
     /// A neighbour that stands still (its prediction moves less than 1 cm over the horizon) within

@@ -56,6 +56,30 @@ pub fn observe(
     }
 }
 
+/// The neighbours that are *late*: alive (in `order`), their wanted plan (`wanted`: neighbour,
+/// cycle) not there (`has(id, cycle)` false), but their plan of the cycle before is. Such a
+/// neighbour is working, one cycle behind, and will publish a plan checked against this agent's
+/// previous one; if this agent solved now against the neighbour's older plan, the two new plans
+/// would never have seen each other and both would be driven. So while any neighbour is late the
+/// agent keeps its previous plan ([`crate::Controller::hold`]). A neighbour with neither plan
+/// (dead, hung) is not late: it is predicted from what is known ([`predict`]).
+pub fn late(
+    wanted: &[(u32, Option<u64>)],
+    order: &[u32],
+    has: impl Fn(u32, u64) -> bool,
+) -> Vec<u32> {
+    wanted
+        .iter()
+        .filter_map(|&(j, cy)| {
+            let cy = cy?;
+            let lagging = order.contains(&j)
+                && !has(j, cy)
+                && cy.checked_sub(1).is_some_and(|prev| has(j, prev));
+            lagging.then_some(j)
+        })
+        .collect()
+}
+
 /// How far (m) a neighbour may be from where its own plan puts it at this tick for the plan to
 /// still be its prediction. In lockstep a robot is exactly on its plan (the simulator applies the
 /// plan's first input with the same exact integrator); a robot that is not is not following it —
@@ -87,6 +111,30 @@ pub fn predict(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Late (working, one cycle behind) is told apart from dead (nothing recent) and from on time.
+    #[test]
+    fn late_is_not_dead() {
+        let cache = [(1u32, 9u64), (1, 10), (2, 9), (4, 8)];
+        let has = |j: u32, cy: u64| cache.contains(&(j, cy));
+        let order = [0, 1, 2, 3, 4];
+        // 1 has cycle 10 (on time); 2 has 9 but not 10 (late); 3 has nothing (dead); 4 has only
+        // 8 (silent for two cycles: dead); 5 is not alive; a neighbour without a wanted cycle is
+        // never late.
+        let wanted = [
+            (1, Some(10)),
+            (2, Some(10)),
+            (3, Some(10)),
+            (4, Some(10)),
+            (5, Some(10)),
+            (2, None),
+        ];
+        assert_eq!(late(&wanted, &order, has), vec![2]);
+        assert_eq!(
+            late(&[(1, Some(0))], &order, |_, _| false),
+            Vec::<u32>::new()
+        );
+    }
 
     /// A plan its robot follows is its prediction; one it has left (a held robot) is not.
     #[test]

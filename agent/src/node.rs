@@ -449,7 +449,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             opts.barrier_timeout.min(Duration::from_millis(500)),
         )
         .await;
-        let neighbours: (Vec<Neighbour>, Vec<u32>) = {
+        let (neighbours, late): (Vec<Neighbour>, Vec<u32>) = {
             let mut c = cache.lock().unwrap();
             for p in fetched.into_iter().flatten() {
                 c.insert((p.id, p.cycle), p);
@@ -469,29 +469,14 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                     ))
                 })
                 .collect();
-            // A neighbour that is alive and working (its plan of the cycle before the wanted one
-            // is here) but whose wanted plan is not: it is late, and will publish a plan checked
-            // against our previous one. Solving now would make a plan checked against its old
-            // one: two new plans that never saw each other, driven at once (how a real-time
-            // fleet whose cycles no longer fit in dt used to collide). Keep our previous plan.
-            let late: Vec<u32> = wanted
-                .iter()
-                .filter_map(|&(j, cy)| {
-                    let cy = cy?;
-                    let lagging = order.contains(&j)
-                        && !c.contains_key(&(j, cy))
-                        && cy
-                            .checked_sub(1)
-                            .is_some_and(|prev| c.contains_key(&(j, prev)));
-                    lagging.then_some(j)
-                })
-                .collect();
+            // A late neighbour (working, one cycle behind): keep our previous plan, see
+            // `neighbours::late`.
+            let late = neighbours::late(&wanted, &order, |j, cy| c.contains_key(&(j, cy)));
             // Nothing older than k − 2 is needed again (k − 2 tells a late neighbour from a
             // dead one at the next cycle).
             c.retain(|&(_, cy), _| cy.saturating_add(2) >= k);
             (out, late)
         };
-        let (neighbours, late) = neighbours;
 
         let solve_started = common::messages::unix_us();
         let obs = Observation {

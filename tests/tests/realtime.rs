@@ -34,6 +34,39 @@ fn reached(seen: &Seen, id: u32, p: [f64; 2], tol: f64, from: u64) -> Option<u64
         .map(|(k, _)| *k)
 }
 
+/// Every robot's published state, by tick, for as long as the subscriber lives.
+async fn record_states(
+    session: &zenoh::Session,
+    keys: &Keys,
+) -> (zenoh::pubsub::Subscriber<()>, Seen) {
+    let seen: Seen = Arc::default();
+    let sink = seen.clone();
+    let sub = session
+        .declare_subscriber(keys.states())
+        .callback(move |s| {
+            if let Ok(st) = serde_json::from_slice::<StateMsg>(&s.payload().to_bytes()) {
+                sink.lock()
+                    .unwrap()
+                    .entry(st.tick)
+                    .or_default()
+                    .insert(st.id, st);
+            }
+        })
+        .await
+        .unwrap();
+    (sub, seen)
+}
+
+/// Waits (off the async runtime) at most `limit` for a child to exit.
+async fn exit_of(
+    mut child: fleet_tests::ChildGuard,
+    limit: Duration,
+) -> Option<std::process::ExitStatus> {
+    tokio::task::spawn_blocking(move || child.wait_for(limit))
+        .await
+        .unwrap()
+}
+
 /// A Zenoh session to the fleet's listener, retried while the listener is not up yet.
 async fn connect(endpoint: &str) -> zenoh::Session {
     loop {
@@ -76,23 +109,9 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
     // Our own view of the fleet: every published state and event.
     let keys = Keys::new(fleet);
     let session = connect(&endpoint).await;
-    let seen: Seen = Arc::default();
+    let (_states, seen) = record_states(&session, &keys).await;
     let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
-    let (seen_cb, events_cb) = (seen.clone(), events.clone());
-    let _states = session
-        .declare_subscriber(keys.states())
-        .callback(move |s| {
-            if let Ok(st) = serde_json::from_slice::<StateMsg>(&s.payload().to_bytes()) {
-                seen_cb
-                    .lock()
-                    .unwrap()
-                    .entry(st.tick)
-                    .or_default()
-                    .insert(st.id, st);
-            }
-        })
-        .await
-        .unwrap();
+    let events_cb = events.clone();
     let _events = session
         .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
         .callback(move |s| {
@@ -358,7 +377,7 @@ async fn sim_stop_ends_a_run_with_a_summary() {
     let fleet = "it-sim-stop";
     let summary = tmp("sim-stop.json");
     let RunningFleet {
-        child: mut run,
+        child: run,
         endpoint,
     } = spawn_fleet("yard4.toml", fleet, &summary, &["--until", "stopped"]);
     let keys = Keys::new(fleet);
@@ -386,14 +405,9 @@ async fn sim_stop_ends_a_run_with_a_summary() {
         serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
     assert_eq!(body["ok"], true);
     let stopped_at = body["tick"].as_u64().unwrap();
-    let status = tokio::task::spawn_blocking(move || {
-        let s = run.wait_for(Duration::from_secs(20));
-        (s, run)
-    })
-    .await
-    .unwrap()
-    .0
-    .expect("the run did not end after sim/stop");
+    let status = exit_of(run, Duration::from_secs(20))
+        .await
+        .expect("the run did not end after sim/stop");
     assert_eq!(status.code(), Some(0));
     let sum = read_summary(&summary);
     assert_eq!(sum.ended, "stopped");
@@ -428,7 +442,7 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
     let fleet = "it-rt-rejoin";
     let summary = tmp("rt-rejoin.json");
     let RunningFleet {
-        child: mut run,
+        child: run,
         endpoint,
     } = spawn_fleet(
         "crossing2.toml",
@@ -438,21 +452,7 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
     );
     let keys = Keys::new(fleet);
     let session = connect(&endpoint).await;
-    let seen: Seen = Arc::default();
-    let sink = seen.clone();
-    let _states = session
-        .declare_subscriber(keys.states())
-        .callback(move |s| {
-            if let Ok(st) = serde_json::from_slice::<StateMsg>(&s.payload().to_bytes()) {
-                sink.lock()
-                    .unwrap()
-                    .entry(st.tick)
-                    .or_default()
-                    .insert(st.id, st);
-            }
-        })
-        .await
-        .unwrap();
+    let (_states, seen) = record_states(&session, &keys).await;
     let latest = |id: u32| {
         let seen = seen.lock().unwrap();
         seen.iter()
@@ -491,27 +491,22 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
         "a robot without a controller stands still"
     );
     // Start the same agent again: it joins the running fleet.
-    let mut again = fleet_tests::ChildGuard(
+    let again = fleet_tests::ChildGuard(
         std::process::Command::new(fleet_tests::binary("agent"))
             .args(["--id", "1", "--fleet", fleet, "--barrier-timeout-ms", "50"])
             .args(["-e", &endpoint, "--no-multicast-scouting"])
             .spawn()
             .unwrap(),
     );
-    let status = tokio::task::spawn_blocking(move || {
-        let s = run.wait_for(Duration::from_secs(90));
-        (s, run)
-    })
-    .await
-    .unwrap()
-    .0
-    .expect("the run did not end after agent 1 came back");
+    let status = exit_of(run, Duration::from_secs(90))
+        .await
+        .expect("the run did not end after agent 1 came back");
     assert_eq!(status.code(), Some(0));
     let sum = read_summary(&summary);
     assert_eq!((sum.arrived, sum.collisions), (2, 0), "{}", sum.table());
     assert!(sum.watchdog_holds >= 10, "{}", sum.table());
     assert!(
-        again.wait_for(Duration::from_secs(10)).is_some(),
+        exit_of(again, Duration::from_secs(10)).await.is_some(),
         "the restarted agent ended too"
     );
 }
