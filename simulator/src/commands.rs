@@ -1,7 +1,9 @@
 //! `CommandGate`: which input each robot gets at a tick — the one place between the agents'
 //! `agent/{id}/cmd` puts and [`crate::World::step`].
 //!
-//! * Lockstep: a robot gets its command for exactly this tick; without one it stands still.
+//! * Lockstep: a robot gets its command for exactly this tick; without one it stands still. An
+//!   alive agent that missed `max_missed` ticks in a row is no longer waited for until it sends
+//!   again, so a hung agent slows the fleet only briefly.
 //! * Real time: a robot gets its latest command while that command is at most `watchdog_ticks`
 //!   old; after that the robot is **held** (zero input), as a TurtleBot base stops when `cmd_vel`
 //!   goes quiet. An agent that dies, hangs or loses the network therefore stops its robot within
@@ -42,10 +44,19 @@ pub struct CommandGate {
     pub late: u64,
     /// Real time: robot-ticks held by the watchdog (the latest command too old).
     pub held: u64,
+    /// Lockstep: consecutive ticks each alive agent missed, and how many make it no longer waited
+    /// for.
+    missed: BTreeMap<u32, u32>,
+    max_missed: u32,
 }
 
 impl CommandGate {
-    pub fn new(ids: impl IntoIterator<Item = u32>, realtime: bool, watchdog_ticks: u64) -> Self {
+    pub fn new(
+        ids: impl IntoIterator<Item = u32>,
+        realtime: bool,
+        watchdog_ticks: u64,
+        max_missed: u32,
+    ) -> Self {
         CommandGate {
             ids: ids.into_iter().collect(),
             realtime,
@@ -55,6 +66,8 @@ impl CommandGate {
             rejected: BTreeMap::new(),
             late: 0,
             held: 0,
+            missed: BTreeMap::new(),
+            max_missed,
         }
     }
 
@@ -96,14 +109,16 @@ impl CommandGate {
         }
     }
 
-    /// Whether every robot of `expected` has its command for the current tick.
-    pub fn has_all(&self, expected: &BTreeSet<u32>) -> bool {
-        expected.iter().all(|i| self.current.contains_key(i))
-    }
-
-    /// Whether robot `id` sent its command for the current tick.
-    pub fn has(&self, id: u32) -> bool {
-        self.current.contains_key(&id)
+    /// Lockstep: whether every alive agent still waited for has its command for the current tick
+    /// (then the tick can be stepped at once). Real time never completes early: it keeps the beat.
+    pub fn complete(&self, alive: &BTreeSet<u32>) -> bool {
+        !self.realtime
+            && self
+                .ids
+                .iter()
+                .filter(|i| alive.contains(i))
+                .filter(|i| self.missed.get(i).copied().unwrap_or(0) < self.max_missed)
+                .all(|i| self.current.contains_key(i))
     }
 
     /// The inputs to apply at tick `now` (a robot left out stands still), and the start of the
@@ -111,6 +126,21 @@ impl CommandGate {
     pub fn take(&mut self, now: u64, alive: &BTreeSet<u32>) -> Vec<(u32, [f64; 2])> {
         let current = std::mem::take(&mut self.current);
         if !self.realtime {
+            for &i in &self.ids {
+                if current.contains_key(&i) {
+                    self.missed.remove(&i);
+                } else if alive.contains(&i) {
+                    let m = self.missed.entry(i).or_insert(0);
+                    *m += 1;
+                    if *m == self.max_missed {
+                        tracing::warn!(
+                            id = i,
+                            tick = now,
+                            "agent misses its commands; no longer waited for"
+                        );
+                    }
+                }
+            }
             return current.into_iter().collect();
         }
         self.late += self
@@ -165,7 +195,7 @@ mod tests {
     #[test]
     fn real_time_holds_a_robot_whose_commands_stop() {
         let alive: BTreeSet<u32> = [0, 1].into();
-        let mut g = CommandGate::new([0, 1], true, 3);
+        let mut g = CommandGate::new([0, 1], true, 3, 3);
         for k in 0..10u64 {
             // Robot 0's agent dies after tick 2; robot 1's keeps sending.
             if k <= 2 {
@@ -183,18 +213,43 @@ mod tests {
 
     #[test]
     fn lockstep_takes_only_this_ticks_command() {
-        let mut g = CommandGate::new([0], false, 3);
+        let alive: BTreeSet<u32> = [0].into();
+        let mut g = CommandGate::new([0], false, 3, 3);
         assert_eq!(g.offer(Some(0), &cmd(0, 4, 0.2), 5), Err(Rejected::Stale));
-        assert!(!g.has(0));
+        assert!(!g.complete(&alive));
         g.offer(Some(0), &cmd(0, 5, 0.2), 5).unwrap();
-        assert!(g.has_all(&[0].into()));
-        assert_eq!(g.take(5, &[0].into()), vec![(0, [0.2, 0.0])]);
-        assert!(g.take(6, &[0].into()).is_empty());
+        assert!(g.complete(&alive));
+        assert_eq!(g.take(5, &alive), vec![(0, [0.2, 0.0])]);
+        assert!(g.take(6, &alive).is_empty());
+    }
+
+    /// A hung agent is waited for `max_missed` ticks, then not until it sends again; a dead one
+    /// (not alive) is not waited for at all.
+    #[test]
+    fn lockstep_stops_waiting_for_a_hung_agent() {
+        let alive: BTreeSet<u32> = [0, 1].into();
+        let mut g = CommandGate::new([0, 1, 2], false, 3, 2);
+        for k in 0..2 {
+            g.offer(Some(0), &cmd(0, k, 0.1), k).unwrap();
+            assert!(!g.complete(&alive), "tick {k}: agent 1 is still waited for");
+            g.take(k, &alive);
+        }
+        g.offer(Some(0), &cmd(0, 2, 0.1), 2).unwrap();
+        assert!(
+            g.complete(&alive),
+            "agent 1 missed 2 ticks: no longer waited for"
+        );
+        g.take(2, &alive);
+        // It sends again: waited for again.
+        g.offer(Some(1), &cmd(1, 3, 0.1), 3).unwrap();
+        g.take(3, &alive);
+        g.offer(Some(0), &cmd(0, 4, 0.1), 4).unwrap();
+        assert!(!g.complete(&alive));
     }
 
     #[test]
     fn rogue_commands_are_counted_by_reason() {
-        let mut g = CommandGate::new([0, 1], true, 3);
+        let mut g = CommandGate::new([0, 1], true, 3, 3);
         assert_eq!(g.offer(Some(0), b"{", 5), Err(Rejected::Malformed));
         assert_eq!(g.offer(Some(1), &cmd(0, 5, 0.2), 5), Err(Rejected::WrongId));
         assert_eq!(g.offer(Some(7), &cmd(7, 5, 0.2), 5), Err(Rejected::WrongId));

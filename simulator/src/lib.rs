@@ -4,6 +4,7 @@
 //! [`World::step`] is pure (`commands -> states`); the Zenoh node that owns time (lockstep or real
 //! time) drives it over the network, and the reference loop drives it in-process.
 
+pub mod clock;
 pub mod commands;
 #[cfg(feature = "net")]
 pub mod node;

@@ -9,6 +9,7 @@
 //! When the run ends is [`RunEnd`]'s choice; a stop (the [`SimOptions::stop`] flag, set by the
 //! binaries on SIGINT/SIGTERM, or a get on `sim/stop`) always ends it with a summary.
 
+use crate::clock::Clock;
 use crate::commands::CommandGate;
 use crate::World;
 use anyhow::anyhow;
@@ -231,10 +232,18 @@ pub async fn run_simulator(
     let started = Instant::now();
     let mut world = World::new(&scenario);
     let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
-    let mut gate = CommandGate::new(ids.iter().copied(), opts.realtime, opts.watchdog_ticks);
-    let mut missed: BTreeMap<u32, u32> = BTreeMap::new();
-    let dt = Duration::from_secs_f64(scenario.dt);
-    let mut next_wall = Instant::now();
+    let mut gate = CommandGate::new(
+        ids.iter().copied(),
+        opts.realtime,
+        opts.watchdog_ticks,
+        opts.max_missed_ticks,
+    );
+    let mut clock = Clock::new(
+        opts.realtime,
+        Duration::from_secs_f64(scenario.dt),
+        opts.cmd_timeout,
+        Instant::now(),
+    );
     // Cheap accessors, not a whole summary, every tick.
     let metrics = |world: &World| MetricsMsg {
         tick: world.tick(),
@@ -275,31 +284,13 @@ pub async fn run_simulator(
 
         // Gather commands: all alive agents' for tick k (lockstep), or whatever came in by the
         // next wall-clock tick (real time).
-        let wait_until = if opts.realtime {
-            next_wall += dt;
-            // Behind the clock by more than a tick (a stall, a suspended process): drop the
-            // missed ticks instead of running them in a burst the agents cannot follow.
-            let now = Instant::now();
-            if next_wall + dt < now {
-                tracing::warn!(tick = k, "real time: behind the wall clock, ticks dropped");
-                next_wall = now + dt;
-            }
-            next_wall
-        } else {
-            Instant::now() + opts.cmd_timeout
-        };
+        let (wait_until, dropped) = clock.deadline(Instant::now());
+        if dropped {
+            tracing::warn!(tick = k, "real time: behind the wall clock, ticks dropped");
+        }
         loop {
-            if !opts.realtime {
-                let expected: BTreeSet<u32> = alive
-                    .lock()
-                    .unwrap()
-                    .intersection(&ids)
-                    .copied()
-                    .filter(|i| missed.get(i).copied().unwrap_or(0) < opts.max_missed_ticks)
-                    .collect();
-                if gate.has_all(&expected) {
-                    break;
-                }
+            if gate.complete(&alive.lock().unwrap()) {
+                break;
             }
             let remaining = wait_until.saturating_duration_since(Instant::now());
             if remaining.is_zero() {
@@ -313,23 +304,6 @@ pub async fn run_simulator(
                 }
                 Ok(Err(_)) => break,
                 Err(_) => break,
-            }
-        }
-        if !opts.realtime {
-            for &i in &ids {
-                if gate.has(i) {
-                    missed.remove(&i);
-                } else if alive.lock().unwrap().contains(&i) {
-                    let m = missed.entry(i).or_insert(0);
-                    *m += 1;
-                    if *m == opts.max_missed_ticks {
-                        tracing::warn!(
-                            id = i,
-                            tick = k,
-                            "agent misses its commands; no longer waited for"
-                        );
-                    }
-                }
             }
         }
         while let Ok(Some(sample)) = events.try_recv() {
