@@ -138,6 +138,30 @@ impl std::fmt::Display for EventKind {
     }
 }
 
+/// Why a run ended; on the wire the snake_case name. A summary without the field (written
+/// before it existed) reads as `all_arrived`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ended {
+    /// Every robot reached its final goal.
+    #[default]
+    AllArrived,
+    /// The scenario's `max_time` came first.
+    MaxTime,
+    /// Stopped: a signal, or a get on `sim/stop`.
+    Stopped,
+}
+
+impl std::fmt::Display for Ended {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Ended::AllArrived => "all_arrived",
+            Ended::MaxTime => "max_time",
+            Ended::Stopped => "stopped",
+        })
+    }
+}
+
 /// `dmpc/{fleet}/agent/{id}/event`: what happened to an agent's goals and plans.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EventMsg {
@@ -240,9 +264,9 @@ pub struct Summary {
     /// tick in the future or too old, or a non-finite input.
     #[serde(default)]
     pub rejected_commands: u64,
-    /// Why the run ended: `all_arrived`, `max_time` or `stopped`.
+    /// Why the run ended (`all_arrived`, `max_time` or `stopped` on the wire).
     #[serde(default)]
-    pub ended: String,
+    pub ended: Ended,
     pub per_agent: Vec<AgentSummary>,
 }
 
@@ -269,7 +293,7 @@ impl Summary {
             "scenario {}  agents {}  mode {}  neighbours {}",
             self.scenario, self.agents, self.mode, self.neighbours
         );
-        if self.ended == "all_arrived" || self.ended.is_empty() {
+        if self.ended == Ended::AllArrived {
             let _ = writeln!(
                 s,
                 "success {}  arrived {}/{}  collisions {}  min_distance {:.3} m  makespan {:.1} s  sum_time {:.1} s  path_ratio {:.3}",
@@ -364,6 +388,9 @@ mod tests {
         );
         let rogue = r#"{"id": 1, "tick": 2, "kind": "self_destruct", "detail": null}"#;
         assert!(serde_json::from_str::<EventMsg>(rogue).is_err());
+        for e in [Ended::AllArrived, Ended::MaxTime, Ended::Stopped] {
+            assert_eq!(serde_json::to_value(e).unwrap(), e.to_string());
+        }
     }
 
     #[test]

@@ -14,7 +14,7 @@ use crate::commands::CommandGate;
 use crate::World;
 use anyhow::anyhow;
 use common::keys::Keys;
-use common::messages::{EventKind, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::messages::{Ended, EventKind, MetricsMsg, PlanMsg, Summary, TickMsg};
 use common::{RunEnd, Scenario};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -371,9 +371,9 @@ pub async fn run_simulator(
         s.watchdog_holds = gate.held;
         s.rejected_commands += gate.rejected_total();
         if !finished(&world) {
-            s.ended = "stopped".into();
+            s.ended = Ended::Stopped;
         } else if opts.until == RunEnd::MaxTime {
-            s.ended = "max_time".into();
+            s.ended = Ended::MaxTime;
         }
         s
     };

@@ -1,6 +1,6 @@
 //! `World`: the robots' true states and everything the summary reports.
 
-use common::messages::{AgentSummary, SolveStats, StateMsg, Summary};
+use common::messages::{AgentSummary, Ended, SolveStats, StateMsg, Summary};
 use common::metrics::percentile;
 use common::model::{dist, step_exact, wrap_angle};
 use common::scenario::Scenario;
@@ -300,13 +300,12 @@ impl World {
             watchdog_holds: 0,
             rejected_commands: self.rejected_commands,
             ended: if self.all_arrived() {
-                "all_arrived"
+                Ended::AllArrived
             } else if self.tick >= self.scenario.max_ticks() {
-                "max_time"
+                Ended::MaxTime
             } else {
-                "stopped"
-            }
-            .into(),
+                Ended::Stopped
+            },
             per_agent,
         }
     }
@@ -369,7 +368,7 @@ mod tests {
         // A cancel makes robot 0 idle: nothing left to do counts as arrived.
         w.set_route(0, &[]);
         assert!(w.all_arrived());
-        assert_eq!(w.summary(0.0, &[], 0, 0, 0).ended, "all_arrived");
+        assert_eq!(w.summary(0.0, &[], 0, 0, 0).ended, Ended::AllArrived);
     }
 
     #[test]

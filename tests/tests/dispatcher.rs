@@ -39,7 +39,7 @@ fn dispatcher_keeps_eight_robots_busy_for_five_minutes_without_violations() {
 
     // The simulator's own account: five minutes, nobody closer than d_safe, goals reached.
     let sum = read_summary(&summary);
-    assert_eq!(sum.ended, "max_time");
+    assert_eq!(sum.ended, common::messages::Ended::MaxTime);
     assert_eq!(sum.ticks, 3000, "{}", sum.table());
     assert_eq!(sum.collisions, 0, "{}", sum.table());
     assert!(sum.min_distance >= 0.2, "{}", sum.table());

@@ -5,7 +5,7 @@
 //! no pair closer than d_safe; SIGINT ends the run with a summary.
 
 use common::keys::Keys;
-use common::messages::{EventMsg, StateMsg};
+use common::messages::{Ended, EventMsg, StateMsg};
 use common::zenoh_args::{open, ZenohArgs};
 use fleet_tests::{
     assert_bad_goals_rejected, read_rrd, read_summary, send_goal, spawn_fleet, tmp, RunningFleet,
@@ -251,7 +251,7 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
         .expect("fleet did not stop on SIGINT");
     assert_eq!(status.code(), Some(0));
     let sum = read_summary(&summary);
-    assert_eq!(sum.ended, "stopped");
+    assert_eq!(sum.ended, Ended::Stopped);
     assert!(sum.success && sum.collisions == 0, "{}", sum.table());
     assert!(sum.min_distance >= D_SAFE);
     let goals: Vec<u32> = sum.per_agent.iter().map(|a| a.goals_reached).collect();
@@ -358,7 +358,7 @@ fn processes_fleet_stops_cleanly_on_sigint() {
         .expect("fleet --processes did not stop on SIGINT");
     assert_eq!(status.code(), Some(0));
     let sum = read_summary(&summary);
-    assert_eq!(sum.ended, "stopped");
+    assert_eq!(sum.ended, Ended::Stopped);
     assert!(sum.ticks > 0 && sum.collisions == 0, "{}", sum.table());
     let deadline = Instant::now() + Duration::from_secs(5);
     while !processes_of(fleet).is_empty() {
@@ -410,7 +410,7 @@ async fn sim_stop_ends_a_run_with_a_summary() {
         .expect("the run did not end after sim/stop");
     assert_eq!(status.code(), Some(0));
     let sum = read_summary(&summary);
-    assert_eq!(sum.ended, "stopped");
+    assert_eq!(sum.ended, Ended::Stopped);
     assert!(
         sum.ticks >= stopped_at && sum.ticks <= stopped_at + 2,
         "stopped at {stopped_at}, ended at {}",
