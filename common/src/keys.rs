@@ -48,6 +48,14 @@ impl Keys {
     pub fn event(&self, id: u32) -> String {
         format!("{}/agent/{id}/event", self.prefix)
     }
+    /// Every agent's goal key (the simulator's catch-all for unknown ids).
+    pub fn goals(&self) -> String {
+        format!("{}/agent/*/goal", self.prefix)
+    }
+    /// Every agent's event key.
+    pub fn events(&self) -> String {
+        format!("{}/agent/*/event", self.prefix)
+    }
     pub fn alive(&self, role: &str, id: &str) -> String {
         format!("{}/alive/{role}/{id}", self.prefix)
     }
@@ -98,6 +106,9 @@ mod tests {
     fn keys_and_parsing() {
         let k = Keys::new("demo");
         assert_eq!(k.plan_at_cycle(3, 12), "dmpc/demo/agent/3/plan?cycle=12");
+        assert_eq!(k.events(), "dmpc/demo/agent/*/event");
+        assert_eq!(k.goals(), "dmpc/demo/agent/*/goal");
+        assert_eq!(k.agent_id_of(&k.event(4)), Some(4));
         assert_eq!(k.agent_id_of("dmpc/demo/agent/17/state"), Some(17));
         assert_eq!(k.agent_id_of("dmpc/other/agent/17/state"), None);
         assert_eq!(cycle_param("x=1;cycle=12"), Some(12));

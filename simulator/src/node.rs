@@ -98,7 +98,7 @@ pub async fn run_simulator(
     let ids: BTreeSet<u32> = scenario.ids().into_iter().collect();
     // Goals for robots that do not exist get an error reply here (agents answer their own).
     let goal_queryable = session
-        .declare_queryable(format!("{}/agent/*/goal", keys.prefix()))
+        .declare_queryable(keys.goals())
         .complete(false)
         .await
         .map_err(z)?;
@@ -182,10 +182,7 @@ pub async fn run_simulator(
         .map_err(z)?;
     let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
     // Accepted goals change what "arrived" means for that robot.
-    let events = session
-        .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
-        .await
-        .map_err(z)?;
+    let events = session.declare_subscriber(keys.events()).await.map_err(z)?;
     let tick_pub = session
         .declare_publisher(keys.sim_tick())
         .encoding(Encoding::APPLICATION_JSON)

@@ -113,7 +113,7 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
     let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
     let events_cb = events.clone();
     let _events = session
-        .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
+        .declare_subscriber(keys.events())
         .callback(move |s| {
             if let Ok(e) = serde_json::from_slice::<EventMsg>(&s.payload().to_bytes()) {
                 events_cb.lock().unwrap().push(e);

@@ -400,7 +400,7 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         .await
         .map_err(z)?;
     let _events = session
-        .declare_subscriber(format!("{}/agent/*/event", keys.prefix()))
+        .declare_subscriber(keys.events())
         .callback(forward(Msg::Event))
         .await
         .map_err(z)?;
