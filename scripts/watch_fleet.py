@@ -21,6 +21,53 @@ import time
 import zenoh
 
 
+def wait_for_agents(session, prefix: str, timeout: float) -> list:
+    """Waits until every agent of the scenario (asked from sim/scenario) holds its liveliness
+    token, and returns the ids still missing after `timeout` seconds.
+
+    In peer mode we see an agent's token only over a direct link to it, and that link carries our
+    subscription too: declaring the observer token (which lets the simulator start) before every
+    agent is seen lost robot 0's first plan, published before gossip had linked us."""
+    deadline = time.monotonic() + timeout
+    ids = None
+    while ids is None and time.monotonic() < deadline:
+        for reply in session.get(f"{prefix}/sim/scenario", timeout=1.0):
+            if reply.ok is not None:
+                try:
+                    ids = [a["id"] for a in json.loads(reply.ok.payload.to_bytes())["agents"]]
+                except (ValueError, KeyError, TypeError):
+                    pass
+        if ids is None:
+            time.sleep(0.1)
+    if ids is None:
+        return ["(no scenario from the simulator)"]
+    alive = set()
+    lock = threading.Lock()
+
+    def on_token(sample):
+        try:
+            i = int(str(sample.key_expr).rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(i)
+            else:
+                alive.discard(i)
+
+    sub = session.liveliness().declare_subscriber(f"{prefix}/alive/agent/*", on_token, history=True)
+    try:
+        while time.monotonic() < deadline:
+            with lock:
+                if alive.issuperset(ids):
+                    return []
+            time.sleep(0.02)
+        with lock:
+            return sorted(set(ids) - alive)
+    finally:
+        sub.undeclare()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--connect", "-e", action="append", default=[], help="endpoint to connect to")
@@ -73,6 +120,9 @@ def main() -> int:
 
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(f"{prefix}/**", on_sample)
+        missing = wait_for_agents(session, prefix, min(args.timeout, 10.0) if args.timeout > 0 else 10.0)
+        if missing:
+            print(f"watch_fleet: agents {missing} are not up; watching without them", file=sys.stderr)
         token = session.liveliness().declare_token(f"{prefix}/alive/observer/py-{os.getpid()}")
         try:
             ended = done.wait(args.timeout if args.timeout > 0 else None)

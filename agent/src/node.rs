@@ -22,6 +22,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::Notify;
 use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
 use zenoh::query::{ConsolidationMode, Query};
 use zenoh::sample::SampleKind;
 use zenoh::Session;
@@ -289,14 +290,20 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         .declare_subscriber(keys.sim_tick())
         .await
         .map_err(|e| anyhow!("tick subscriber: {e}"))?;
+    // Plans and commands are what neighbours, the simulator and every recording rely on: zenoh's
+    // default for puts (`Drop` when a link's queue is full) lost one plan in 283 to a slow Python
+    // observer on 2 cores. `Block` waits instead; a stalled reader slows the fleet, which the
+    // barrier timeouts and the simulator's watchdog already make safe.
     let cmd_pub = session
         .declare_publisher(keys.cmd(id))
         .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
         .await
         .map_err(|e| anyhow!("{e}"))?;
     let plan_pub = session
         .declare_publisher(keys.plan(id))
         .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
         .await
         .map_err(|e| anyhow!("{e}"))?;
     // Declared last: whoever sees our token can rely on everything above.
@@ -599,6 +606,7 @@ async fn put_event(
     if let Err(e) = session
         .put(keys.event(id), serde_json::to_vec(&ev).unwrap_or_default())
         .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
         .await
     {
         tracing::warn!(id, "event {kind}: {e}");

@@ -140,6 +140,33 @@ pub async fn alive_set(
     Ok((sub, set))
 }
 
+/// Waits (at most `timeout`) until every id in `ids` holds an `alive/{role}/{id}` token; returns
+/// the ids still missing. An observer calls this for the agents before it declares its own
+/// observer token: in peer mode a peer sees another's token only over a direct link, and that
+/// link also carries the observer's subscriptions, so once every agent is seen, no plan can be
+/// published where the observer does not hear it (seen without it: an outside subscriber missed
+/// robot 0's first plan, published before gossip had linked the two).
+pub async fn wait_for_alive(
+    session: &zenoh::Session,
+    keys: &crate::keys::Keys,
+    role: &str,
+    ids: &[u32],
+    timeout: std::time::Duration,
+) -> anyhow::Result<Vec<u32>> {
+    let (_sub, alive) = alive_set(session, keys, role).await?;
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let missing: Vec<u32> = {
+            let a = alive.lock().unwrap();
+            ids.iter().copied().filter(|i| !a.contains(i)).collect()
+        };
+        if missing.is_empty() || std::time::Instant::now() >= deadline {
+            return Ok(missing);
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}
+
 /// Logging for every binary: `RUST_LOG` if set, else warnings, to stderr.
 pub fn init_logging() {
     tracing_subscriber::fmt()

@@ -1,6 +1,6 @@
 //! The `fleet` binary as a user runs it: exit statuses, messages, the summary and QP export files.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 fn fleet() -> Command {
@@ -8,9 +8,7 @@ fn fleet() -> Command {
 }
 
 fn scenario(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../scenarios")
-        .join(name)
+    manifest_dir().join("../scenarios").join(name)
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -198,4 +196,10 @@ fn qp_export_is_self_contained() {
         .unwrap();
     assert_eq!(r.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&r.stderr).contains("--agent 9"));
+}
+
+/// This crate's directory, read when the test runs (see `fleet_tests::repo` for why not `env!`).
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
 }

@@ -3,15 +3,10 @@
 
 use common::{CollisionMode, Scenario};
 use fleet::reference::ReferenceLoop;
-use std::path::Path;
+use std::path::PathBuf;
 
 fn shipped(name: &str) -> Scenario {
-    Scenario::load(
-        &Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../scenarios")
-            .join(name),
-    )
-    .unwrap()
+    Scenario::load(&manifest_dir().join("../scenarios").join(name)).unwrap()
 }
 
 fn check(mut s: Scenario, mode: CollisionMode) {
@@ -149,4 +144,10 @@ fn paper_mode_runs_and_fails_to_separate() {
             sum.table()
         );
     }
+}
+
+/// This crate's directory, read when the test runs (see `fleet_tests::repo` for why not `env!`).
+fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
 }

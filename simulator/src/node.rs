@@ -21,6 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::Session;
 
@@ -183,14 +184,17 @@ pub async fn run_simulator(
     let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
     // Accepted goals change what "arrived" means for that robot.
     let events = session.declare_subscriber(keys.events()).await.map_err(z)?;
+    // Ticks, states and the summary must never be dropped (see the agent's plan publisher).
     let tick_pub = session
         .declare_publisher(keys.sim_tick())
         .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
         .await
         .map_err(z)?;
     let metrics_pub = session
         .declare_publisher(keys.sim_metrics())
         .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
         .await
         .map_err(z)?;
     let mut state_pubs = BTreeMap::new();
@@ -200,6 +204,7 @@ pub async fn run_simulator(
             session
                 .declare_publisher(keys.state(i))
                 .encoding(Encoding::APPLICATION_JSON)
+                .congestion_control(CongestionControl::Block)
                 .await
                 .map_err(z)?,
         );
@@ -377,6 +382,7 @@ pub async fn run_simulator(
     session
         .put(keys.sim_summary(), serde_json::to_vec(&summary)?)
         .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
         .await
         .map_err(z)?;
     // Dropping the session right after a put can discard what is still queued (seen: the last

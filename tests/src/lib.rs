@@ -4,9 +4,14 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// The repository root.
+/// The repository root. Read at run time (Cargo sets `CARGO_MANIFEST_DIR` for every test it runs):
+/// the compile-time value names the checkout that *built* the binary, and two clones sharing one
+/// target directory (`scripts/env.sh`) get each other's up-to-date binaries — seen: a fresh clone's
+/// tests looking for scenarios in a checkout that no longer existed.
 pub fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+        .join("..")
 }
 
 /// A workspace binary: they sit next to the test executable's `deps/` directory.

@@ -371,6 +371,7 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
     let keys = Keys::new(&opts.fleet);
     let scenario =
         common::zenoh_args::fetch_scenario(&session, &keys, opts.startup_timeout).await?;
+    let ids = scenario.ids();
     let rec = recording(&opts)?;
     log_static(&rec, &scenario)?;
     let (tx, rx) = mpsc::channel::<Msg>();
@@ -429,6 +430,22 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         });
     }
     drop(tx);
+    // Linked to every agent before we say we are here (see `wait_for_alive`); an agent that
+    // never starts costs at most a few seconds, then we log without it.
+    let missing = common::zenoh_args::wait_for_alive(
+        &session,
+        &keys,
+        "agent",
+        &ids,
+        opts.startup_timeout.min(Duration::from_secs(5)),
+    )
+    .await?;
+    if !missing.is_empty() {
+        tracing::warn!(
+            ?missing,
+            "viewer: these agents are not up; logging without them"
+        );
+    }
     // Declared last: a simulator waiting for observers starts only when we are subscribed.
     let _token = session
         .liveliness()
