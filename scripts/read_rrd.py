@@ -6,7 +6,9 @@
 Prints {"ticks": [...], "robots_per_tick": {tick: n}, "positions": {tick: [[x, y], ...]},
 "min_distance": {tick: d}, "goals": {tick: [[x, y], ...]}, "events": [[tick, text], ...],
 "summary": text or null}: every robot's logged position per tick, the logged minimum pairwise
-distance series, the goal points each time they changed, the agents' events and the run's summary.
+distance series, the goal points each time they changed, the agents' events and the run's summary,
+plus "trails" (each `world/trails/{k}` piece as last logged: one strip per robot) and "views"
+({name: [kind, origin]} of the blueprint the file carries).
 Works on a file whose writer was killed (no footer) as well.
 """
 import json
@@ -22,9 +24,41 @@ def column(table, suffix):
     raise KeyError(f"no column ending in {suffix!r} in {table.column_names}")
 
 
+def trails(cs) -> list:
+    """The path pieces `world/trails/0, 1, ...`, each as last logged (one strip per robot)."""
+    table = cs.reader(index="tick", contents="/world/trails/**").to_arrow_table()
+    pieces = {}
+    for name in table.column_names:
+        if name.endswith(":LineStrips2D:strips"):
+            k = int(name.split(":")[0].rsplit("/", 1)[1])
+            logged = [v for v in table.column(name).to_pylist() if v is not None]
+            if logged:
+                pieces[k] = [[list(map(float, xy)) for xy in strip] for strip in logged[-1]]
+    return [pieces[k] for k in sorted(pieces)]
+
+
+def views(reader) -> dict:
+    """The blueprint's views: {display name: [view kind, space origin]}."""
+    if not reader.blueprints():
+        return {}
+    cs = reader.stream(store=reader.blueprints()[0]).collect()
+    table = cs.reader(index="blueprint", contents="/view/**").to_arrow_table()
+    found = {}
+    for name in table.column_names:
+        entity, _, field = name.partition(":")
+        if not field.startswith("ViewBlueprint:"):
+            continue
+        values = [v[0] for v in table.column(name).to_pylist() if v]
+        if values:
+            found.setdefault(entity, {})[field.split(":")[1]] = values[-1]
+    return {v.get("display_name", e): [v.get("class_identifier"), v.get("space_origin")]
+            for e, v in found.items()}
+
+
 def main() -> int:
     path = sys.argv[1]
-    cs = RrdReader(path).stream().collect()
+    reader = RrdReader(path)
+    cs = reader.stream().collect()
     robots = cs.reader(index="tick", contents="/world/robots").to_arrow_table()
     ticks = column(robots, "tick") if "tick" in robots.column_names else robots.column("tick").to_pylist()
     positions = column(robots, ":Points2D:positions")
@@ -58,6 +92,8 @@ def main() -> int:
     if any(n.endswith(":TextDocument:text") for n in summary.column_names):  # absent if killed
         texts = column(summary, ":TextDocument:text")
         out["summary"] = texts[0][0] if texts and texts[0] else None
+    out["trails"] = trails(cs)
+    out["views"] = views(reader)
     json.dump(out, sys.stdout)
     return 0
 

@@ -12,6 +12,7 @@ pub mod keys;
 pub mod messages;
 pub mod metrics;
 pub mod model;
+pub mod palette;
 pub mod scenario;
 #[cfg(feature = "net")]
 pub mod shutdown;

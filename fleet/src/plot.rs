@@ -8,16 +8,11 @@ use common::Scenario;
 use plotters::prelude::*;
 use std::path::Path;
 
-const COLORS: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(23, 190, 207),
-];
+/// A robot's (or a series') colour: the fleet's one palette.
+fn color(k: u32) -> RGBColor {
+    let [r, g, b] = common::palette::robot_rgb(k);
+    RGBColor(r, g, b)
+}
 
 /// Draws `trajectory` (poses per tick, robots in id order) of `scenario` into `path`.
 pub fn plot_run(
@@ -47,7 +42,7 @@ pub fn plot_run(
         .draw()
         .map_err(|x| e(&x))?;
     for (i, agent) in scenario.agents.iter().enumerate() {
-        let c = COLORS[agent.id as usize % COLORS.len()];
+        let c = color(agent.id);
         let line: Vec<(f64, f64)> = trajectory
             .iter()
             .filter_map(|poses| poses.get(i))
@@ -191,7 +186,7 @@ pub fn plot_bench(path: &Path, rows: &[crate::bench::SuiteRow]) -> anyhow::Resul
             .draw()
             .map_err(|x| e(&x))?;
         for (k, (label, pts)) in lines.iter().enumerate() {
-            let c = COLORS[k % COLORS.len()];
+            let c = color(k as u32);
             let dashed = label.ends_with("orca");
             let data: Vec<(f64, f64)> = pts
                 .iter()

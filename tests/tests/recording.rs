@@ -50,6 +50,43 @@ fn recorded_intersection_reads_back_in_python() {
             );
         }
     }
+    // The paths so far: the trail pieces, joined, are every robot's logged position at every
+    // tick, in order (each piece after the first starts where the previous one ended).
+    let pieces = r["trails"].as_array().unwrap();
+    assert!(!pieces.is_empty(), "no trail pieces in the file");
+    for robot in 0..4 {
+        let mut path: Vec<(f64, f64)> = Vec::new();
+        for (k, piece) in pieces.iter().enumerate() {
+            let strip = piece[robot].as_array().unwrap();
+            let skip = usize::from(k > 0);
+            path.extend(
+                strip[skip..]
+                    .iter()
+                    .map(|p| (p[0].as_f64().unwrap(), p[1].as_f64().unwrap())),
+            );
+        }
+        assert_eq!(path.len() as u64, sum.ticks + 1, "robot {robot}'s trail");
+        for (k, (x, y)) in path.iter().enumerate() {
+            let l = &r["positions"][k.to_string()][robot];
+            assert!(
+                (x - l[0].as_f64().unwrap()).abs() < 1e-6
+                    && (y - l[1].as_f64().unwrap()).abs() < 1e-6,
+                "robot {robot}'s trail at tick {k}"
+            );
+        }
+    }
+    // The file opens as laid out by its blueprint: the world large, the distances in one plot.
+    let views = &r["views"];
+    assert_eq!(
+        views["fleet"],
+        serde_json::json!(["2D", "/world"]),
+        "{views}"
+    );
+    assert_eq!(
+        views["minimum distance and d_safe"][0], "TimeSeries",
+        "{views}"
+    );
+    assert_eq!(views["events"][0], "TextLog", "{views}");
     let series: Vec<f64> = (0..=sum.ticks)
         .map(|k| {
             r["min_distance"][k.to_string()]

@@ -2,28 +2,30 @@
 //! session file, a running Rerun viewer, or both. Only this crate knows Rerun.
 //!
 //! Entities (timelines `tick` and `sim_time`):
-//! * `world/arena` (static): the arena's outline; `world/goals`: every robot's route, logged at
-//!   tick 0 and again whenever an operator's goal is accepted or a route cancelled.
+//! * `world/arena` (static): the arena's outline; `world/goals`: every robot's route as points in
+//!   its colour (`world/routes`: a line through a multi-point route's waypoints), logged at tick 0
+//!   and again whenever an operator's goal is accepted or a route cancelled.
 //! * `events`: the agents' events (`r3 goal_accepted {...}`) as a text log, warnings for
 //!   rejected goals and fallbacks.
 //! * `world/robots`: one point per robot (position, footprint radius, label `r{id}`, colour by id);
-//!   `world/robots/heading`: arrows along each heading.
+//!   `world/robots/heading`: arrows along each heading; `world/trails/{k}`: each robot's path so
+//!   far, cut into pieces of 20 ticks (see [`Trails`]).
 //! * `world/plans`: every robot's planned trajectory (one line strip per robot, its colour).
 //! * `world/constraints`: a segment from each robot to each neighbour whose collision constraint
 //!   is active in its plan.
 //! * `metrics/min_distance` with `metrics/d_safe` (the threshold line); `metrics/distance_to_goal`,
-//!   `metrics/solve_us`, `metrics/barrier_wait_us`: one series per robot (in id order).
-//!
-//! A tick's plans are logged together, when the next tick arrives: a handful of log calls per
-//! tick instead of a few per robot, which is what keeps 64 robots cheap.
+//!   `metrics/solve_us`, `metrics/barrier_wait_us`: one series per robot, named `r{id}`.
 //! * `summary` (static text) at the end of the run.
 //!
-//! Zenoh callbacks only forward payloads into a channel; one dedicated thread does all the
-//! logging, since Rerun's time cursor is per thread.
+//! The recording carries a blueprint ([`blueprint`]): it opens with the world large and the
+//! plots beside it, not as Rerun's even grid of every entity.
+//!
+//! Zenoh callbacks only forward payloads into a channel; one dedicated thread ([`Logger`], one
+//! method per message) does all the logging, since Rerun's time cursor is per thread.
 
 use anyhow::{anyhow, Context};
 use common::keys::Keys;
-use common::messages::{EventKind, EventMsg, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::messages::{EventKind, EventMsg, MetricsMsg, PlanMsg, StateMsg, Summary, TickMsg};
 use common::Scenario;
 use rerun::RecordingStream;
 use std::collections::BTreeMap;
@@ -69,7 +71,7 @@ enum Msg {
 
 /// Builds the recording stream for the requested sinks.
 pub fn recording(opts: &ViewerOptions) -> anyhow::Result<RecordingStream> {
-    let builder = rerun::RecordingStreamBuilder::new("dmpc_fleet");
+    let builder = rerun::RecordingStreamBuilder::new("dmpc_fleet").with_blueprint(blueprint());
     let rec = match (&opts.save, &opts.connect) {
         (Some(path), None) => builder
             .save(path)
@@ -93,68 +95,85 @@ pub fn recording(opts: &ViewerOptions) -> anyhow::Result<RecordingStream> {
 }
 
 fn color(id: u32) -> rerun::Color {
-    const PALETTE: [[u8; 3]; 8] = [
-        [31, 119, 180],
-        [255, 127, 14],
-        [44, 160, 44],
-        [214, 39, 40],
-        [148, 103, 189],
-        [140, 86, 75],
-        [227, 119, 194],
-        [23, 190, 207],
-    ];
-    let [r, g, b] = PALETTE[id as usize % PALETTE.len()];
+    let [r, g, b] = common::palette::robot_rgb(id);
     rerun::Color::from_rgb(r, g, b)
 }
 
-/// The static part: arena, goals, series styles.
-fn log_static(rec: &RecordingStream, s: &Scenario) -> anyhow::Result<()> {
-    let (a, b) = (s.arena.min, s.arena.max);
-    let outline = vec![
-        [a[0] as f32, a[1] as f32],
-        [b[0] as f32, a[1] as f32],
-        [b[0] as f32, b[1] as f32],
-        [a[0] as f32, b[1] as f32],
-        [a[0] as f32, a[1] as f32],
-    ];
-    rec.log_static("world/arena", &rerun::LineStrips2D::new([outline]))?;
-    rec.log_static(
-        "metrics/min_distance",
-        &rerun::SeriesLines::new().with_names(["min pairwise distance"]),
-    )?;
-    rec.log_static(
-        "metrics/d_safe",
-        &rerun::SeriesLines::new()
-            .with_names(["d_safe"])
-            .with_colors([rerun::Color::from_rgb(220, 30, 30)]),
-    )?;
-    Ok(())
+/// How the recording opens: the world large on the left (robots, headings, paths so far, plans,
+/// active constraints, goals); on the right the minimum distance with its d_safe line in one plot
+/// (as in the paper's figure), the distance to goal per robot, solve times, and the events as a
+/// log. Without it the viewer lays every entity out as an even grid, the world one tile of nine.
+pub fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::components::PanelState;
+    use rerun::blueprint::{
+        Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial2DView, TextLogView,
+        TimePanel, TimeSeriesView, Vertical,
+    };
+    let plots = Vertical::new([
+        TimeSeriesView::new("minimum distance and d_safe")
+            .with_contents(["/metrics/min_distance", "/metrics/d_safe"])
+            .into(),
+        TimeSeriesView::new("distance to goal")
+            .with_origin("/metrics/distance_to_goal")
+            .into(),
+        TimeSeriesView::new("solve time (µs)")
+            .with_origin("/metrics/solve_us")
+            .into(),
+        TextLogView::new("events").with_origin("/events").into(),
+    ])
+    .with_row_shares([1.0, 1.0, 0.7, 1.0]);
+    Blueprint::new(
+        Horizontal::new([
+            Spatial2DView::new("fleet").with_origin("/world").into(),
+            plots.into(),
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
+    .with_auto_views(false)
+    .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+    .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+    .with_time_panel(TimePanel::new().with_timeline("tick"))
 }
 
-/// Every robot's route as points (`world/goals`), at the current time.
-fn log_goals(rec: &RecordingStream, routes: &BTreeMap<u32, Vec<[f64; 2]>>) -> anyhow::Result<()> {
-    let mut goals = Vec::new();
-    let mut labels = Vec::new();
-    let mut colors = Vec::new();
-    for (&id, route) in routes {
-        for (k, w) in route.iter().enumerate() {
-            goals.push([w[0] as f32, w[1] as f32]);
-            labels.push(if route.len() > 1 {
-                format!("goal r{id} #{k}")
-            } else {
-                format!("goal r{id}")
-            });
-            colors.push(color(id));
+/// Ticks per `world/trails/{k}` entity (see [`Trails`]).
+const TRAIL_CHUNK: u64 = 20;
+
+/// Every robot's path so far. The viewer shows each entity's latest value, so the path is cut
+/// into one entity per `TRAIL_CHUNK` ticks, each logged again as its chunk grows: at any time in
+/// the viewer the chunks together draw the whole path, while a tick logs only its chunk's points
+/// (the whole path every tick would make the file grow with the square of the run's length).
+#[derive(Default)]
+struct Trails {
+    chunk: u64,
+    points: BTreeMap<u32, Vec<[f32; 2]>>,
+}
+
+impl Trails {
+    fn log(&mut self, rec: &RecordingStream, tick: u64, states: &[StateMsg]) -> anyhow::Result<()> {
+        let chunk = tick / TRAIL_CHUNK;
+        if chunk != self.chunk {
+            // The new chunk starts where the last one ended, so that the pieces join.
+            self.chunk = chunk;
+            for p in self.points.values_mut() {
+                let last = p.last().copied();
+                p.clear();
+                p.extend(last);
+            }
         }
+        for s in states {
+            self.points
+                .entry(s.id)
+                .or_default()
+                .push([s.pose[0] as f32, s.pose[1] as f32]);
+        }
+        rec.log(
+            format!("world/trails/{chunk}"),
+            &rerun::LineStrips2D::new(self.points.values().cloned())
+                .with_colors(self.points.keys().map(|&id| color(id)))
+                .with_radii([0.008]),
+        )?;
+        Ok(())
     }
-    rec.log(
-        "world/goals",
-        &rerun::Points2D::new(goals)
-            .with_labels(labels)
-            .with_colors(colors)
-            .with_radii([0.04]),
-    )?;
-    Ok(())
 }
 
 /// The plans of one tick, logged together.
@@ -165,205 +184,339 @@ struct PlanBatch {
     plans: BTreeMap<u32, PlanMsg>,
 }
 
-/// The logging thread: owns the recording stream and the time cursor.
-fn log_loop(rec: RecordingStream, scenario: Scenario, rx: mpsc::Receiver<Msg>) -> ViewerReport {
-    let mut report = ViewerReport::default();
-    let mut positions: BTreeMap<u32, [f64; 2]> = BTreeMap::new();
-    let ids = scenario.ids();
-    let mut routes: BTreeMap<u32, Vec<[f64; 2]>> = scenario
-        .agents
-        .iter()
-        .map(|a| (a.id, a.route.clone()))
-        .collect();
-    let set_time = |tick: u64, t: f64| {
-        rec.set_time_sequence("tick", tick as i64);
-        rec.set_duration_secs("sim_time", t);
-    };
-    set_time(0, 0.0);
-    if let Err(e) = log_goals(&rec, &routes) {
-        tracing::warn!("viewer: goals: {e:#}");
+/// The logging thread's state: the recording, and what a message needs from earlier ones. One
+/// method per message kind.
+struct Logger {
+    rec: RecordingStream,
+    scenario: Scenario,
+    ids: Vec<u32>,
+    /// Latest position per robot (the constraint segments start and end there).
+    positions: BTreeMap<u32, [f64; 2]>,
+    /// Every robot's current route (operators' goals replace them).
+    routes: BTreeMap<u32, Vec<[f64; 2]>>,
+    trails: Trails,
+    batch: PlanBatch,
+    report: ViewerReport,
+}
+
+impl Logger {
+    /// Logs the static part (arena, series names and colours); no time needed, so this may run
+    /// on any thread.
+    fn new(rec: RecordingStream, scenario: Scenario) -> anyhow::Result<Self> {
+        let routes = scenario
+            .agents
+            .iter()
+            .map(|a| (a.id, a.route.clone()))
+            .collect();
+        let logger = Logger {
+            rec,
+            ids: scenario.ids(),
+            scenario,
+            positions: BTreeMap::new(),
+            routes,
+            trails: Trails::default(),
+            batch: PlanBatch::default(),
+            report: ViewerReport::default(),
+        };
+        logger.log_static()?;
+        Ok(logger)
     }
-    let mut batch = PlanBatch::default();
-    let flush =
-        |batch: &mut PlanBatch, positions: &BTreeMap<u32, [f64; 2]>| -> anyhow::Result<()> {
-            if batch.plans.is_empty() {
-                return Ok(());
+
+    fn set_time(&self, tick: u64, t: f64) {
+        self.rec.set_time_sequence("tick", tick as i64);
+        self.rec.set_duration_secs("sim_time", t);
+    }
+
+    /// Handles one message; `true` when the recording is complete.
+    fn handle(&mut self, msg: Msg) -> anyhow::Result<bool> {
+        match msg {
+            Msg::Tick(b) => self.on_tick(serde_json::from_slice(&b)?)?,
+            Msg::Plan(b) => self.on_plan(serde_json::from_slice(&b)?)?,
+            Msg::Metrics(b) => self.on_metrics(serde_json::from_slice(&b)?)?,
+            Msg::Event(b) => self.on_event(serde_json::from_slice(&b)?)?,
+            Msg::Summary(b) => {
+                self.on_summary(serde_json::from_slice(&b)?)?;
+                return Ok(true);
             }
-            set_time(batch.tick, batch.t);
-            let (mut strips, mut colors, mut segments, mut seg_colors) =
-                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            for p in batch.plans.values() {
-                strips.push(
-                    p.poses
+            Msg::Stop => return Ok(true),
+        }
+        Ok(false)
+    }
+
+    /// The arena, and names and colours of the series: one per robot, named `r{id}`.
+    fn log_static(&self) -> anyhow::Result<()> {
+        let (a, b) = (self.scenario.arena.min, self.scenario.arena.max);
+        let outline = vec![
+            [a[0] as f32, a[1] as f32],
+            [b[0] as f32, a[1] as f32],
+            [b[0] as f32, b[1] as f32],
+            [a[0] as f32, b[1] as f32],
+            [a[0] as f32, a[1] as f32],
+        ];
+        let rec = &self.rec;
+        rec.log_static(
+            "world/arena",
+            &rerun::LineStrips2D::new([outline])
+                .with_colors([rerun::Color::from_rgb(128, 128, 128)]),
+        )?;
+        rec.log_static(
+            "metrics/min_distance",
+            &rerun::SeriesLines::new().with_names(["min pairwise distance"]),
+        )?;
+        rec.log_static(
+            "metrics/d_safe",
+            &rerun::SeriesLines::new()
+                .with_names(["d_safe"])
+                .with_colors([rerun::Color::from_rgb(220, 30, 30)]),
+        )?;
+        let names: Vec<String> = self.ids.iter().map(|i| format!("r{i}")).collect();
+        let colors: Vec<rerun::Color> = self.ids.iter().map(|&i| color(i)).collect();
+        for series in [
+            "metrics/distance_to_goal",
+            "metrics/solve_us",
+            "metrics/barrier_wait_us",
+        ] {
+            rec.log_static(
+                series,
+                &rerun::SeriesLines::new()
+                    .with_names(names.clone())
+                    .with_colors(colors.clone()),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Every robot's route (`world/goals`, in its colour, no labels: a goal label sat on top of
+    /// its robot's once it arrived), with a line through the waypoints of multi-point routes.
+    fn log_goals(&self) -> anyhow::Result<()> {
+        let (mut goals, mut colors) = (Vec::new(), Vec::new());
+        let (mut lines, mut line_colors) = (Vec::new(), Vec::new());
+        for (&id, route) in &self.routes {
+            goals.extend(route.iter().map(|w| [w[0] as f32, w[1] as f32]));
+            colors.extend(route.iter().map(|_| color(id)));
+            if route.len() > 1 {
+                lines.push(
+                    route
                         .iter()
-                        .map(|q| [q[0] as f32, q[1] as f32])
+                        .map(|w| [w[0] as f32, w[1] as f32])
                         .collect::<Vec<_>>(),
                 );
-                colors.push(color(p.id));
-                for j in &p.active {
-                    if let (Some(a), Some(b)) = (positions.get(&p.id), positions.get(j)) {
-                        segments.push(vec![[a[0] as f32, a[1] as f32], [b[0] as f32, b[1] as f32]]);
-                        seg_colors.push(color(p.id));
-                    }
+                line_colors.push(color(id));
+            }
+        }
+        self.rec.log(
+            "world/goals",
+            &rerun::Points2D::new(goals)
+                .with_colors(colors)
+                .with_radii([0.04]),
+        )?;
+        self.rec.log(
+            "world/routes",
+            &rerun::LineStrips2D::new(lines)
+                .with_colors(line_colors)
+                .with_radii([0.004]),
+        )?;
+        Ok(())
+    }
+
+    fn on_tick(&mut self, tick: TickMsg) -> anyhow::Result<()> {
+        tracing::debug!(tick = tick.tick, done = tick.done, "tick");
+        if tick.tick > self.batch.tick {
+            self.flush_plans()?;
+        }
+        self.set_time(tick.tick, tick.t);
+        let pts: Vec<[f32; 2]> = tick
+            .states
+            .iter()
+            .map(|s| [s.pose[0] as f32, s.pose[1] as f32])
+            .collect();
+        let dirs: Vec<[f32; 2]> = tick
+            .states
+            .iter()
+            .map(|s| [0.15 * s.pose[2].cos() as f32, 0.15 * s.pose[2].sin() as f32])
+            .collect();
+        let labels: Vec<String> = tick.states.iter().map(|s| format!("r{}", s.id)).collect();
+        let colors: Vec<rerun::Color> = tick.states.iter().map(|s| color(s.id)).collect();
+        self.rec.log(
+            "world/robots",
+            &rerun::Points2D::new(pts.clone())
+                .with_radii([self.scenario.robot_radius as f32])
+                .with_labels(labels)
+                .with_colors(colors.clone()),
+        )?;
+        self.rec.log(
+            "world/robots/heading",
+            &rerun::Arrows2D::from_vectors(dirs)
+                .with_origins(pts)
+                .with_colors(colors),
+        )?;
+        self.trails.log(&self.rec, tick.tick, &tick.states)?;
+        for s in &tick.states {
+            self.positions.insert(s.id, [s.pose[0], s.pose[1]]);
+        }
+        let to_goal: Vec<f64> = self
+            .ids
+            .iter()
+            .map(|i| {
+                match (
+                    self.positions.get(i),
+                    self.routes.get(i).and_then(|r| r.last()),
+                ) {
+                    (Some(p), Some(g)) => (p[0] - g[0]).hypot(p[1] - g[1]),
+                    _ => f64::NAN,
+                }
+            })
+            .collect();
+        self.rec
+            .log("metrics/distance_to_goal", &rerun::Scalars::new(to_goal))?;
+        if !tick.done {
+            self.report.ticks += 1;
+        }
+        Ok(())
+    }
+
+    fn on_plan(&mut self, p: PlanMsg) -> anyhow::Result<()> {
+        if p.tick != self.batch.tick {
+            self.flush_plans()?;
+            self.batch.tick = p.tick;
+            self.batch.t = p.tick as f64 * p.dt;
+        }
+        self.batch.plans.insert(p.id, p);
+        self.report.plans += 1;
+        Ok(())
+    }
+
+    /// Logs the batched plans of one tick: a handful of log calls per tick instead of a few per
+    /// robot, which is what keeps 64 robots cheap.
+    fn flush_plans(&mut self) -> anyhow::Result<()> {
+        if self.batch.plans.is_empty() {
+            return Ok(());
+        }
+        self.set_time(self.batch.tick, self.batch.t);
+        let (mut strips, mut colors, mut segments, mut seg_colors) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for p in self.batch.plans.values() {
+            strips.push(
+                p.poses
+                    .iter()
+                    .map(|q| [q[0] as f32, q[1] as f32])
+                    .collect::<Vec<_>>(),
+            );
+            colors.push(color(p.id));
+            for j in &p.active {
+                if let (Some(a), Some(b)) = (self.positions.get(&p.id), self.positions.get(j)) {
+                    segments.push(vec![[a[0] as f32, a[1] as f32], [b[0] as f32, b[1] as f32]]);
+                    seg_colors.push(color(p.id));
                 }
             }
-            rec.log(
-                "world/plans",
-                &rerun::LineStrips2D::new(strips).with_colors(colors),
-            )?;
-            rec.log(
-                "world/constraints",
-                &rerun::LineStrips2D::new(segments).with_colors(seg_colors),
-            )?;
-            let per_robot = |f: &dyn Fn(&PlanMsg) -> f64| {
-                ids.iter()
-                    .map(|i| batch.plans.get(i).map_or(f64::NAN, f))
-                    .collect::<Vec<f64>>()
-            };
-            rec.log(
-                "metrics/solve_us",
-                &rerun::Scalars::new(per_robot(&|p| p.solve_us as f64)),
-            )?;
-            rec.log(
-                "metrics/barrier_wait_us",
-                &rerun::Scalars::new(per_robot(&|p| p.barrier_wait_us as f64)),
-            )?;
-            batch.plans.clear();
-            Ok(())
+        }
+        self.rec.log(
+            "world/plans",
+            &rerun::LineStrips2D::new(strips).with_colors(colors),
+        )?;
+        self.rec.log(
+            "world/constraints",
+            &rerun::LineStrips2D::new(segments).with_colors(seg_colors),
+        )?;
+        let per_robot = |f: &dyn Fn(&PlanMsg) -> f64| {
+            self.ids
+                .iter()
+                .map(|i| self.batch.plans.get(i).map_or(f64::NAN, f))
+                .collect::<Vec<f64>>()
         };
-    while let Ok(msg) = rx.recv() {
-        let result: anyhow::Result<bool> = (|| {
-            match msg {
-                Msg::Tick(b) => {
-                    let tick: TickMsg = serde_json::from_slice(&b)?;
-                    tracing::debug!(tick = tick.tick, done = tick.done, "tick");
-                    if tick.tick > batch.tick {
-                        flush(&mut batch, &positions)?;
-                    }
-                    set_time(tick.tick, tick.t);
-                    let pts: Vec<[f32; 2]> = tick
-                        .states
-                        .iter()
-                        .map(|s| [s.pose[0] as f32, s.pose[1] as f32])
-                        .collect();
-                    let dirs: Vec<[f32; 2]> = tick
-                        .states
-                        .iter()
-                        .map(|s| [0.15 * s.pose[2].cos() as f32, 0.15 * s.pose[2].sin() as f32])
-                        .collect();
-                    let labels: Vec<String> =
-                        tick.states.iter().map(|s| format!("r{}", s.id)).collect();
-                    let colors: Vec<rerun::Color> =
-                        tick.states.iter().map(|s| color(s.id)).collect();
-                    rec.log(
-                        "world/robots",
-                        &rerun::Points2D::new(pts.clone())
-                            .with_radii([scenario.robot_radius as f32])
-                            .with_labels(labels)
-                            .with_colors(colors.clone()),
-                    )?;
-                    rec.log(
-                        "world/robots/heading",
-                        &rerun::Arrows2D::from_vectors(dirs)
-                            .with_origins(pts)
-                            .with_colors(colors),
-                    )?;
-                    for s in &tick.states {
-                        positions.insert(s.id, [s.pose[0], s.pose[1]]);
-                    }
-                    let to_goal: Vec<f64> = ids
-                        .iter()
-                        .map(
-                            |i| match (positions.get(i), routes.get(i).and_then(|r| r.last())) {
-                                (Some(p), Some(g)) => (p[0] - g[0]).hypot(p[1] - g[1]),
-                                _ => f64::NAN,
-                            },
-                        )
-                        .collect();
-                    rec.log("metrics/distance_to_goal", &rerun::Scalars::new(to_goal))?;
-                    if !tick.done {
-                        report.ticks += 1;
-                    }
-                }
-                Msg::Plan(b) => {
-                    let p: PlanMsg = serde_json::from_slice(&b)?;
-                    if p.tick != batch.tick {
-                        flush(&mut batch, &positions)?;
-                        batch.tick = p.tick;
-                        batch.t = p.tick as f64 * p.dt;
-                    }
-                    batch.plans.insert(p.id, p);
-                    report.plans += 1;
-                }
-                Msg::Metrics(b) => {
-                    let m: MetricsMsg = serde_json::from_slice(&b)?;
-                    set_time(m.tick, m.t);
-                    rec.log(
-                        "metrics/min_distance",
-                        &rerun::Scalars::single(m.min_distance),
-                    )?;
-                    rec.log("metrics/d_safe", &rerun::Scalars::single(m.d_safe))?;
-                }
-                Msg::Event(b) => {
-                    let ev: EventMsg = serde_json::from_slice(&b)?;
-                    if !ids.contains(&ev.id) {
-                        anyhow::bail!("event from unknown robot {}", ev.id);
-                    }
-                    set_time(ev.tick, ev.tick as f64 * scenario.dt);
-                    // Several events can share a tick; a timeline of their own keeps each one a
-                    // row of its own when the recording is read back as a table.
-                    report.events += 1;
-                    rec.set_time_sequence("event", report.events as i64);
-                    let level = match ev.kind {
-                        EventKind::GoalRejected | EventKind::Fallback => rerun::TextLogLevel::WARN,
-                        _ => rerun::TextLogLevel::INFO,
-                    };
-                    rec.log(
-                        "events",
-                        &rerun::TextLog::new(format!("r{} {} {}", ev.id, ev.kind, ev.detail))
-                            .with_level(level),
-                    )?;
-                    rec.disable_timeline("event");
-                    let new_route = match ev.kind {
-                        EventKind::GoalAccepted => {
-                            Some(serde_json::from_value(ev.detail["waypoints"].clone())?)
-                        }
-                        EventKind::Cancelled => Some(vec![]),
-                        _ => None,
-                    };
-                    if let Some(r) = new_route {
-                        routes.insert(ev.id, r);
-                        log_goals(&rec, &routes)?;
-                    }
-                }
-                Msg::Stop => return Ok(true),
-                Msg::Summary(b) => {
-                    let s: Summary = serde_json::from_slice(&b)?;
-                    tracing::debug!(ticks = s.ticks, "summary");
-                    rec.log_static("summary", &rerun::TextDocument::new(s.table()))?;
-                    report.summary = Some(s);
-                    return Ok(true);
-                }
+        self.rec.log(
+            "metrics/solve_us",
+            &rerun::Scalars::new(per_robot(&|p| p.solve_us as f64)),
+        )?;
+        self.rec.log(
+            "metrics/barrier_wait_us",
+            &rerun::Scalars::new(per_robot(&|p| p.barrier_wait_us as f64)),
+        )?;
+        self.batch.plans.clear();
+        Ok(())
+    }
+
+    fn on_metrics(&mut self, m: MetricsMsg) -> anyhow::Result<()> {
+        self.set_time(m.tick, m.t);
+        self.rec.log(
+            "metrics/min_distance",
+            &rerun::Scalars::single(m.min_distance),
+        )?;
+        self.rec
+            .log("metrics/d_safe", &rerun::Scalars::single(m.d_safe))?;
+        Ok(())
+    }
+
+    fn on_event(&mut self, ev: EventMsg) -> anyhow::Result<()> {
+        if !self.ids.contains(&ev.id) {
+            anyhow::bail!("event from unknown robot {}", ev.id);
+        }
+        self.set_time(ev.tick, ev.tick as f64 * self.scenario.dt);
+        // Several events can share a tick; a timeline of their own keeps each one a row of its
+        // own when the recording is read back as a table.
+        self.report.events += 1;
+        self.rec
+            .set_time_sequence("event", self.report.events as i64);
+        let level = match ev.kind {
+            EventKind::GoalRejected | EventKind::Fallback => rerun::TextLogLevel::WARN,
+            _ => rerun::TextLogLevel::INFO,
+        };
+        self.rec.log(
+            "events",
+            &rerun::TextLog::new(format!("r{} {} {}", ev.id, ev.kind, ev.detail)).with_level(level),
+        )?;
+        self.rec.disable_timeline("event");
+        let new_route = match ev.kind {
+            EventKind::GoalAccepted => {
+                Some(serde_json::from_value(ev.detail["waypoints"].clone())?)
             }
-            Ok(false)
-        })();
-        match result {
+            EventKind::Cancelled => Some(vec![]),
+            _ => None,
+        };
+        if let Some(r) = new_route {
+            self.routes.insert(ev.id, r);
+            self.log_goals()?;
+        }
+        Ok(())
+    }
+
+    fn on_summary(&mut self, s: Summary) -> anyhow::Result<()> {
+        tracing::debug!(ticks = s.ticks, "summary");
+        self.rec
+            .log_static("summary", &rerun::TextDocument::new(s.table()))?;
+        self.report.summary = Some(s);
+        Ok(())
+    }
+
+    /// Logs the last plans, flushes, and closes the file (its footer is written on drop).
+    fn finish(mut self) -> ViewerReport {
+        if let Err(e) = self.flush_plans() {
+            tracing::warn!("viewer: last plans: {e:#}");
+        }
+        if let Err(e) = self.rec.flush_blocking() {
+            tracing::warn!("viewer: flush: {e}");
+        }
+        self.report
+    }
+}
+
+/// The logging thread: owns the recording stream and its time cursor (which is per thread).
+fn log_loop(mut logger: Logger, rx: mpsc::Receiver<Msg>) -> ViewerReport {
+    logger.set_time(0, 0.0);
+    if let Err(e) = logger.log_goals() {
+        tracing::warn!("viewer: goals: {e:#}");
+    }
+    while let Ok(msg) = rx.recv() {
+        match logger.handle(msg) {
             Ok(true) => break,
             Ok(false) => {}
             Err(e) => {
-                report.malformed += 1;
+                logger.report.malformed += 1;
                 tracing::warn!("viewer: skipped a message: {e:#}");
             }
         }
     }
-    if let Err(e) = flush(&mut batch, &positions) {
-        tracing::warn!("viewer: last plans: {e:#}");
-    }
-    if let Err(e) = rec.flush_blocking() {
-        tracing::warn!("viewer: flush: {e}");
-    }
-    drop(rec); // writes the file's footer
-    report
+    logger.finish()
 }
 
 /// Logs one run: from the scenario (served by the simulator) to the summary.
@@ -372,12 +525,11 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
     let scenario =
         common::zenoh_args::fetch_scenario(&session, &keys, opts.startup_timeout).await?;
     let ids = scenario.ids();
-    let rec = recording(&opts)?;
-    log_static(&rec, &scenario)?;
+    let logger = Logger::new(recording(&opts)?, scenario)?;
     let (tx, rx) = mpsc::channel::<Msg>();
     let logger = std::thread::Builder::new()
         .name("rerun-logger".into())
-        .spawn(move || log_loop(rec, scenario, rx))?;
+        .spawn(move || log_loop(logger, rx))?;
     let z = |e: zenoh::Error| anyhow!("{e}");
     let forward = |make: fn(Vec<u8>) -> Msg| {
         let tx = tx.clone();
