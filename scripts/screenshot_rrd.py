@@ -11,7 +11,9 @@ with the software Vulkan driver here, and the web viewer's WebGPU path crashes, 
 web viewer with `renderer=webgl` on SwiftShader.
 """
 import argparse
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -66,9 +68,12 @@ def main() -> int:
         return 2
     server = subprocess.Popen(
         [rerun, "--web-viewer", "--web-viewer-port", str(web), "--port", str(grpc), args.rrd],
-        env={**__import__("os").environ, "RERUN_ANALYTICS": "off"},
+        env={**os.environ, "RERUN_ANALYTICS": "off"},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        # `rerun` may be a wrapper that starts the real server as its child: a group of its own
+        # lets us stop both (terminating the wrapper alone left the servers running).
+        start_new_session=True,
     )
     try:
         if not (wait_for_port(web, 30) and wait_for_port(grpc, 30)):
@@ -103,11 +108,11 @@ def main() -> int:
         print(f"screenshot_rrd: wrote {args.out} ({url})")
         return 0
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         try:
             server.wait(timeout=5)
         except subprocess.TimeoutExpired:
-            server.kill()
+            os.killpg(server.pid, signal.SIGKILL)
 
 
 if __name__ == "__main__":

@@ -38,6 +38,19 @@ pub fn select(
     }
 }
 
+/// The cycle of neighbour `j`'s plan that agent `me` uses at tick `k`, given the sequence
+/// `order` (the alive agents, sorted): a neighbour before us in the order has solved this cycle
+/// already (`Some(k)`), one after us (or not in the order) is known by its previous cycle's plan
+/// (`k − 1`, none at tick 0). The one rule of sequential DMPC that the reference loop and the
+/// Zenoh node both apply, which keeps distributed runs equal to the reference bit for bit.
+pub fn wanted_cycle(me: u32, j: u32, order: &[u32], k: u64) -> Option<u64> {
+    if j < me && order.contains(&j) {
+        Some(k)
+    } else {
+        k.checked_sub(1)
+    }
+}
+
 /// What a controller is told about neighbour `id` at `tick`: its prediction ([`predict`]) and
 /// whether it is on its way somewhere. The one rule both the reference loop and the Zenoh node
 /// use, so that they give the controller the same observation.

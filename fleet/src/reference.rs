@@ -14,8 +14,8 @@ use std::time::Instant;
 pub struct ReferenceLoop {
     pub world: World,
     pub controllers: Vec<Controller>,
-    /// Latest plan of every agent.
-    pub plans: BTreeMap<u32, PlanMsg>,
+    /// Every agent's plans of this cycle and the one before, by (id, cycle).
+    pub plans: BTreeMap<(u32, u64), PlanMsg>,
     /// Every robot's pose at every tick, by id order (index = tick).
     pub trajectory: Vec<Vec<[f64; 3]>>,
     solve_us: Vec<u64>,
@@ -69,9 +69,10 @@ impl ReferenceLoop {
         .into_iter()
         .filter_map(|id| {
             let st = states.iter().find(|st| st.id == id)?;
+            let cycle = neighbours::wanted_cycle(ctrl.id(), id, &order, tick);
             Some(neighbours::observe(
                 id,
-                self.plans.get(&id),
+                cycle.and_then(|c| self.plans.get(&(id, c))),
                 st,
                 tick,
                 s.horizon,
@@ -95,9 +96,12 @@ impl ReferenceLoop {
                 neighbours: &nbrs,
             });
             self.solve_us.push(out.plan.solve_us);
-            self.plans.insert(out.plan.id, out.plan.clone());
+            self.plans
+                .insert((out.plan.id, out.plan.cycle), out.plan.clone());
             outputs.push(out);
         }
+        // Cycle k − 1's plans are not needed after this tick.
+        self.plans.retain(|&(_, c), _| c >= tick);
         let cmds: Vec<(u32, [f64; 2])> = outputs
             .iter()
             .map(|o| (o.cmd.id, [o.cmd.v, o.cmd.omega]))

@@ -21,7 +21,10 @@ fn check_plans_keep_clear(s: &Scenario) -> Result<f64, TestCaseError> {
     let d_min = s.controller.d_min;
     let mut r = ReferenceLoop::new(s);
     let mut closest = f64::INFINITY;
-    let mut previous = r.plans.clone();
+    let by_id = |r: &ReferenceLoop| -> std::collections::BTreeMap<u32, common::PlanMsg> {
+        r.plans.values().map(|p| (p.id, p.clone())).collect()
+    };
+    let mut previous = by_id(&r);
     while !r.world.done() {
         let tick = r.world.tick();
         r.step();
@@ -60,7 +63,7 @@ fn check_plans_keep_clear(s: &Scenario) -> Result<f64, TestCaseError> {
                 }
             }
         }
-        previous = r.plans.clone();
+        previous = by_id(&r);
         let states = r.world.states();
         for (a, x) in states.iter().enumerate() {
             for y in &states[a + 1..] {

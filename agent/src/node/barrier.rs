@@ -1,0 +1,150 @@
+//! The sequence barrier over Zenoh (docs/design.md, "The sequence barrier"): this agent's plans
+//! served by cycle on its queryable `agent/{id}/plan?cycle=k`, a query for a cycle not solved yet
+//! held until it is, and the fetch of another agent's plan of a given cycle.
+
+use common::keys::{cycle_param, Keys};
+use common::messages::PlanMsg;
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::task::JoinHandle;
+use zenoh::bytes::Encoding;
+use zenoh::query::{ConsolidationMode, Query};
+use zenoh::Session;
+
+/// Plans kept for late queries (a successor asking for an older cycle still gets the one after).
+const PLANS_KEPT: usize = 16;
+
+/// Plans this agent has published, and barrier queries waiting for a future cycle.
+#[derive(Default)]
+struct PlanStore {
+    plans: BTreeMap<u64, PlanMsg>,
+    pending: Vec<(u64, Query)>,
+}
+
+impl PlanStore {
+    /// The oldest stored plan with `cycle >= wanted` (a skipped cycle is answered by the next).
+    fn answer_for(&self, wanted: u64) -> Option<&PlanMsg> {
+        self.plans.range(wanted..).next().map(|(_, p)| p)
+    }
+}
+
+/// This agent's side of the barrier: its queryable and the plans it answers with.
+pub struct Barrier {
+    store: Arc<Mutex<PlanStore>>,
+    key: String,
+}
+
+impl Barrier {
+    /// Declares `agent/{id}/plan` and serves it: a query for a cycle that exists is answered at
+    /// once, one for a later cycle is held until [`Barrier::publish`] of that cycle. Returns the
+    /// serving task, for the caller to abort.
+    pub async fn serve(
+        session: &Session,
+        keys: &Keys,
+        id: u32,
+    ) -> anyhow::Result<(Self, JoinHandle<()>)> {
+        let store = Arc::new(Mutex::new(PlanStore::default()));
+        let queryable = session
+            .declare_queryable(keys.plan(id))
+            .await
+            .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
+        let (key, q_store) = (keys.plan(id), store.clone());
+        let task = tokio::spawn(async move {
+            while let Ok(query) = queryable.recv_async().await {
+                let wanted = cycle_param(query.parameters().as_str());
+                let reply = {
+                    let mut st = q_store.lock().unwrap();
+                    let found = match wanted {
+                        Some(c) => st.answer_for(c).cloned(),
+                        None => st.plans.values().next_back().cloned(),
+                    };
+                    if let (None, Some(c)) = (&found, wanted) {
+                        st.pending.push((c, query.clone()));
+                    }
+                    found
+                };
+                if let Some(p) = reply {
+                    let _ = query
+                        .reply(&key, serde_json::to_vec(&p).unwrap())
+                        .encoding(Encoding::APPLICATION_JSON)
+                        .await;
+                }
+            }
+        });
+        let barrier = Barrier {
+            store,
+            key: keys.plan(id),
+        };
+        Ok((barrier, task))
+    }
+
+    /// Stores this cycle's plan and releases the queries waiting for it (or an earlier cycle):
+    /// the successors are the critical path, so this comes before the plan's publication.
+    pub async fn release(&self, plan: &PlanMsg, plan_json: &[u8]) {
+        let due: Vec<Query> = {
+            let mut st = self.store.lock().unwrap();
+            st.plans.insert(plan.cycle, plan.clone());
+            while st.plans.len() > PLANS_KEPT {
+                st.plans.pop_first();
+            }
+            let (due, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut st.pending)
+                .into_iter()
+                .partition(|(c, _)| *c <= plan.cycle);
+            st.pending = keep;
+            due.into_iter().map(|(_, q)| q).collect()
+        };
+        for q in due {
+            let _ = q
+                .reply(&self.key, plan_json.to_vec())
+                .encoding(Encoding::APPLICATION_JSON)
+                .await;
+        }
+    }
+}
+
+/// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` on
+/// timeout or when no such agent answers.
+pub async fn get_plan(
+    session: &Session,
+    keys: &Keys,
+    id: u32,
+    cycle: u64,
+    timeout: Duration,
+) -> Option<PlanMsg> {
+    let replies = session
+        .get(keys.plan_at_cycle(id, cycle))
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .ok()?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            if let Ok(plan) = serde_json::from_slice::<PlanMsg>(&sample.payload().to_bytes()) {
+                if plan.id == id && plan.cycle >= cycle {
+                    return Some(plan);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Fetches several plans (neighbour, cycle) concurrently; `None` where none came in `timeout`.
+pub async fn get_plans(
+    session: &Session,
+    keys: &Keys,
+    wanted: &[(u32, u64)],
+    timeout: Duration,
+) -> Vec<Option<PlanMsg>> {
+    let mut set = tokio::task::JoinSet::new();
+    for (i, &(j, cy)) in wanted.iter().enumerate() {
+        let (s, k) = (session.clone(), keys.clone());
+        set.spawn(async move { (i, get_plan(&s, &k, j, cy, timeout).await) });
+    }
+    let mut out = vec![None; wanted.len()];
+    while let Some(Ok((i, p))) = set.join_next().await {
+        out[i] = p;
+    }
+    out
+}

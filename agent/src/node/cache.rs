@@ -1,0 +1,66 @@
+//! Neighbours' plans as they are published, kept by (robot, cycle) for the cycles that can still
+//! be used. A plan from the cache is used only when its cycle is exactly the one the reference
+//! loop would use ([`crate::neighbours::wanted_cycle`]).
+
+use common::keys::Keys;
+use common::messages::PlanMsg;
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use zenoh::Session;
+
+/// Whether a plan put on `key` may enter the cache at tick `now`: the right shape (T + 1 finite
+/// poses, T inputs), a robot of the scenario, put on its own key, and a cycle that could still be
+/// used (k − 2 ..= k + 1). So the cache holds at most 4 plans per robot whatever peers send (a
+/// stranger's plan of cycle 2^64 − 1 once made every agent panic on `cycle + 1`).
+pub fn admissible(p: &PlanMsg, key_id: Option<u32>, horizon: usize, ids: &[u32], now: u64) -> bool {
+    p.poses.len() == horizon + 1
+        && p.inputs.len() == horizon
+        && p.poses.iter().flatten().all(|v| v.is_finite())
+        && ids.contains(&p.id)
+        && key_id == Some(p.id)
+        && p.cycle.saturating_add(2) >= now
+        && p.cycle <= now.saturating_add(1)
+}
+
+/// The cache, filled by a subscription on every robot's plan key.
+#[derive(Clone, Default)]
+pub struct PlanCache {
+    plans: Arc<Mutex<BTreeMap<(u32, u64), PlanMsg>>>,
+}
+
+impl PlanCache {
+    /// Subscribes to `agent/*/plan`; `tick` is the current cycle (read when a plan arrives).
+    /// Keep the returned subscriber alive.
+    pub async fn subscribe(
+        session: &Session,
+        keys: &Keys,
+        horizon: usize,
+        ids: Vec<u32>,
+        tick: Arc<AtomicU64>,
+    ) -> anyhow::Result<(Self, zenoh::pubsub::Subscriber<()>)> {
+        let cache = PlanCache::default();
+        let (plans, keys_cb) = (cache.plans.clone(), keys.clone());
+        let sub = session
+            .declare_subscriber(keys.plans())
+            .callback(move |s| {
+                if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                    let key_id = keys_cb.agent_id_of(s.key_expr().as_str());
+                    if admissible(&p, key_id, horizon, &ids, tick.load(Ordering::SeqCst)) {
+                        plans.lock().unwrap().insert((p.id, p.cycle), p);
+                    }
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("plan subscriber: {e}"))?;
+        Ok((cache, sub))
+    }
+
+    pub fn lock(&self) -> MutexGuard<'_, BTreeMap<(u32, u64), PlanMsg>> {
+        self.plans.lock().unwrap()
+    }
+
+    pub fn insert(&self, p: PlanMsg) {
+        self.lock().insert((p.id, p.cycle), p);
+    }
+}

@@ -1,0 +1,493 @@
+//! The agent on Zenoh: one robot's controller taking part in the sequence barrier.
+//!
+//! Per tick k (docs/design.md, "The sequence barrier"):
+//! 1. `sim/tick` delivers every robot's state at tick k;
+//! 2. the order is the alive agents (liveliness) sorted by id; unless we are the head we
+//!    `get(agent/{pred}/plan?cycle=k)`, which the predecessor's queryable holds until its cycle-k
+//!    plan exists (bounded by `barrier_timeout`; a predecessor whose token is gone is skipped);
+//! 3. every neighbour's plan is fetched *by cycle* ([`neighbours::wanted_cycle`]: k before us in
+//!    the order, k−1 after us), from the local cache or the neighbour's queryable, exactly as the
+//!    reference loop hands it over; a neighbour without one is predicted from its state;
+//! 4. solve, answer the barrier queries waiting for this cycle, put `plan`, put `cmd`.
+//!
+//! Parts: [`barrier`] (this agent's plans by cycle, and fetching others'), [`cache`] (neighbours'
+//! published plans), [`goals`] (operators' goals), [`events`]; this file wires them to the
+//! controller, one method per step of the cycle.
+
+mod barrier;
+mod cache;
+mod events;
+mod goals;
+
+use crate::{neighbours, Controller, Neighbour, Observation, StepOutput};
+use anyhow::anyhow;
+use barrier::Barrier;
+use cache::PlanCache;
+use common::goal::GoalRequest;
+use common::keys::Keys;
+use common::messages::{EventKind, Pose, TickMsg};
+use common::zenoh_args::{fetch_scenario, AliveSet};
+use common::ControlStatus;
+use events::Events;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::{mpsc, Notify};
+use tokio::task::JoinHandle;
+use zenoh::bytes::Encoding;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+/// How an agent node behaves; the defaults suit lockstep runs.
+#[derive(Debug, Clone)]
+pub struct AgentOptions {
+    pub id: u32,
+    pub fleet: String,
+    /// Longest wait for the predecessor's plan. In lockstep the simulator's clock waits for us, so
+    /// this only guards against a hung predecessor; in real time use a fraction of dt.
+    pub barrier_timeout: Duration,
+    /// Longest wait for the simulator to serve the scenario at start-up.
+    pub startup_timeout: Duration,
+}
+
+impl AgentOptions {
+    pub fn new(id: u32, fleet: &str) -> Self {
+        AgentOptions {
+            id,
+            fleet: fleet.into(),
+            barrier_timeout: Duration::from_secs(2),
+            startup_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// What an agent did, for its exit report.
+#[derive(Debug, Clone, Default)]
+pub struct AgentReport {
+    pub cycles: u64,
+    pub barrier_timeouts: u64,
+    /// Cycles in which a late neighbour made the agent keep its previous plan.
+    pub holds: u64,
+    pub fallbacks: u64,
+}
+
+/// The tasks an agent spawned, aborted when this is dropped: every way out of [`run_agent`], an
+/// early `?` included, stops them.
+struct Tasks(Vec<JoinHandle<()>>);
+
+impl Drop for Tasks {
+    fn drop(&mut self) {
+        for t in &self.0 {
+            t.abort();
+        }
+    }
+}
+
+/// Whether the simulator is still there (its liveliness token), and a wake-up when it goes.
+struct SimulatorWatch {
+    alive: Arc<AtomicBool>,
+    gone: Arc<Notify>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl SimulatorWatch {
+    async fn new(session: &Session, keys: &Keys) -> anyhow::Result<Self> {
+        let (alive, gone) = (Arc::new(AtomicBool::new(true)), Arc::new(Notify::new()));
+        let (alive_cb, gone_cb) = (alive.clone(), gone.clone());
+        let sub = session
+            .liveliness()
+            .declare_subscriber(keys.alive("simulator", "*"))
+            .callback(move |s| {
+                if s.kind() == SampleKind::Delete {
+                    alive_cb.store(false, Ordering::SeqCst);
+                    gone_cb.notify_one();
+                }
+            })
+            .await
+            .map_err(|e| anyhow!("liveliness subscriber: {e}"))?;
+        Ok(SimulatorWatch {
+            alive,
+            gone,
+            _sub: sub,
+        })
+    }
+}
+
+/// One agent's state between cycles, and the handles a cycle works with.
+struct AgentNode {
+    session: Session,
+    keys: Keys,
+    id: u32,
+    opts: AgentOptions,
+    controller: Controller,
+    /// Robots of the scenario, and the QP's horizon and time step (for admitting plans).
+    ids: Vec<u32>,
+    horizon: usize,
+    dt: f64,
+    barrier: Barrier,
+    cache: PlanCache,
+    events: Events,
+    goals: mpsc::Receiver<GoalRequest>,
+    alive: AliveSet,
+    /// The latest cycle's tick, shared with the plan cache and the goal intake.
+    current_tick: Arc<AtomicU64>,
+    cmd_pub: Publisher<'static>,
+    plan_pub: Publisher<'static>,
+    report: AgentReport,
+    last_tick: Option<u64>,
+    /// Waypoints of the current route already reported as reached.
+    reached: usize,
+    /// The robot standing on this robot's goal, as last reported.
+    blocked_by: Option<u32>,
+}
+
+/// Runs one agent until the simulator says the run is over (or disappears).
+pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<AgentReport> {
+    let keys = Keys::new(&opts.fleet);
+    let id = opts.id;
+    let scenario = fetch_scenario(&session, &keys, opts.startup_timeout).await?;
+    let spec = scenario.agent(id).ok_or_else(|| {
+        anyhow!(
+            "--id {id}: not an agent of scenario {} (ids {:?})",
+            scenario.name,
+            scenario.ids()
+        )
+    })?;
+    let controller = Controller::new(
+        spec,
+        scenario.controller.clone(),
+        scenario.dt,
+        scenario.arena,
+        scenario.robot_radius,
+    );
+    let (barrier, barrier_task) = Barrier::serve(&session, &keys, id).await?;
+    let mut tasks = Tasks(vec![barrier_task]);
+    let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
+    let simulator = SimulatorWatch::new(&session, &keys).await?;
+    let current_tick = Arc::new(AtomicU64::new(0));
+    let horizon = scenario.controller.horizon;
+    let (cache, _plan_sub) = PlanCache::subscribe(
+        &session,
+        &keys,
+        horizon,
+        scenario.ids(),
+        current_tick.clone(),
+    )
+    .await?;
+    let events = Events::new(&session, &keys, id);
+    let (goal_rx, goal_tasks) = goals::serve(
+        &session,
+        &keys,
+        id,
+        scenario.arena,
+        scenario.robot_radius,
+        events.clone(),
+        current_tick.clone(),
+    )
+    .await?;
+    tasks.0.extend(goal_tasks);
+    let ticks = session
+        .declare_subscriber(keys.sim_tick())
+        .await
+        .map_err(|e| anyhow!("tick subscriber: {e}"))?;
+    // Plans and commands are what neighbours, the simulator and every recording rely on: zenoh's
+    // default for puts (`Drop` when a link's queue is full) would lose them under load. `Block`
+    // waits instead; a stalled reader slows the fleet, which the barrier timeouts and the
+    // simulator's watchdog already make safe (docs/design.md, "Delivery").
+    let publisher = |key: String| {
+        session
+            .declare_publisher(key)
+            .encoding(Encoding::APPLICATION_JSON)
+            .congestion_control(CongestionControl::Block)
+    };
+    let cmd_pub = publisher(keys.cmd(id)).await.map_err(|e| anyhow!("{e}"))?;
+    let plan_pub = publisher(keys.plan(id)).await.map_err(|e| anyhow!("{e}"))?;
+    // Declared last: whoever sees our token can rely on everything above.
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive("agent", &id.to_string()))
+        .await
+        .map_err(|e| anyhow!("{e}"))?;
+    tracing::info!(id, scenario = %scenario.name, "agent ready");
+
+    let mut node = AgentNode {
+        session: session.clone(),
+        keys,
+        id,
+        opts,
+        controller,
+        ids: scenario.ids(),
+        horizon,
+        dt: scenario.dt,
+        barrier,
+        cache,
+        events,
+        goals: goal_rx,
+        alive,
+        current_tick,
+        cmd_pub,
+        plan_pub,
+        report: AgentReport::default(),
+        last_tick: None,
+        reached: 0,
+        blocked_by: None,
+    };
+    loop {
+        let sample = tokio::select! {
+            s = ticks.recv_async() => match s { Ok(s) => s, Err(_) => break },
+            _ = simulator.gone.notified() => break,
+            _ = tokio::time::sleep(Duration::from_secs(30)) => {
+                if !simulator.alive.load(Ordering::SeqCst) { break }
+                continue;
+            }
+        };
+        let Ok(tick) = serde_json::from_slice::<TickMsg>(&sample.payload().to_bytes()) else {
+            tracing::warn!("ignoring a malformed sim/tick message");
+            continue;
+        };
+        if tick.done {
+            node.last_progress(&tick).await;
+            break;
+        }
+        node.cycle(&tick).await?;
+    }
+    let report = node.report;
+    tracing::info!(
+        id,
+        cycles = report.cycles,
+        barrier_timeouts = report.barrier_timeouts,
+        holds = report.holds,
+        "agent done"
+    );
+    Ok(report)
+}
+
+impl AgentNode {
+    /// One cycle: goals, barrier, neighbours, solve (or hold), events, publish.
+    async fn cycle(&mut self, tick: &TickMsg) -> anyhow::Result<()> {
+        let k = tick.tick;
+        if self.last_tick.is_some_and(|t| k <= t) {
+            return Ok(()); // a duplicate or stale tick
+        }
+        self.last_tick = Some(k);
+        self.current_tick.store(k, Ordering::Relaxed);
+        let Some(me) = tick.states.iter().find(|s| s.id == self.id) else {
+            return Ok(());
+        };
+        self.apply_goals(k).await;
+        let order = self.order();
+        let barrier_wait_us = self.wait_for_predecessor(&order, k).await;
+        let (neighbours, late) = self.observe_neighbours(tick, &order).await;
+        let solve_started = common::messages::unix_us();
+        let obs = Observation {
+            tick: k,
+            pose: me.pose,
+            neighbours: &neighbours,
+        };
+        let mut out = if late.is_empty() {
+            self.controller.step(&obs)
+        } else {
+            self.report.holds += 1;
+            tracing::debug!(
+                id = self.id,
+                tick = k,
+                ?late,
+                "neighbours late: previous plan kept"
+            );
+            self.controller.hold(&obs)
+        };
+        out.plan.solve_started_unix_us = solve_started;
+        out.plan.barrier_wait_us = barrier_wait_us;
+        out.plan.barrier_timeouts = self.report.barrier_timeouts;
+        self.report.cycles += 1;
+        self.report.fallbacks = self.controller.fallbacks();
+        self.cycle_events(k, &out, &me.pose).await;
+        self.publish(out).await
+    }
+
+    /// Operators' goals that arrived since the last cycle, in order.
+    async fn apply_goals(&mut self, k: u64) {
+        while let Ok(g) = self.goals.try_recv() {
+            match g {
+                GoalRequest::Route { waypoints, heading } => {
+                    self.controller.set_route(waypoints.clone(), heading);
+                    self.reached = 0;
+                    let detail = serde_json::json!({ "waypoints": waypoints, "heading": heading });
+                    self.events.put(k, EventKind::GoalAccepted, detail).await;
+                }
+                GoalRequest::Cancel => {
+                    self.controller.set_route(vec![], None);
+                    self.events
+                        .put(k, EventKind::Cancelled, serde_json::Value::Null)
+                        .await;
+                }
+            }
+        }
+    }
+
+    /// The sequence order: the alive agents, sorted by id, with us in it.
+    fn order(&self) -> Vec<u32> {
+        let mut order: Vec<u32> = self.alive.lock().unwrap().iter().copied().collect();
+        if !order.contains(&self.id) {
+            order.push(self.id);
+            order.sort_unstable();
+        }
+        order
+    }
+
+    /// The sequence barrier: waits (at most `barrier_timeout`) for the predecessor's plan of
+    /// cycle `k`; returns the microseconds waited.
+    async fn wait_for_predecessor(&mut self, order: &[u32], k: u64) -> u64 {
+        let started = Instant::now();
+        let Some(p) = order.iter().copied().rfind(|&o| o < self.id) else {
+            return 0;
+        };
+        let timeout = self.opts.barrier_timeout;
+        match barrier::get_plan(&self.session, &self.keys, p, k, timeout).await {
+            Some(plan) => self.admit(plan),
+            None => {
+                self.report.barrier_timeouts += 1;
+                // Logged at the 1st, 2nd, 4th, 8th, … timeout: an overloaded fleet times out
+                // every tick, and the count is in every plan and the summary anyway.
+                let n = self.report.barrier_timeouts;
+                if n.is_power_of_two() {
+                    tracing::warn!(
+                        id = self.id,
+                        pred = p,
+                        tick = k,
+                        timeouts = n,
+                        "barrier timeout"
+                    );
+                }
+            }
+        }
+        started.elapsed().as_micros() as u64
+    }
+
+    /// Caches a plan fetched from its robot's queryable, if the cache would take it published.
+    fn admit(&self, plan: common::PlanMsg) {
+        let now = self.current_tick.load(Ordering::SeqCst);
+        if cache::admissible(&plan, Some(plan.id), self.horizon, &self.ids, now) {
+            self.cache.insert(plan);
+        }
+    }
+
+    /// The neighbours as the controller sees them, with exactly the plans the reference loop
+    /// would use (fetched when the subscription has not brought them), and the late ones.
+    async fn observe_neighbours(
+        &mut self,
+        tick: &TickMsg,
+        order: &[u32],
+    ) -> (Vec<Neighbour>, Vec<u32>) {
+        let (k, s) = (tick.tick, self.controller.settings());
+        let positions: Vec<(u32, [f64; 2])> = tick
+            .states
+            .iter()
+            .map(|s| (s.id, [s.pose[0], s.pose[1]]))
+            .collect();
+        let world_order: Vec<u32> = tick
+            .states
+            .iter()
+            .map(|s| s.id)
+            .filter(|i| order.contains(i))
+            .collect();
+        let ids = neighbours::select(
+            s.neighbours,
+            self.id,
+            &world_order,
+            &positions,
+            s.neighbour_radius,
+        );
+        let wanted: Vec<(u32, Option<u64>)> = ids
+            .iter()
+            .map(|&j| (j, neighbours::wanted_cycle(self.id, j, order, k)))
+            .collect();
+        let missing: Vec<(u32, u64)> = {
+            let c = self.cache.lock();
+            wanted
+                .iter()
+                .filter_map(|&(j, cy)| cy.map(|cy| (j, cy)))
+                .filter(|(j, cy)| order.contains(j) && !c.contains_key(&(*j, *cy)))
+                .collect()
+        };
+        let timeout = self.opts.barrier_timeout.min(Duration::from_millis(500));
+        let fetched = barrier::get_plans(&self.session, &self.keys, &missing, timeout).await;
+        for p in fetched.into_iter().flatten() {
+            self.admit(p);
+        }
+        let mut c = self.cache.lock();
+        let observed = wanted
+            .iter()
+            .filter_map(|&(j, cy)| {
+                let state = tick.states.iter().find(|s| s.id == j)?;
+                let plan = cy.and_then(|cy| c.get(&(j, cy)));
+                Some(neighbours::observe(
+                    j,
+                    plan,
+                    state,
+                    k,
+                    self.horizon,
+                    self.dt,
+                ))
+            })
+            .collect();
+        // A late neighbour (working, one cycle behind): keep our previous plan, see
+        // `neighbours::late`.
+        let late = neighbours::late(&wanted, order, |j, cy| c.contains_key(&(j, cy)));
+        // Nothing older than k − 2 is needed again (k − 2 tells a late neighbour from a dead one
+        // at the next cycle).
+        c.retain(|&(_, cy), _| cy.saturating_add(2) >= k);
+        (observed, late)
+    }
+
+    /// A fallback, a goal that became blocked or free, waypoints reached.
+    async fn cycle_events(&mut self, k: u64, out: &StepOutput, pose: &Pose) {
+        if out.plan.status != ControlStatus::Solved && out.plan.status != ControlStatus::Idle {
+            let detail = serde_json::json!(out.plan.status);
+            self.events.put(k, EventKind::Fallback, detail).await;
+        }
+        let blocked_by = self.controller.blocked_by();
+        if blocked_by != self.blocked_by {
+            // Said once when it starts and once when it ends: never a silent wait.
+            let (kind, by) = match blocked_by {
+                Some(j) => (EventKind::GoalBlocked, Some(j)),
+                None => (EventKind::GoalUnblocked, self.blocked_by),
+            };
+            self.events
+                .put(k, kind, serde_json::json!({ "by": by }))
+                .await;
+            self.blocked_by = blocked_by;
+        }
+        let progress = self.controller.route_progress(pose);
+        self.events.progress(k, progress, &mut self.reached).await;
+    }
+
+    /// Releases the successors waiting on this cycle first (they are the critical path), then
+    /// publishes the plan and the command.
+    async fn publish(&mut self, mut out: StepOutput) -> anyhow::Result<()> {
+        out.plan.published_unix_us = common::messages::unix_us();
+        let plan_json = serde_json::to_vec(&out.plan)?;
+        self.barrier.release(&out.plan, &plan_json).await;
+        self.plan_pub
+            .put(plan_json)
+            .await
+            .map_err(|e| anyhow!("put plan: {e}"))?;
+        self.cmd_pub
+            .put(serde_json::to_vec(&out.cmd)?)
+            .await
+            .map_err(|e| anyhow!("put cmd: {e}"))?;
+        Ok(())
+    }
+
+    /// The final state can complete a route the last cycle did not see.
+    async fn last_progress(&mut self, tick: &TickMsg) {
+        if let Some(me) = tick.states.iter().find(|s| s.id == self.id) {
+            let progress = self.controller.route_progress(&me.pose);
+            self.events
+                .progress(tick.tick, progress, &mut self.reached)
+                .await;
+        }
+    }
+}
