@@ -17,6 +17,8 @@ pub mod scenario;
 #[cfg(feature = "net")]
 pub mod shutdown;
 #[cfg(feature = "net")]
+pub mod tasks;
+#[cfg(feature = "net")]
 pub mod zenoh_args;
 
 pub use config::{CollisionMode, MpcSettings, NeighbourMode, RunEnd};

@@ -182,6 +182,43 @@ impl Scenario {
         raw.validate(file, default_name)
     }
 
+    /// Checks an already built scenario that arrived from elsewhere (`sim/scenario`, from a
+    /// peer) as a file is checked: times, arena, the controller's settings (`horizon = 0` would
+    /// panic the controller), robots and their placement. `from` is only used in messages.
+    pub fn check(&self, from: &str) -> Result<(), ScenarioError> {
+        let e = Errors { file: from };
+        let raw = ScenarioFile {
+            dt: Some(self.dt),
+            max_time: Some(self.max_time),
+            d_safe: Some(self.d_safe),
+            arena: Some(ArenaFile {
+                min: Some(self.arena.min),
+                max: Some(self.arena.max),
+            }),
+            ..ScenarioFile::default()
+        };
+        let (dt, _, d_safe) = raw.timing(&e)?;
+        let arena = raw.checked_arena(&e)?;
+        self.controller
+            .validate_with_dt(dt)
+            .map_err(|x| e.at(&format!("controller.{}", x.field), x.problem))?;
+        if !self.robot_radius.is_finite() || self.robot_radius <= 0.0 {
+            return Err(e.at("robot_radius", "must be a finite number > 0"));
+        }
+        let placed: Vec<(String, AgentSpec)> = self
+            .agents
+            .iter()
+            .map(|a| (format!("agents[id {}]", a.id), a.clone()))
+            .collect();
+        if let Some((place, _)) = placed.iter().find(|(_, a)| {
+            a.start.iter().any(|v| !v.is_finite())
+                || a.route.iter().flatten().any(|v| !v.is_finite())
+        }) {
+            return Err(e.at(place, "coordinates must be finite"));
+        }
+        check_placement(&placed, &arena, d_safe, self.controller.d_min, &e)
+    }
+
     pub fn agent(&self, id: u32) -> Option<&AgentSpec> {
         self.agents.iter().find(|a| a.id == id)
     }
@@ -199,276 +236,21 @@ impl Scenario {
 impl ScenarioFile {
     /// The high layer: checks every field and builds the [`Scenario`].
     pub fn validate(self, file: &str, default_name: &str) -> Result<Scenario, ScenarioError> {
-        let err = |field: &str, problem: String| ScenarioError {
-            file: file.into(),
-            field: field.into(),
-            problem,
-        };
-        let positive = |field: &str, v: Option<f64>, default: f64| -> Result<f64, ScenarioError> {
-            let v = v.unwrap_or(default);
-            if !v.is_finite() || v <= 0.0 {
-                return Err(err(field, format!("must be a finite number > 0, got {v}")));
-            }
-            Ok(v)
-        };
-        let dt = positive("dt", self.dt, 0.1)?;
-        let max_time = positive("max_time", self.max_time, 60.0)?;
-        let d_safe = positive("d_safe", self.d_safe, 0.2)?;
-        if max_time / dt > 1e7 {
-            return Err(err("max_time", "more than 10^7 ticks".into()));
-        }
-        let arena_raw = self.arena.ok_or_else(|| {
-            err(
-                "arena",
-                "missing (need arena = { min = [x, y], max = [x, y] })".into(),
-            )
-        })?;
-        let amin = arena_raw
-            .min
-            .ok_or_else(|| err("arena.min", "missing".into()))?;
-        let amax = arena_raw
-            .max
-            .ok_or_else(|| err("arena.max", "missing".into()))?;
-        if amin.iter().chain(amax.iter()).any(|v| !v.is_finite()) {
-            return Err(err("arena", "coordinates must be finite".into()));
-        }
-        if amin[0] >= amax[0] || amin[1] >= amax[1] {
-            return Err(err(
-                "arena",
-                format!("min {amin:?} must be below max {amax:?}"),
-            ));
-        }
-        let arena = Arena {
-            min: amin,
-            max: amax,
-        };
-
-        let mut controller = MpcSettings::default();
-        if let Some(table) = self.controller {
-            // Overlay the scenario's table on the defaults, field by field.
-            let mut base = toml::Table::try_from(&controller).expect("settings serialise");
-            for (k, v) in table {
-                if !base.contains_key(&k) {
-                    return Err(err(&format!("controller.{k}"), "unknown setting".into()));
-                }
-                base.insert(k, v);
-            }
-            controller = toml::Value::Table(base)
-                .try_into()
-                .map_err(|e: toml::de::Error| err("controller", e.message().to_string()))?;
-        }
-        controller
-            .validate_with_dt(dt)
-            .map_err(|e| err(&format!("controller.{}", e.field), e.problem))?;
-
-        let mut agents = Vec::new();
-        for (i, a) in self.agents.iter().enumerate() {
-            let f = |name: &str| format!("agents[{i}].{name}");
-            let id = a.id.unwrap_or(i as u32);
-            let start = a
-                .start
-                .as_ref()
-                .ok_or_else(|| err(&f("start"), "missing (need [x, y, theta])".into()))?;
-            let start = point3(start).ok_or_else(|| {
-                err(
-                    &f("start"),
-                    format!("need three finite numbers [x, y, theta], got {start:?}"),
-                )
-            })?;
-            let route = match (&a.goal, &a.waypoints) {
-                (Some(_), Some(_)) => {
-                    return Err(err(
-                        &f("goal"),
-                        "give either goal or waypoints, not both".into(),
-                    ))
-                }
-                // No goal: the robot holds its start until an operator sends one.
-                (None, None) => vec![],
-                (Some(g), None) => vec![point2(g).ok_or_else(|| {
-                    err(
-                        &f("goal"),
-                        format!("need two finite numbers [x, y], got {g:?}"),
-                    )
-                })?],
-                (None, Some(w)) => {
-                    if w.is_empty() {
-                        return Err(err(&f("waypoints"), "empty route".into()));
-                    }
-                    w.iter()
-                        .enumerate()
-                        .map(|(k, p)| {
-                            point2(p).ok_or_else(|| {
-                                err(
-                                    &format!("agents[{i}].waypoints[{k}]"),
-                                    format!("need two finite numbers [x, y], got {p:?}"),
-                                )
-                            })
-                        })
-                        .collect::<Result<Vec<_>, _>>()?
-                }
-            };
-            agents.push((f(""), AgentSpec { id, start, route }));
-        }
+        let e = Errors { file };
+        let (dt, max_time, d_safe) = self.timing(&e)?;
+        let arena = self.checked_arena(&e)?;
+        let controller = self.checked_controller(&e, dt)?;
+        let mut agents = self.listed_agents(&e)?;
         let mut next_id = agents.iter().map(|(_, a)| a.id + 1).max().unwrap_or(0);
         if let Some(c) = &self.circle {
-            if c.n == 0
-                || c.n > 1000
-                || !c.radius.is_finite()
-                || c.radius <= 0.0
-                || !c.phase_deg.is_finite()
-                || c.center.iter().any(|v| !v.is_finite())
-            {
-                return Err(err(
-                    "circle",
-                    "need 1 <= n <= 1000, a finite radius > 0 and finite center/phase".into(),
-                ));
-            }
-            for k in 0..c.n {
-                let a =
-                    c.phase_deg.to_radians() + 2.0 * std::f64::consts::PI * k as f64 / c.n as f64;
-                let (s, co) = a.sin_cos();
-                let start = [
-                    c.center[0] + c.radius * co,
-                    c.center[1] + c.radius * s,
-                    wrap_angle(a + std::f64::consts::PI),
-                ];
-                let goal = [c.center[0] - c.radius * co, c.center[1] - c.radius * s];
-                agents.push((
-                    format!("circle[{k}]"),
-                    AgentSpec {
-                        id: next_id,
-                        start,
-                        route: vec![goal],
-                    },
-                ));
-                next_id += 1;
-            }
+            let circle = circle_agents(c, &mut next_id, &e)?;
+            agents.extend(circle);
         }
         if let Some(r) = &self.random {
-            if r.n == 0
-                || r.n > 1000
-                || !r.min_separation.is_finite()
-                || r.min_separation < 0.0
-                || !r.margin.is_finite()
-            {
-                return Err(err(
-                    "random",
-                    "need 1 <= n <= 1000 and finite min_separation >= 0, margin".into(),
-                ));
-            }
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(r.seed);
-            let lo = [arena.min[0] + r.margin, arena.min[1] + r.margin];
-            let hi = [arena.max[0] - r.margin, arena.max[1] - r.margin];
-            if lo[0] >= hi[0] || lo[1] >= hi[1] {
-                return Err(err("random.margin", "leaves no room in the arena".into()));
-            }
-            let mut draw = |taken: &mut Vec<[f64; 2]>| -> Option<[f64; 2]> {
-                for _ in 0..10_000 {
-                    let p = [rng.gen_range(lo[0]..hi[0]), rng.gen_range(lo[1]..hi[1])];
-                    if taken
-                        .iter()
-                        .all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= r.min_separation)
-                    {
-                        taken.push(p);
-                        return Some(p);
-                    }
-                }
-                None
-            };
-            // Keep clear of the robots already placed (explicit agents, circle).
-            let mut starts: Vec<[f64; 2]> = agents
-                .iter()
-                .map(|(_, a)| [a.start[0], a.start[1]])
-                .collect();
-            let mut goals: Vec<[f64; 2]> = agents
-                .iter()
-                .filter_map(|(_, a)| a.route.last().copied())
-                .collect();
-            for k in 0..r.n {
-                let s = draw(&mut starts).ok_or_else(|| {
-                    err(
-                        "random.n",
-                        "cannot place that many robots at min_separation".into(),
-                    )
-                })?;
-                let g = draw(&mut goals).ok_or_else(|| {
-                    err(
-                        "random.n",
-                        "cannot place that many goals at min_separation".into(),
-                    )
-                })?;
-                let heading = (g[1] - s[1]).atan2(g[0] - s[0]);
-                agents.push((
-                    format!("random[{k}]"),
-                    AgentSpec {
-                        id: next_id,
-                        start: [s[0], s[1], heading],
-                        route: vec![g],
-                    },
-                ));
-                next_id += 1;
-            }
+            let random = random_agents(r, &arena, &agents, &mut next_id, &e)?;
+            agents.extend(random);
         }
-        if agents.is_empty() {
-            return Err(err(
-                "agents",
-                "no robots: give [[agents]], [circle] or [random]".into(),
-            ));
-        }
-        let mut seen = BTreeSet::new();
-        for (place, a) in &agents {
-            let place = place.trim_end_matches('.');
-            if !seen.insert(a.id) {
-                return Err(err(
-                    &format!("{place}.id"),
-                    format!("duplicate id {}", a.id),
-                ));
-            }
-            if !arena.contains([a.start[0], a.start[1]]) {
-                return Err(err(
-                    &format!("{place}.start"),
-                    format!(
-                        "({}, {}) is outside the arena {:?}..{:?}",
-                        a.start[0], a.start[1], arena.min, arena.max
-                    ),
-                ));
-            }
-            for (k, w) in a.route.iter().enumerate() {
-                if !arena.contains(*w) {
-                    return Err(err(
-                        &format!("{place}.goal"),
-                        format!("waypoint {k} ({}, {}) is outside the arena", w[0], w[1]),
-                    ));
-                }
-            }
-        }
-        for (i, (pa, a)) in agents.iter().enumerate() {
-            for (pb, b) in agents.iter().skip(i + 1) {
-                let d = (a.start[0] - b.start[0]).hypot(a.start[1] - b.start[1]);
-                if d < d_safe {
-                    return Err(err(
-                        &format!("{}.start", pb.trim_end_matches('.')),
-                        format!(
-                            "{d:.3} m from {} (closer than d_safe)",
-                            pa.trim_end_matches('.')
-                        ),
-                    ));
-                }
-                if let (Some(ga), Some(gb)) = (a.route.last(), b.route.last()) {
-                    let d = (ga[0] - gb[0]).hypot(ga[1] - gb[1]);
-                    if d < controller.d_min {
-                        return Err(err(
-                            &format!("{}.goal", pb.trim_end_matches('.')),
-                            format!(
-                                "{d:.3} m from the goal of {}: closer than d_min ({}), so both robots can never be at their goals",
-                                pa.trim_end_matches('.'),
-                                controller.d_min
-                            ),
-                        ));
-                    }
-                }
-            }
-        }
+        check_placement(&agents, &arena, d_safe, controller.d_min, &e)?;
         let mut agents: Vec<AgentSpec> = agents.into_iter().map(|(_, a)| a).collect();
         agents.sort_by_key(|a| a.id);
         Ok(Scenario {
@@ -482,6 +264,305 @@ impl ScenarioFile {
             agents,
         })
     }
+
+    /// `dt`, `max_time`, `d_safe`: finite and positive (defaults 0.1 s, 60 s, 0.2 m).
+    fn timing(&self, e: &Errors) -> Result<(f64, f64, f64), ScenarioError> {
+        let positive = |field: &str, v: Option<f64>, default: f64| {
+            let v = v.unwrap_or(default);
+            if !v.is_finite() || v <= 0.0 {
+                return Err(e.at(field, format!("must be a finite number > 0, got {v}")));
+            }
+            Ok(v)
+        };
+        let dt = positive("dt", self.dt, 0.1)?;
+        let max_time = positive("max_time", self.max_time, 60.0)?;
+        let d_safe = positive("d_safe", self.d_safe, 0.2)?;
+        if max_time / dt > 1e7 {
+            return Err(e.at("max_time", "more than 10^7 ticks"));
+        }
+        Ok((dt, max_time, d_safe))
+    }
+
+    /// The arena: present, finite, `min` below `max`.
+    fn checked_arena(&self, e: &Errors) -> Result<Arena, ScenarioError> {
+        let raw = self.arena.as_ref().ok_or_else(|| {
+            e.at(
+                "arena",
+                "missing (need arena = { min = [x, y], max = [x, y] })",
+            )
+        })?;
+        let min = raw.min.ok_or_else(|| e.at("arena.min", "missing"))?;
+        let max = raw.max.ok_or_else(|| e.at("arena.max", "missing"))?;
+        if min.iter().chain(max.iter()).any(|v| !v.is_finite()) {
+            return Err(e.at("arena", "coordinates must be finite"));
+        }
+        if min[0] >= max[0] || min[1] >= max[1] {
+            return Err(e.at("arena", format!("min {min:?} must be below max {max:?}")));
+        }
+        Ok(Arena { min, max })
+    }
+
+    /// The defaults with the scenario's `[controller]` table laid over them, field by field
+    /// (an unknown key is an error), validated.
+    fn checked_controller(&self, e: &Errors, dt: f64) -> Result<MpcSettings, ScenarioError> {
+        let mut controller = MpcSettings::default();
+        if let Some(table) = &self.controller {
+            let mut base = toml::Table::try_from(&controller).expect("settings serialise");
+            for (k, v) in table {
+                if !base.contains_key(k) {
+                    return Err(e.at(&format!("controller.{k}"), "unknown setting"));
+                }
+                base.insert(k.clone(), v.clone());
+            }
+            controller = toml::Value::Table(base)
+                .try_into()
+                .map_err(|x: toml::de::Error| e.at("controller", x.message()))?;
+        }
+        controller
+            .validate_with_dt(dt)
+            .map_err(|x| e.at(&format!("controller.{}", x.field), x.problem))?;
+        Ok(controller)
+    }
+
+    /// The `[[agents]]` as written, each with the place it was declared (for messages).
+    fn listed_agents(&self, e: &Errors) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
+        let mut agents = Vec::new();
+        for (i, a) in self.agents.iter().enumerate() {
+            let f = |name: &str| format!("agents[{i}].{name}");
+            let id = a.id.unwrap_or(i as u32);
+            let start = a
+                .start
+                .as_ref()
+                .ok_or_else(|| e.at(&f("start"), "missing (need [x, y, theta])"))?;
+            let start = point3(start).ok_or_else(|| {
+                e.at(
+                    &f("start"),
+                    format!("need three finite numbers [x, y, theta], got {start:?}"),
+                )
+            })?;
+            let route = match (&a.goal, &a.waypoints) {
+                (Some(_), Some(_)) => {
+                    return Err(e.at(&f("goal"), "give either goal or waypoints, not both"))
+                }
+                // No goal: the robot holds its start until an operator sends one.
+                (None, None) => vec![],
+                (Some(g), None) => vec![point2(g).ok_or_else(|| {
+                    e.at(
+                        &f("goal"),
+                        format!("need two finite numbers [x, y], got {g:?}"),
+                    )
+                })?],
+                (None, Some(w)) => {
+                    if w.is_empty() {
+                        return Err(e.at(&f("waypoints"), "empty route"));
+                    }
+                    w.iter()
+                        .enumerate()
+                        .map(|(k, p)| {
+                            point2(p).ok_or_else(|| {
+                                e.at(
+                                    &format!("agents[{i}].waypoints[{k}]"),
+                                    format!("need two finite numbers [x, y], got {p:?}"),
+                                )
+                            })
+                        })
+                        .collect::<Result<Vec<_>, _>>()?
+                }
+            };
+            agents.push((f(""), AgentSpec { id, start, route }));
+        }
+        Ok(agents)
+    }
+}
+
+/// Builds errors that name the scenario's file.
+struct Errors<'a> {
+    file: &'a str,
+}
+
+impl Errors<'_> {
+    fn at(&self, field: &str, problem: impl Into<String>) -> ScenarioError {
+        ScenarioError {
+            file: self.file.into(),
+            field: field.into(),
+            problem: problem.into(),
+        }
+    }
+}
+
+/// `[circle]`: `n` robots evenly on a circle, each going to the antipodal point.
+fn circle_agents(
+    c: &CircleGen,
+    next_id: &mut u32,
+    e: &Errors,
+) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
+    if c.n == 0
+        || c.n > 1000
+        || !c.radius.is_finite()
+        || c.radius <= 0.0
+        || !c.phase_deg.is_finite()
+        || c.center.iter().any(|v| !v.is_finite())
+    {
+        return Err(e.at(
+            "circle",
+            "need 1 <= n <= 1000, a finite radius > 0 and finite center/phase",
+        ));
+    }
+    let mut agents = Vec::with_capacity(c.n);
+    for k in 0..c.n {
+        let a = c.phase_deg.to_radians() + 2.0 * std::f64::consts::PI * k as f64 / c.n as f64;
+        let (s, co) = a.sin_cos();
+        let start = [
+            c.center[0] + c.radius * co,
+            c.center[1] + c.radius * s,
+            wrap_angle(a + std::f64::consts::PI),
+        ];
+        let goal = [c.center[0] - c.radius * co, c.center[1] - c.radius * s];
+        agents.push((
+            format!("circle[{k}]"),
+            AgentSpec {
+                id: *next_id,
+                start,
+                route: vec![goal],
+            },
+        ));
+        *next_id += 1;
+    }
+    Ok(agents)
+}
+
+/// `[random]`: `n` starts and `n` goals drawn (seeded) inside the arena's margin, each at least
+/// `min_separation` from the starts (goals) already placed, `placed` included.
+fn random_agents(
+    r: &RandomGen,
+    arena: &Arena,
+    placed: &[(String, AgentSpec)],
+    next_id: &mut u32,
+    e: &Errors,
+) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
+    if r.n == 0
+        || r.n > 1000
+        || !r.min_separation.is_finite()
+        || r.min_separation < 0.0
+        || !r.margin.is_finite()
+    {
+        return Err(e.at(
+            "random",
+            "need 1 <= n <= 1000 and finite min_separation >= 0, margin",
+        ));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(r.seed);
+    let lo = [arena.min[0] + r.margin, arena.min[1] + r.margin];
+    let hi = [arena.max[0] - r.margin, arena.max[1] - r.margin];
+    if lo[0] >= hi[0] || lo[1] >= hi[1] {
+        return Err(e.at("random.margin", "leaves no room in the arena"));
+    }
+    let mut draw = |taken: &mut Vec<[f64; 2]>| -> Option<[f64; 2]> {
+        for _ in 0..10_000 {
+            let p = [rng.gen_range(lo[0]..hi[0]), rng.gen_range(lo[1]..hi[1])];
+            if taken
+                .iter()
+                .all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= r.min_separation)
+            {
+                taken.push(p);
+                return Some(p);
+            }
+        }
+        None
+    };
+    let mut starts: Vec<[f64; 2]> = placed
+        .iter()
+        .map(|(_, a)| [a.start[0], a.start[1]])
+        .collect();
+    let mut goals: Vec<[f64; 2]> = placed
+        .iter()
+        .filter_map(|(_, a)| a.route.last().copied())
+        .collect();
+    let mut agents = Vec::with_capacity(r.n);
+    for k in 0..r.n {
+        let s = draw(&mut starts).ok_or_else(|| {
+            e.at(
+                "random.n",
+                "cannot place that many robots at min_separation",
+            )
+        })?;
+        let g = draw(&mut goals)
+            .ok_or_else(|| e.at("random.n", "cannot place that many goals at min_separation"))?;
+        let heading = (g[1] - s[1]).atan2(g[0] - s[0]);
+        agents.push((
+            format!("random[{k}]"),
+            AgentSpec {
+                id: *next_id,
+                start: [s[0], s[1], heading],
+                route: vec![g],
+            },
+        ));
+        *next_id += 1;
+    }
+    Ok(agents)
+}
+
+/// Robots at all, unique ids, starts and waypoints inside the arena, starts at least `d_safe`
+/// apart, final goals at least `d_min` apart (else both robots can never be at their goals).
+fn check_placement(
+    agents: &[(String, AgentSpec)],
+    arena: &Arena,
+    d_safe: f64,
+    d_min: f64,
+    e: &Errors,
+) -> Result<(), ScenarioError> {
+    if agents.is_empty() {
+        return Err(e.at("agents", "no robots: give [[agents]], [circle] or [random]"));
+    }
+    let mut seen = BTreeSet::new();
+    for (place, a) in agents {
+        let place = place.trim_end_matches('.');
+        if !seen.insert(a.id) {
+            return Err(e.at(&format!("{place}.id"), format!("duplicate id {}", a.id)));
+        }
+        if !arena.contains([a.start[0], a.start[1]]) {
+            return Err(e.at(
+                &format!("{place}.start"),
+                format!(
+                    "({}, {}) is outside the arena {:?}..{:?}",
+                    a.start[0], a.start[1], arena.min, arena.max
+                ),
+            ));
+        }
+        for (k, w) in a.route.iter().enumerate() {
+            if !arena.contains(*w) {
+                return Err(e.at(
+                    &format!("{place}.goal"),
+                    format!("waypoint {k} ({}, {}) is outside the arena", w[0], w[1]),
+                ));
+            }
+        }
+    }
+    for (i, (pa, a)) in agents.iter().enumerate() {
+        let pa = pa.trim_end_matches('.');
+        for (pb, b) in agents.iter().skip(i + 1) {
+            let pb = pb.trim_end_matches('.');
+            let d = (a.start[0] - b.start[0]).hypot(a.start[1] - b.start[1]);
+            if d < d_safe {
+                return Err(e.at(
+                    &format!("{pb}.start"),
+                    format!("{d:.3} m from {pa} (closer than d_safe)"),
+                ));
+            }
+            if let (Some(ga), Some(gb)) = (a.route.last(), b.route.last()) {
+                let d = (ga[0] - gb[0]).hypot(ga[1] - gb[1]);
+                if d < d_min {
+                    return Err(e.at(
+                        &format!("{pb}.goal"),
+                        format!(
+                            "{d:.3} m from the goal of {pa}: closer than d_min ({d_min}), so both robots can never be at their goals"
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 fn point2(v: &[f64]) -> Option<[f64; 2]> {
@@ -511,6 +592,34 @@ waypoints = [[0, 1], [-1, 0]]
 
     fn bad(text: &str) -> ScenarioError {
         Scenario::parse(text, "bad.toml", "bad").unwrap_err()
+    }
+
+    /// A scenario that arrives as JSON from a peer is checked as a file is: each broken field
+    /// is refused by name, and the good one passes.
+    #[test]
+    fn a_scenario_from_a_peer_is_checked_like_a_file() {
+        let good = Scenario::parse(GOOD, "t.toml", "t").unwrap();
+        assert_eq!(good.check("sim/scenario"), Ok(()));
+        let mut zero_horizon = good.clone();
+        zero_horizon.controller.horizon = 0;
+        let mut nan_dt = good.clone();
+        nan_dt.dt = f64::NAN;
+        let mut same_start = good.clone();
+        same_start.agents[1].start = same_start.agents[0].start;
+        let mut outside = good.clone();
+        outside.agents[0].route = vec![[9.0, 0.0]];
+        let mut nan_goal = good.clone();
+        nan_goal.agents[1].route = vec![[f64::NAN, 0.0]];
+        for (bad, field) in [
+            (zero_horizon, "controller.horizon"),
+            (nan_dt, "dt"),
+            (same_start, "agents[id 1].start"),
+            (outside, "agents[id 0].goal"),
+            (nan_goal, "agents[id 1]"),
+        ] {
+            let e = bad.check("sim/scenario").unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
     }
 
     #[test]

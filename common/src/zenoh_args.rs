@@ -96,8 +96,12 @@ pub async fn fetch_scenario(
             .map_err(|e| anyhow::anyhow!("get scenario: {e}"))?;
         while let Ok(reply) = replies.recv_async().await {
             if let Ok(sample) = reply.result() {
-                return serde_json::from_slice(&sample.payload().to_bytes())
-                    .context("the simulator's scenario is not valid JSON");
+                let scenario: crate::Scenario =
+                    serde_json::from_slice(&sample.payload().to_bytes())
+                        .context("the simulator's scenario is not valid JSON")?;
+                // Checked as a file would be: whoever answers on sim/scenario is a peer, not us.
+                scenario.check(&keys.sim_scenario())?;
+                return Ok(scenario);
             }
         }
         if std::time::Instant::now() > deadline {

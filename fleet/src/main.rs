@@ -36,111 +36,124 @@ struct ScenarioArgs {
     set: Vec<String>,
 }
 
-// `Run` carries every flag of the launcher; the enum is built once per process.
-#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// Sequential loop in one process, no network: the ground truth.
-    Reference {
-        #[command(flatten)]
-        scenario: ScenarioArgs,
-        /// Write the summary JSON here.
-        #[arg(long)]
-        summary: Option<PathBuf>,
-        /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
-        #[arg(long)]
-        trace: Option<PathBuf>,
-    },
+    Reference(ReferenceArgs),
     /// The whole system on Zenoh: simulator and agents, embedded (one process, one Zenoh session
     /// per role) or as child processes.
-    Run {
-        #[command(flatten)]
-        scenario: ScenarioArgs,
-        /// Start simulator and agents as child processes instead of tasks.
-        #[arg(long)]
-        processes: bool,
-        #[command(flatten)]
-        clock: common::config::ClockArgs,
-        /// Write the summary JSON here.
-        #[arg(long)]
-        summary: Option<PathBuf>,
-        /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
-        #[arg(long)]
-        trace: Option<PathBuf>,
-        /// Key prefix: dmpc/<fleet>/...
-        #[arg(long, default_value = "demo")]
-        fleet: String,
-        /// Scenario agents not to start (to see the fleet carry on without them).
-        #[arg(long, value_name = "ID")]
-        skip_agent: Vec<u32>,
-        /// Draw the trajectories and the minimum-distance curve into this PNG.
-        #[arg(long, value_name = "FILE.png")]
-        plot: Option<PathBuf>,
-        /// Record the run as a Rerun session file (starts the logger; open it with `rerun FILE.rrd`).
-        #[arg(long, value_name = "FILE.rrd")]
-        record: Option<PathBuf>,
-        /// Wait for this many observers (`alive/observer/*` liveliness tokens) before the first tick.
-        #[arg(long, default_value_t = 0)]
-        wait_observers: usize,
-        #[command(flatten)]
-        zenoh: common::zenoh_args::ZenohArgs,
-    },
+    Run(RunArgs),
     /// The controller on generated scenes beside ORCA (same starts and goals): a table per
     /// suite on stdout, one CSV line per scene, a PNG of success and makespan against N.
-    Bench {
-        /// Suites to run, comma-separated: paper, circles, random, dir.
-        #[arg(long, value_delimiter = ',', default_value = "paper,circles,random")]
-        suite: Vec<String>,
-        /// Robot counts of the random suites.
-        #[arg(long, value_delimiter = ',', default_value = "8,16,32,64")]
-        sizes: Vec<usize>,
-        /// Robot counts of the circle suite.
-        #[arg(long, value_delimiter = ',', default_value = "4,8,16,32,64")]
-        circles: Vec<usize>,
-        /// Seeds per (density, size) of the random suites.
-        #[arg(long, default_value_t = 20)]
-        seeds: u64,
-        /// First seed (seeds are seed-base .. seed-base + seeds): tune on some, report on others.
-        #[arg(long, default_value_t = 1000)]
-        seed_base: u64,
-        /// Directory of scenario files for the suite `dir`.
-        #[arg(long)]
-        dir: Option<PathBuf>,
-        /// Collision constraint mode (overrides every scene).
-        #[arg(long, value_enum)]
-        collision: Option<CollisionMode>,
-        /// Any controller setting, for every scene (repeatable): `--set alpha=0.8`.
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        set: Vec<String>,
-        /// Scenes run at once [default: the machine's cores].
-        #[arg(long)]
-        jobs: Option<usize>,
-        /// Skip the ORCA baseline.
-        #[arg(long)]
-        no_orca: bool,
-        /// Write one line per scene here.
-        #[arg(long, value_name = "FILE.csv")]
-        csv: Option<PathBuf>,
-        /// Draw success % and makespan / bound against N here.
-        #[arg(long, value_name = "FILE.png")]
-        png: Option<PathBuf>,
-    },
+    Bench(BenchArgs),
     /// Print the validated scenario as JSON: generators expanded, every controller setting.
-    Show {
-        #[command(flatten)]
-        scenario: ScenarioArgs,
-    },
+    Show(ShowArgs),
     /// Write the QP that agent I solves at cycle K, in standard conic form, as JSON.
-    QpExport {
-        #[command(flatten)]
-        scenario: ScenarioArgs,
-        #[arg(long)]
-        agent: u32,
-        #[arg(long)]
-        cycle: u64,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    QpExport(QpExportArgs),
+}
+
+#[derive(clap::Args)]
+struct ReferenceArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Write the summary JSON here.
+    #[arg(long)]
+    summary: Option<PathBuf>,
+    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
+    #[arg(long)]
+    trace: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Start simulator and agents as child processes instead of tasks.
+    #[arg(long)]
+    processes: bool,
+    #[command(flatten)]
+    clock: common::config::ClockArgs,
+    /// Write the summary JSON here.
+    #[arg(long)]
+    summary: Option<PathBuf>,
+    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
+    #[arg(long)]
+    trace: Option<PathBuf>,
+    /// Key prefix: dmpc/<fleet>/...
+    #[arg(long, default_value = "demo")]
+    fleet: String,
+    /// Scenario agents not to start (to see the fleet carry on without them).
+    #[arg(long, value_name = "ID")]
+    skip_agent: Vec<u32>,
+    /// Draw the trajectories and the minimum-distance curve into this PNG.
+    #[arg(long, value_name = "FILE.png")]
+    plot: Option<PathBuf>,
+    /// Record the run as a Rerun session file (starts the logger; open it with `rerun FILE.rrd`).
+    #[arg(long, value_name = "FILE.rrd")]
+    record: Option<PathBuf>,
+    /// Wait for this many observers (`alive/observer/*` liveliness tokens) before the first tick.
+    #[arg(long, default_value_t = 0)]
+    wait_observers: usize,
+    #[command(flatten)]
+    zenoh: common::zenoh_args::ZenohArgs,
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// Suites to run, comma-separated: paper, circles, random, dir.
+    #[arg(long, value_delimiter = ',', default_value = "paper,circles,random")]
+    suite: Vec<String>,
+    /// Robot counts of the random suites.
+    #[arg(long, value_delimiter = ',', default_value = "8,16,32,64")]
+    sizes: Vec<usize>,
+    /// Robot counts of the circle suite.
+    #[arg(long, value_delimiter = ',', default_value = "4,8,16,32,64")]
+    circles: Vec<usize>,
+    /// Seeds per (density, size) of the random suites.
+    #[arg(long, default_value_t = 20)]
+    seeds: u64,
+    /// First seed (seeds are seed-base .. seed-base + seeds): tune on some, report on others.
+    #[arg(long, default_value_t = 1000)]
+    seed_base: u64,
+    /// Directory of scenario files for the suite `dir`.
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Collision constraint mode (overrides every scene).
+    #[arg(long, value_enum)]
+    collision: Option<CollisionMode>,
+    /// Any controller setting, for every scene (repeatable): `--set alpha=0.8`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Scenes run at once [default: the machine's cores].
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Skip the ORCA baseline.
+    #[arg(long)]
+    no_orca: bool,
+    /// Write one line per scene here.
+    #[arg(long, value_name = "FILE.csv")]
+    csv: Option<PathBuf>,
+    /// Draw success % and makespan / bound against N here.
+    #[arg(long, value_name = "FILE.png")]
+    png: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct ShowArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+}
+
+#[derive(clap::Args)]
+struct QpExportArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    #[arg(long)]
+    agent: u32,
+    #[arg(long)]
+    cycle: u64,
+    #[arg(long)]
+    out: PathBuf,
 }
 
 /// Bad input: reported, exit status 2.
@@ -184,181 +197,158 @@ fn write_summary(
     Ok(())
 }
 
+/// Runs the command; `Ok(false)`: it ran, and did not succeed (exit status 3).
 fn run(cli: Cli) -> anyhow::Result<bool> {
     match cli.command {
-        Command::Reference {
-            scenario,
-            summary,
-            trace,
-        } => {
-            let s = load(&scenario)?;
-            let mut reference = ReferenceLoop::new(&s);
-            let result = reference.run();
-            print!("{}", result.table());
-            write_summary(&summary, &result)?;
-            if let Some(path) = trace {
-                std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory))
-                    .with_context(|| format!("writing {}", path.display()))?;
-            }
-            Ok(result.success)
-        }
-        Command::Run {
-            scenario,
-            processes,
-            clock,
-            summary,
-            trace,
-            fleet,
-            skip_agent,
-            plot,
-            record,
-            wait_observers,
-            zenoh,
-        } => {
-            let s = load(&scenario)?;
-            if processes
-                && (scenario.collision.is_some()
-                    || scenario.neighbours.is_some()
-                    || !scenario.set.is_empty())
-            {
-                return Err(BadInput("--collision/--neighbours/--set with --processes: put them in the scenario's [controller] table".into()).into());
-            }
-            let mut opts = fleet::launcher::RunOptions::new(&fleet, zenoh);
-            opts.realtime = clock.realtime;
-            opts.until = clock.until();
-            opts.skip_agents = skip_agent;
-            opts.wait_observers = wait_observers;
-            opts.record = record;
-            let rt = tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()?;
-            let result = rt.block_on(async {
-                common::shutdown::stop_on_signal(opts.stop.clone());
-                if processes {
-                    // The simulator process writes the trace; a plot is drawn from it.
-                    let tmp_trace = std::env::temp_dir()
-                        .join(format!("fleet-trace-{}.csv", std::process::id()));
-                    let trace_path = trace
-                        .clone()
-                        .or_else(|| plot.as_ref().map(|_| tmp_trace.clone()));
-                    let summary = fleet::launcher::run_processes(
-                        &scenario.scenario,
-                        &s,
-                        &opts,
-                        trace_path.as_deref(),
-                    )
-                    .await?;
-                    if let (Some(png), Some(t)) = (&plot, &trace_path) {
-                        let trajectory =
-                            fleet::plot::trajectory_from_csv(&std::fs::read_to_string(t)?)?;
-                        fleet::plot::plot_run(png, &s, &trajectory)?;
-                    }
-                    let _ = std::fs::remove_file(&tmp_trace);
-                    anyhow::Ok(summary)
-                } else {
-                    let (summary, trajectory) = fleet::launcher::run_embedded(&s, &opts).await?;
-                    if let Some(path) = &trace {
-                        std::fs::write(path, fleet::trace_csv(&s.ids(), &trajectory))
-                            .with_context(|| format!("writing {}", path.display()))?;
-                    }
-                    if let Some(png) = &plot {
-                        fleet::plot::plot_run(png, &s, &trajectory)?;
-                    }
-                    Ok(summary)
-                }
-            })?;
-            print!("{}", result.table());
-            write_summary(&summary, &result)?;
-            Ok(result.success)
-        }
-        Command::Bench {
-            suite,
-            sizes,
-            circles,
-            seeds,
-            seed_base,
-            dir,
-            collision,
-            set,
-            jobs,
-            no_orca,
-            csv,
-            png,
-        } => {
-            let spec = fleet::bench::BenchSpec {
-                suites: suite,
-                sizes,
-                circle_sizes: circles,
-                seeds,
-                seed_base,
-                dir,
-                collision,
-                overrides: set,
-            };
-            let scenes = fleet::bench::scenes(&spec).map_err(|e| BadInput(format!("{e:#}")))?;
-            let jobs =
-                jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            eprintln!("fleet bench: {} scenes on {jobs} threads", scenes.len());
-            let results = fleet::bench::run_all(&scenes, jobs, !no_orca);
-            let rows = fleet::bench::suite_rows(&results);
-            print!("{}", fleet::bench::table(&rows));
-            if let Some(path) = &csv {
-                fleet::bench::write_csv(path, &results)
-                    .with_context(|| format!("writing {}", path.display()))?;
-            }
-            if let Some(path) = &png {
-                fleet::plot::plot_bench(path, &rows)?;
-            }
+        Command::Reference(args) => reference(args),
+        Command::Run(args) => run_fleet(args),
+        Command::Bench(args) => bench(args),
+        Command::Show(args) => {
+            println!("{}", serde_json::to_string_pretty(&load(&args.scenario)?)?);
             Ok(true)
         }
-        Command::Show { scenario } => {
-            println!("{}", serde_json::to_string_pretty(&load(&scenario)?)?);
-            Ok(true)
-        }
-        Command::QpExport {
-            scenario,
-            agent,
-            cycle,
-            out,
-        } => {
-            let s = load(&scenario)?;
-            let index = s.agents.iter().position(|a| a.id == agent).ok_or_else(|| {
-                BadInput(format!(
-                    "--agent {agent}: no such agent in {} (ids {:?})",
-                    scenario.scenario.display(),
-                    s.ids()
-                ))
-            })?;
-            let mut r = ReferenceLoop::new(&s);
-            r.controllers[index].keep_last_qp(true);
-            while r.controllers[index].cycle() <= cycle {
-                if r.world.done() {
-                    return Err(BadInput(format!(
-                        "--cycle {cycle}: the run ends after {} cycles",
-                        r.controllers[index].cycle()
-                    ))
-                    .into());
-                }
-                r.step();
-            }
-            let (local, sol) = r.controllers[index].last_qp().expect("kept");
-            let mut json = local.qp.export_json(sol.as_ref());
-            json["agent"] = agent.into();
-            json["cycle"] = cycle.into();
-            json["active_neighbours"] = serde_json::to_value(&local.active)?;
-            std::fs::write(&out, serde_json::to_string_pretty(&json)?)
-                .with_context(|| format!("writing {}", out.display()))?;
-            println!(
-                "agent {agent} cycle {cycle}: {} variables, {} rows ({} equalities), objective {}",
-                local.qp.n,
-                local.qp.m(),
-                local.qp.n_eq,
-                sol.as_ref()
-                    .map_or("none".into(), |s| format!("{:.9}", s.objective))
-            );
-            Ok(true)
-        }
+        Command::QpExport(args) => qp_export(args),
     }
+}
+
+/// `fleet reference`: the sequential loop, no network.
+fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
+    let s = load(&args.scenario)?;
+    let mut reference = ReferenceLoop::new(&s);
+    let result = reference.run();
+    print!("{}", result.table());
+    write_summary(&args.summary, &result)?;
+    if let Some(path) = args.trace {
+        std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(result.success)
+}
+
+/// `fleet run`: the whole system on Zenoh, embedded or as child processes.
+fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
+    let s = load(&args.scenario)?;
+    let overridden = args.scenario.collision.is_some()
+        || args.scenario.neighbours.is_some()
+        || !args.scenario.set.is_empty();
+    if args.processes && overridden {
+        return Err(BadInput("--collision/--neighbours/--set with --processes: put them in the scenario's [controller] table".into()).into());
+    }
+    let mut opts = fleet::launcher::RunOptions::new(&args.fleet, args.zenoh);
+    opts.realtime = args.clock.realtime;
+    opts.until = args.clock.until();
+    opts.skip_agents = args.skip_agent;
+    opts.wait_observers = args.wait_observers;
+    opts.record = args.record;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let (trace, plot) = (args.trace, args.plot);
+    let result = rt.block_on(async {
+        common::shutdown::stop_on_signal(opts.stop.clone());
+        if !args.processes {
+            let (summary, trajectory) = fleet::launcher::run_embedded(&s, &opts).await?;
+            if let Some(path) = &trace {
+                std::fs::write(path, fleet::trace_csv(&s.ids(), &trajectory))
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            if let Some(png) = &plot {
+                fleet::plot::plot_run(png, &s, &trajectory)?;
+            }
+            return anyhow::Ok(summary);
+        }
+        // The simulator process writes the trace; a plot is drawn from it.
+        let tmp_trace =
+            std::env::temp_dir().join(format!("fleet-trace-{}.csv", std::process::id()));
+        let trace_path = trace.or_else(|| plot.as_ref().map(|_| tmp_trace.clone()));
+        let summary = fleet::launcher::run_processes(
+            &args.scenario.scenario,
+            &s,
+            &opts,
+            trace_path.as_deref(),
+        )
+        .await?;
+        if let (Some(png), Some(t)) = (&plot, &trace_path) {
+            let trajectory = fleet::plot::trajectory_from_csv(&std::fs::read_to_string(t)?)?;
+            fleet::plot::plot_run(png, &s, &trajectory)?;
+        }
+        let _ = std::fs::remove_file(&tmp_trace);
+        Ok(summary)
+    })?;
+    print!("{}", result.table());
+    write_summary(&args.summary, &result)?;
+    Ok(result.success)
+}
+
+/// `fleet bench`: generated scenes beside ORCA, a table per suite.
+fn bench(args: BenchArgs) -> anyhow::Result<bool> {
+    let spec = fleet::bench::BenchSpec {
+        suites: args.suite,
+        sizes: args.sizes,
+        circle_sizes: args.circles,
+        seeds: args.seeds,
+        seed_base: args.seed_base,
+        dir: args.dir,
+        collision: args.collision,
+        overrides: args.set,
+    };
+    let scenes = fleet::bench::scenes(&spec).map_err(|e| BadInput(format!("{e:#}")))?;
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    eprintln!("fleet bench: {} scenes on {jobs} threads", scenes.len());
+    let results = fleet::bench::run_all(&scenes, jobs, !args.no_orca);
+    let rows = fleet::bench::suite_rows(&results);
+    print!("{}", fleet::bench::table(&rows));
+    if let Some(path) = &args.csv {
+        fleet::bench::write_csv(path, &results)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.png {
+        fleet::plot::plot_bench(path, &rows)?;
+    }
+    Ok(true)
+}
+
+/// `fleet qp-export`: the QP agent I solves at cycle K, as JSON.
+fn qp_export(args: QpExportArgs) -> anyhow::Result<bool> {
+    let (agent, cycle) = (args.agent, args.cycle);
+    let s = load(&args.scenario)?;
+    let index = s.agents.iter().position(|a| a.id == agent).ok_or_else(|| {
+        BadInput(format!(
+            "--agent {agent}: no such agent in {} (ids {:?})",
+            args.scenario.scenario.display(),
+            s.ids()
+        ))
+    })?;
+    let mut r = ReferenceLoop::new(&s);
+    r.controllers[index].keep_last_qp(true);
+    while r.controllers[index].cycle() <= cycle {
+        if r.world.done() {
+            return Err(BadInput(format!(
+                "--cycle {cycle}: the run ends after {} cycles",
+                r.controllers[index].cycle()
+            ))
+            .into());
+        }
+        r.step();
+    }
+    let (local, sol) = r.controllers[index].last_qp().expect("kept");
+    let mut json = local.qp.export_json(sol.as_ref());
+    json["agent"] = agent.into();
+    json["cycle"] = cycle.into();
+    json["active_neighbours"] = serde_json::to_value(&local.active)?;
+    std::fs::write(&args.out, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "agent {agent} cycle {cycle}: {} variables, {} rows ({} equalities), objective {}",
+        local.qp.n,
+        local.qp.m(),
+        local.qp.n_eq,
+        sol.as_ref()
+            .map_or("none".into(), |s| format!("{:.9}", s.objective))
+    );
+    Ok(true)
 }
 
 fn main() -> ExitCode {

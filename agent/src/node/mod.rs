@@ -26,6 +26,7 @@ use cache::PlanCache;
 use common::goal::GoalRequest;
 use common::keys::Keys;
 use common::messages::{EventKind, Pose, TickMsg};
+use common::tasks::Tasks;
 use common::zenoh_args::{fetch_scenario, AliveSet};
 use common::ControlStatus;
 use events::Events;
@@ -33,7 +34,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, Notify};
-use tokio::task::JoinHandle;
 use zenoh::bytes::Encoding;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
@@ -71,18 +71,6 @@ pub struct AgentReport {
     /// Cycles in which a late neighbour made the agent keep its previous plan.
     pub holds: u64,
     pub fallbacks: u64,
-}
-
-/// The tasks an agent spawned, aborted when this is dropped: every way out of [`run_agent`], an
-/// early `?` included, stops them.
-struct Tasks(Vec<JoinHandle<()>>);
-
-impl Drop for Tasks {
-    fn drop(&mut self) {
-        for t in &self.0 {
-            t.abort();
-        }
-    }
 }
 
 /// Whether the simulator is still there (its liveliness token), and a wake-up when it goes.
@@ -163,7 +151,9 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         scenario.robot_radius,
     );
     let (barrier, barrier_task) = Barrier::serve(&session, &keys, id).await?;
-    let mut tasks = Tasks(vec![barrier_task]);
+    // Aborted when this function returns, however it returns.
+    let mut tasks = Tasks::new();
+    tasks.push(barrier_task);
     let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
     let simulator = SimulatorWatch::new(&session, &keys).await?;
     let current_tick = Arc::new(AtomicU64::new(0));
@@ -187,7 +177,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         current_tick.clone(),
     )
     .await?;
-    tasks.0.extend(goal_tasks);
+    tasks.extend(goal_tasks);
     let ticks = session
         .declare_subscriber(keys.sim_tick())
         .await

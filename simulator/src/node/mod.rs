@@ -1,0 +1,416 @@
+//! The simulator on Zenoh: owns time and the world, serves the scenario, scores the run.
+//!
+//! Lockstep (default): publish tick k (`sim/tick` with every state, and each `agent/{id}/state`),
+//! wait for every alive agent's command for tick k (bounded by `cmd_timeout`), integrate, repeat —
+//! deterministic and faster than real time. Real time: step on the wall clock every dt with the
+//! latest command of each robot; a late command lands on the next tick, and a tick the clock has
+//! already passed is dropped rather than run in a burst.
+//!
+//! When the run ends is [`RunEnd`]'s choice; a stop (the [`SimOptions::stop`] flag, set by the
+//! binaries on SIGINT/SIGTERM, or a get on `sim/stop`) always ends it with a summary.
+
+mod services;
+
+use crate::clock::Clock;
+use crate::commands::CommandGate;
+use crate::World;
+use anyhow::anyhow;
+use common::keys::Keys;
+use common::messages::{Ended, EventKind, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::tasks::Tasks;
+use common::zenoh_args::AliveSet;
+use common::{RunEnd, Scenario};
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::bytes::Encoding;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::sample::{Sample, SampleKind};
+use zenoh::Session;
+
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    pub fleet: String,
+    pub realtime: bool,
+    pub until: RunEnd,
+    /// Set it to end the run (after the current tick) with a final tick and a summary.
+    pub stop: Arc<AtomicBool>,
+    /// How long to wait for the scenario's agents to come alive before starting without the
+    /// missing ones.
+    pub startup_timeout: Duration,
+    /// Lockstep: the longest wait for one tick's commands.
+    pub cmd_timeout: Duration,
+    /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
+    /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
+    pub max_missed_ticks: u32,
+    /// Real time: a robot whose latest command is more than this many ticks old is held (zero
+    /// input) until its agent sends again — a dead or cut-off agent stops its robot (see
+    /// [`crate::commands::CommandGate`]).
+    pub watchdog_ticks: u64,
+    /// Wait (within `startup_timeout`) for this many observers (`alive/observer/*` tokens:
+    /// loggers, scripts) before the first tick, so that they miss nothing.
+    pub wait_observers: usize,
+}
+
+impl SimOptions {
+    pub fn new(fleet: &str) -> Self {
+        SimOptions {
+            fleet: fleet.into(),
+            realtime: false,
+            until: RunEnd::Arrived,
+            stop: Arc::new(AtomicBool::new(false)),
+            startup_timeout: Duration::from_secs(20),
+            cmd_timeout: Duration::from_secs(2),
+            max_missed_ticks: 3,
+            watchdog_ticks: 3,
+            wait_observers: 0,
+        }
+    }
+}
+
+/// Statistics gathered from the agents' plans.
+#[derive(Default)]
+struct PlanStats {
+    solve_us: Vec<u64>,
+    /// Latest running totals per agent: (barrier_timeouts, fallbacks, detours).
+    totals: BTreeMap<u32, (u64, u64, u64)>,
+}
+
+fn z(e: zenoh::Error) -> anyhow::Error {
+    anyhow!("{e}")
+}
+
+/// Who is watching: the `alive/observer/*` tokens.
+async fn watch_observers(
+    session: &Session,
+    keys: &Keys,
+) -> anyhow::Result<(Subscriber<()>, Arc<Mutex<BTreeSet<String>>>)> {
+    let observers = Arc::new(Mutex::new(BTreeSet::<String>::new()));
+    let set = observers.clone();
+    let sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive_role("observer"))
+        .history(true)
+        .callback(move |s| {
+            let mut o = set.lock().unwrap();
+            match s.kind() {
+                SampleKind::Put => o.insert(s.key_expr().to_string()),
+                SampleKind::Delete => o.remove(s.key_expr().as_str()),
+            };
+        })
+        .await
+        .map_err(z)?;
+    Ok((sub, observers))
+}
+
+/// Solve times and running totals from the agents' plans, for the summary.
+async fn watch_plans(
+    session: &Session,
+    keys: &Keys,
+    scenario: &Scenario,
+    tick_now: Arc<AtomicU64>,
+) -> anyhow::Result<(Subscriber<()>, Arc<Mutex<PlanStats>>)> {
+    let stats = Arc::new(Mutex::new(PlanStats::default()));
+    let stats_cb = stats.clone();
+    let horizon = scenario.controller.horizon;
+    let plan_ids = scenario.ids();
+    let sub = session
+        .declare_subscriber(keys.plans())
+        .callback(move |s| {
+            // Only a plan of this tick (or the one before), of a robot of the scenario, with the
+            // horizon's shape counts: a stranger's plan of cycle 2^64 - 1 once reset a robot's
+            // running totals in the summary.
+            if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                let now = tick_now.load(Ordering::SeqCst);
+                if !plan_ids.contains(&p.id)
+                    || p.poses.len() != horizon + 1
+                    || p.cycle > now
+                    || p.cycle.saturating_add(1) < now
+                {
+                    return;
+                }
+                let mut st = stats_cb.lock().unwrap();
+                st.solve_us.push(p.solve_us);
+                st.totals
+                    .insert(p.id, (p.barrier_timeouts, p.fallbacks, p.detours));
+            }
+        })
+        .await
+        .map_err(z)?;
+    Ok((sub, stats))
+}
+
+/// The simulator's publishers: the tick (with every state), the metrics, each robot's state.
+/// Ticks, states and the summary must never be dropped (docs/design.md, "Delivery").
+struct Outputs {
+    tick: Publisher<'static>,
+    metrics: Publisher<'static>,
+    states: BTreeMap<u32, Publisher<'static>>,
+    d_safe: f64,
+}
+
+impl Outputs {
+    async fn declare(session: &Session, keys: &Keys, scenario: &Scenario) -> anyhow::Result<Self> {
+        let publisher = |key: String| {
+            session
+                .declare_publisher(key)
+                .encoding(Encoding::APPLICATION_JSON)
+                .congestion_control(CongestionControl::Block)
+        };
+        let mut states = BTreeMap::new();
+        for i in scenario.ids() {
+            states.insert(i, publisher(keys.state(i)).await.map_err(z)?);
+        }
+        Ok(Outputs {
+            tick: publisher(keys.sim_tick()).await.map_err(z)?,
+            metrics: publisher(keys.sim_metrics()).await.map_err(z)?,
+            states,
+            d_safe: scenario.d_safe,
+        })
+    }
+
+    /// Every robot's `agent/{id}/state`, then `sim/tick` (`done`: the run is over).
+    async fn tick(&self, world: &World, done: bool) -> anyhow::Result<()> {
+        let states = world.states();
+        for st in &states {
+            self.states[&st.id]
+                .put(serde_json::to_vec(st)?)
+                .await
+                .map_err(z)?;
+        }
+        let msg = TickMsg {
+            tick: world.tick(),
+            t: world.time(),
+            states,
+            done,
+        };
+        self.tick.put(serde_json::to_vec(&msg)?).await.map_err(z)
+    }
+
+    /// `sim/metrics`: cheap accessors, not a whole summary, every tick.
+    async fn metrics(&self, world: &World) -> anyhow::Result<()> {
+        let m = MetricsMsg {
+            tick: world.tick(),
+            t: world.time(),
+            min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
+            collisions: world.collisions(),
+            arrived: world.arrived(),
+            d_safe: self.d_safe,
+        };
+        self.metrics.put(serde_json::to_vec(&m)?).await.map_err(z)
+    }
+}
+
+/// Starts when every agent of the scenario is alive and `wait_observers` observers watch, or
+/// after the start-up timeout, or on a stop.
+async fn wait_for_start(
+    ids: &BTreeSet<u32>,
+    alive: &AliveSet,
+    observers: &Mutex<BTreeSet<String>>,
+    opts: &SimOptions,
+) {
+    let deadline = Instant::now() + opts.startup_timeout;
+    loop {
+        let n = alive.lock().unwrap().intersection(ids).count();
+        let watching = observers.lock().unwrap().len();
+        let stopped = opts.stop.load(Ordering::SeqCst);
+        if (n == ids.len() && watching >= opts.wait_observers)
+            || Instant::now() > deadline
+            || stopped
+        {
+            tracing::info!(alive = n, expected = ids.len(), "simulator starting");
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Offers tick `k`'s commands to the gate until it has all it waits for (lockstep) or the
+/// deadline passes (lockstep: the command timeout; real time: the next tick).
+async fn gather_commands(
+    gate: &mut CommandGate,
+    cmds: &Subscriber<FifoChannelHandler<Sample>>,
+    alive: &AliveSet,
+    keys: &Keys,
+    k: u64,
+    deadline: Instant,
+) {
+    loop {
+        if gate.complete(&alive.lock().unwrap()) {
+            return;
+        }
+        let remaining = deadline.saturating_duration_since(Instant::now());
+        if remaining.is_zero() {
+            return;
+        }
+        match tokio::time::timeout(remaining, cmds.recv_async()).await {
+            Ok(Ok(sample)) => {
+                let key_id = keys.agent_id_of(sample.key_expr().as_str());
+                // Rejections are counted by reason and reported once, at the end.
+                let _ = gate.offer(key_id, &sample.payload().to_bytes(), k);
+            }
+            Ok(Err(_)) | Err(_) => return,
+        }
+    }
+}
+
+/// Accepted goals and cancels change what "arrived" means for that robot. Only an event whose
+/// key matches its id counts (a rogue put for another robot does not re-score it).
+fn apply_events(
+    events: &Subscriber<FifoChannelHandler<Sample>>,
+    world: &mut World,
+    keys: &Keys,
+    ids: &BTreeSet<u32>,
+) {
+    while let Ok(Some(sample)) = events.try_recv() {
+        let Ok(ev) =
+            serde_json::from_slice::<common::messages::EventMsg>(&sample.payload().to_bytes())
+        else {
+            continue;
+        };
+        let own_key = keys.agent_id_of(sample.key_expr().as_str()) == Some(ev.id);
+        if !own_key || !ids.contains(&ev.id) {
+            continue;
+        }
+        match ev.kind {
+            EventKind::GoalAccepted => {
+                if let Ok(route) =
+                    serde_json::from_value::<Vec<[f64; 2]>>(ev.detail["waypoints"].clone())
+                {
+                    world.set_route(ev.id, &route);
+                }
+            }
+            EventKind::Cancelled => world.set_route(ev.id, &[]),
+            _ => {}
+        }
+    }
+}
+
+/// Whether the run is over by its own rule (a stop is checked apart).
+fn finished(world: &World, until: RunEnd, max_ticks: u64) -> bool {
+    match until {
+        RunEnd::Arrived => world.done(),
+        RunEnd::MaxTime => world.tick() >= max_ticks,
+        RunEnd::Stopped => false,
+    }
+}
+
+/// The run's summary: the world's score, the agents' totals, the gate's counts, the ending.
+fn summarize(
+    world: &World,
+    stats: &PlanStats,
+    gate: &CommandGate,
+    opts: &SimOptions,
+    max_ticks: u64,
+    wall_s: f64,
+) -> Summary {
+    let (bt, fb, de) = stats
+        .totals
+        .values()
+        .fold((0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
+    let mut s = world.summary(wall_s, &stats.solve_us, bt, fb, de);
+    if opts.until != RunEnd::Arrived {
+        // A run without an end of its own succeeds when nobody came too close.
+        s.success = s.collisions == 0;
+    }
+    s.late_commands = gate.late;
+    s.watchdog_holds = gate.held;
+    s.rejected_commands += gate.rejected_total();
+    if !finished(world, opts.until, max_ticks) {
+        s.ended = Ended::Stopped;
+    } else if opts.until == RunEnd::MaxTime {
+        s.ended = Ended::MaxTime;
+    }
+    s
+}
+
+/// The whole run: returns the summary (also put on `sim/summary`). Also the world's trajectory.
+pub async fn run_simulator(
+    session: Session,
+    scenario: Scenario,
+    opts: SimOptions,
+) -> anyhow::Result<(Summary, Vec<Vec<[f64; 3]>>)> {
+    let keys = Keys::new(&opts.fleet);
+    let ids: BTreeSet<u32> = scenario.ids().into_iter().collect();
+    let tick_now = Arc::new(AtomicU64::new(0));
+    // Aborted when this function returns, however it returns.
+    let mut tasks = Tasks::new();
+    tasks.push(services::scenario(&session, &keys, &scenario).await?);
+    tasks.push(services::unknown_goals(&session, &keys, ids.clone()).await?);
+    tasks.push(services::stop(&session, &keys, opts.stop.clone(), tick_now.clone()).await?);
+    let (_alive_sub, alive) = common::zenoh_args::alive_set(&session, &keys, "agent").await?;
+    let (_observer_sub, observers) = watch_observers(&session, &keys).await?;
+    let (_plan_sub, stats) = watch_plans(&session, &keys, &scenario, tick_now.clone()).await?;
+    let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
+    let events = session.declare_subscriber(keys.events()).await.map_err(z)?;
+    let outputs = Outputs::declare(&session, &keys, &scenario).await?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive("simulator", "0"))
+        .await
+        .map_err(z)?;
+    wait_for_start(&ids, &alive, &observers, &opts).await;
+
+    let started = Instant::now();
+    let max_ticks = scenario.max_ticks();
+    let mut world = World::new(&scenario);
+    let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
+    let mut gate = CommandGate::new(
+        ids.iter().copied(),
+        opts.realtime,
+        opts.watchdog_ticks,
+        opts.max_missed_ticks,
+    );
+    let mut clock = Clock::new(
+        opts.realtime,
+        Duration::from_secs_f64(scenario.dt),
+        opts.cmd_timeout,
+        Instant::now(),
+    );
+    outputs.metrics(&world).await?;
+    while !finished(&world, opts.until, max_ticks) && !opts.stop.load(Ordering::SeqCst) {
+        let k = world.tick();
+        tick_now.store(k, Ordering::SeqCst);
+        outputs.tick(&world, false).await?;
+        // All alive agents' commands for tick k (lockstep), or whatever came in by the next
+        // wall-clock tick (real time).
+        let (deadline, dropped) = clock.deadline(Instant::now());
+        if dropped {
+            tracing::warn!(tick = k, "real time: behind the wall clock, ticks dropped");
+        }
+        gather_commands(&mut gate, &cmds, &alive, &keys, k, deadline).await;
+        apply_events(&events, &mut world, &keys, &ids);
+        let alive_now = alive.lock().unwrap().clone();
+        world.step(&gate.take(k, &alive_now));
+        trajectory.push(world.states().iter().map(|s| s.pose).collect());
+        outputs.metrics(&world).await?;
+    }
+    if gate.rejected_total() > 0 {
+        tracing::warn!(rejected = ?gate.rejected, "ignored commands (malformed, wrong id, wrong tick)");
+    }
+    // Let the last plans arrive, then tell the agents to stop.
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    outputs.tick(&world, true).await?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let summary = summarize(
+        &world,
+        &stats.lock().unwrap(),
+        &gate,
+        &opts,
+        max_ticks,
+        wall_s,
+    );
+    session
+        .put(keys.sim_summary(), serde_json::to_vec(&summary)?)
+        .encoding(Encoding::APPLICATION_JSON)
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(z)?;
+    // Dropping the session right after a put can discard what is still queued (seen: the last
+    // tick and the summary never reached the logger); linger briefly so they go out.
+    tokio::time::sleep(Duration::from_millis(250)).await;
+    Ok((summary, trajectory))
+}
