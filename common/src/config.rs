@@ -234,6 +234,8 @@ pub struct SettingsError {
 
 impl MpcSettings {
     /// Checks every field; the first problem found is returned.
+    ///
+    /// Long, on purpose: one range check per setting, each with its own message.
     pub fn validate(&self) -> Result<(), SettingsError> {
         let err = |field: &'static str, problem: String| Err(SettingsError { field, problem });
         let finite: [(&'static str, f64); 24] = [

@@ -65,6 +65,9 @@ struct RawGoal {
 }
 
 /// Parses and validates a goal payload against the arena (shrunk by `margin`, the robot radius).
+///
+/// Long, on purpose: one branch per shape an operator may send, each with the message that says
+/// what was wrong with it.
 pub fn parse_goal(bytes: &[u8], arena: &Arena, margin: f64) -> Result<GoalRequest, GoalError> {
     if bytes.len() > MAX_GOAL_BYTES {
         return Err(GoalError::TooLarge(bytes.len()));

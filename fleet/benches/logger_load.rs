@@ -2,7 +2,7 @@
 //! without a logger, then with the `viewer` binary recording to an `.rrd` file — reporting the
 //! fleet's wall time both ways, their ratio, and the logger's peak RSS (VmHWM) and file size.
 //!
-//! `cargo bench -p fleet --bench logger_load [-- SIM_SECONDS]` (default 60 simulated seconds).
+//! `cargo bench --workspace --bench logger_load --profile dev [-- SIM_SECONDS]` (default 60 simulated seconds).
 
 use agent::node::{run_agent, AgentOptions};
 use common::zenoh_args::{open, ZenohArgs};
@@ -80,7 +80,7 @@ fn main() {
     let (wall_off, ticks, _, _) = rt.block_on(run(&s, "load-off", false));
     let (wall_on, ticks_on, rss, size) = rt.block_on(run(&s, "load-on", true));
     println!(
-        "\n64 robots, lockstep, {sim_s} simulated s (cargo bench -p fleet --bench logger_load)"
+        "\n64 robots, lockstep, {sim_s} simulated s (cargo bench --workspace --bench logger_load --profile dev)"
     );
     println!(
         "{:>14} {:>8} {:>10} {:>16} {:>12}",

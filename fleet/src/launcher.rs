@@ -225,6 +225,9 @@ fn zenoh_flags(a: &ZenohArgs) -> Vec<String> {
 }
 
 /// Runs the fleet as child processes (`simulator`, one `agent` per robot).
+///
+/// Long, on purpose: each child's command line written out in full, so that what a user would
+/// type to start a role by hand is readable here.
 pub async fn run_processes(
     scenario_path: &Path,
     scenario: &Scenario,

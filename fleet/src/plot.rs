@@ -15,6 +15,8 @@ fn color(k: u32) -> RGBColor {
 }
 
 /// Draws `trajectory` (poses per tick, robots in id order) of `scenario` into `path`.
+///
+/// Long, on purpose: plotters' builder calls for two charts, in drawing order.
 pub fn plot_run(
     path: &Path,
     scenario: &Scenario,

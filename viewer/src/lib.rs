@@ -520,6 +520,10 @@ fn log_loop(mut logger: Logger, rx: mpsc::Receiver<Msg>) -> ViewerReport {
 }
 
 /// Logs one run: from the scenario (served by the simulator) to the summary.
+///
+/// Long, on purpose: one subscription per message kind, each forwarding into the logging
+/// thread, in the order that makes the observer token last (everything is in place when the
+/// simulator starts for it); the logging itself is [`Logger`].
 pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result<ViewerReport> {
     let keys = Keys::new(&opts.fleet);
     let scenario =

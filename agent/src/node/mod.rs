@@ -132,6 +132,10 @@ struct AgentNode {
 }
 
 /// Runs one agent until the simulator says the run is over (or disappears).
+///
+/// Long, on purpose: a flat sequence of declarations whose order is the contract (the barrier
+/// and the subscriptions before the liveliness token, so that whoever sees the token can rely on
+/// them), then the tick loop; the cycle itself is [`AgentNode::cycle`].
 pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<AgentReport> {
     let keys = Keys::new(&opts.fleet);
     let id = opts.id;
