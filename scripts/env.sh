@@ -8,7 +8,7 @@ mkdir -p "$CARGO_TARGET_DIR"
 # missing, so a set-up machine is not touched.
 ensure_system_packages() {
   local missing=()
-  for p in pkg-config libfontconfig1-dev fonts-dejavu-core; do
+  for p in pkg-config libfontconfig1-dev fonts-dejavu-core openssl; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
   done
   if [ ${#missing[@]} -gt 0 ]; then

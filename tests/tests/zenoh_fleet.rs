@@ -8,24 +8,15 @@ use common::zenoh_args::ZenohArgs;
 use common::Scenario;
 use fleet::launcher::{free_port, run_embedded, RunOptions};
 use fleet::reference::ReferenceLoop;
-use fleet_tests::{binary, read_summary, repo, run_ok, tmp};
+use fleet_tests::{binary, read_summary, repo, run_ok, tmp, ChildGuard};
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn scenario(name: &str) -> (PathBuf, Scenario) {
     let p = repo().join("scenarios").join(name);
     let s = Scenario::load(&p).unwrap();
     (p, s)
-}
-
-/// Kills a child process when dropped (a failing test must not leave zenohd behind).
-struct Guard(Child);
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn reference(s: &Scenario) -> (Summary, String) {
@@ -97,7 +88,7 @@ fn run_through_zenohd_router_equals_reference() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap_or_else(|e| panic!("cannot start {zenohd} ({e}): .ci/run installs it with cargo install zenohd --version 1.10.2 --locked"));
-    let _router = Guard(router);
+    let _router = ChildGuard(router);
     // Wait for the router's port.
     let deadline = Instant::now() + Duration::from_secs(20);
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
@@ -153,7 +144,7 @@ fn python_subscriber_sees_states_plans_and_min_distance() {
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
-    let mut fleet = Guard(fleet);
+    let mut fleet = ChildGuard(fleet);
     let py = Command::new("python3")
         .arg(repo().join("scripts/watch_fleet.py"))
         .args([

@@ -1,0 +1,131 @@
+#!/usr/bin/env python3
+"""Write the configuration of a fleet mesh with identities and access control: a `zenohd` router
+config with user/password authentication and an ACL, the password dictionary, and one client
+config per role (simulator, agent-<id> for each robot, operator, observer).
+
+    python3 scripts/secure_mesh.py --fleet demo --ids 0-3 --listen tcp/0.0.0.0:7447 \\
+        --connect tcp/ROUTER-HOST:7447 --out deploy/demo
+    zenohd -c deploy/demo/router.json5
+    simulator --scenario s.toml --fleet demo -c deploy/demo/simulator.json5
+    agent --id 2 --fleet demo -c deploy/demo/agent-2.json5
+
+What the ACL allows (everything else is denied; a denied put is dropped silently by the router):
+* every role: subscribe to and query liveliness of `dmpc/<fleet>/**`, get `sim/scenario`;
+* simulator: put `sim/*` and `agent/*/state`; serve `sim/scenario`, `sim/stop` and the catch-all
+  `agent/*/goal` (unknown ids); its liveliness token `alive/simulator/*`;
+* agent i: put `agent/i/{cmd,plan,event}`; serve `agent/i/plan` (the barrier) and `agent/i/goal`;
+  get `agent/*/plan`; its token `alive/agent/i`;
+* operator: put and get `agent/*/goal`, get `sim/stop`;
+* observer: its token `alive/observer/*`, nothing else beyond reading.
+A client without credentials, or with a wrong password, is refused at the handshake.
+
+Passwords are drawn at random (`secrets`); keep the directory private. With `--tls CERT KEY CA`
+the router listens on TLS as well (give `tls/...` endpoints) and clients check its certificate.
+"""
+import argparse
+import json
+import os
+import secrets
+
+
+def parse_ids(text: str) -> list:
+    ids = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = part.split("-")
+            ids.extend(range(int(lo), int(hi) + 1))
+        elif part:
+            ids.append(int(part))
+    return sorted(set(ids))
+
+
+def rule(rid: str, messages: list, keys: list, flows=("ingress",)) -> dict:
+    return {"id": rid, "messages": messages, "flows": list(flows), "permission": "allow", "key_exprs": keys}
+
+
+def acl(fleet: str, ids: list) -> dict:
+    p = f"dmpc/{fleet}"
+    rules = [
+        # The router delivers whatever it accepted to whoever subscribed.
+        rule("deliver", ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                         "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+             [f"{p}/**"], flows=("egress",)),
+        rule("read", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], [f"{p}/**"]),
+        rule("scenario", ["query"], [f"{p}/sim/scenario"]),
+        rule("sim-put", ["put"], [f"{p}/sim/*", f"{p}/agent/*/state"]),
+        rule("sim-serve", ["declare_queryable", "reply"],
+             [f"{p}/sim/scenario", f"{p}/sim/stop", f"{p}/agent/*/goal"]),
+        rule("sim-token", ["liveliness_token"], [f"{p}/alive/simulator/*"]),
+        rule("operator", ["put", "query"], [f"{p}/agent/*/goal"]),
+        rule("operator-stop", ["query"], [f"{p}/sim/stop"]),
+        rule("observer-token", ["liveliness_token"], [f"{p}/alive/observer/*"]),
+        rule("agent-get", ["query"], [f"{p}/agent/*/plan"]),
+    ]
+    subjects = [{"id": r, "usernames": [r]} for r in ["simulator", "operator", "observer"]]
+    policies = [
+        {"rules": ["deliver", "read", "scenario"],
+         "subjects": ["simulator", "operator", "observer"] + [f"agent-{i}" for i in ids]},
+        {"rules": ["sim-put", "sim-serve", "sim-token"], "subjects": ["simulator"]},
+        {"rules": ["operator", "operator-stop"], "subjects": ["operator"]},
+        {"rules": ["observer-token"], "subjects": ["observer"]},
+    ]
+    for i in ids:
+        a = f"agent-{i}"
+        rules.append(rule(f"{a}-put", ["put"], [f"{p}/agent/{i}/cmd", f"{p}/agent/{i}/plan", f"{p}/agent/{i}/event"]))
+        rules.append(rule(f"{a}-serve", ["declare_queryable", "reply"], [f"{p}/agent/{i}/plan", f"{p}/agent/{i}/goal"]))
+        rules.append(rule(f"{a}-token", ["liveliness_token"], [f"{p}/alive/agent/{i}"]))
+        subjects.append({"id": a, "usernames": [a]})
+        policies.append({"rules": [f"{a}-put", f"{a}-serve", f"{a}-token", "agent-get"], "subjects": [a]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--fleet", default="demo")
+    ap.add_argument("--ids", required=True, help="robot ids: 0-7 or 0,2,5")
+    ap.add_argument("--listen", action="append", default=[], help="router endpoint(s)")
+    ap.add_argument("--connect", action="append", default=[], help="the router as clients reach it")
+    ap.add_argument("--tls", nargs=3, metavar=("CERT", "KEY", "CA"),
+                    help="router certificate and key, and the CA clients check it against")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    ids = parse_ids(args.ids)
+    users = ["simulator", "operator", "observer"] + [f"agent-{i}" for i in ids]
+    passwords = {u: secrets.token_urlsafe(18) for u in users}
+    os.makedirs(args.out, exist_ok=True)
+    dictionary = os.path.join(os.path.abspath(args.out), "users.txt")
+    with open(dictionary, "w") as f:
+        f.writelines(f"{u}:{pw}\n" for u, pw in passwords.items())
+    os.chmod(dictionary, 0o600)
+    router = {
+        "mode": "router",
+        "listen": {"endpoints": args.listen or ["tcp/0.0.0.0:7447"]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary}}},
+        "access_control": acl(args.fleet, ids),
+    }
+    client_tls = {}
+    if args.tls:
+        cert, key, ca = (os.path.abspath(x) for x in args.tls)
+        router["transport"]["link"] = {"tls": {"listen_certificate": cert, "listen_private_key": key}}
+        client_tls = {"link": {"tls": {"root_ca_certificate": ca}}}
+    with open(os.path.join(args.out, "router.json5"), "w") as f:
+        json.dump(router, f, indent=2)
+    for u in users:
+        client = {
+            "mode": "client",
+            "connect": {"endpoints": args.connect or ["tcp/127.0.0.1:7447"]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"user": u, "password": passwords[u]}}, **client_tls},
+        }
+        path = os.path.join(args.out, f"{u}.json5")
+        with open(path, "w") as f:
+            json.dump(client, f, indent=2)
+        os.chmod(path, 0o600)
+    print(f"secure_mesh: wrote router.json5, users.txt and {len(users)} client configs to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
