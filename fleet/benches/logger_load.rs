@@ -16,18 +16,10 @@ fn scenario(sim_s: f64) -> Scenario {
     Scenario::parse(&text, "bench", "bench").unwrap()
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// One lockstep run; with `log = true`, a viewer process records it. Returns (wall s, ticks,
 /// viewer peak RSS in kB, file bytes).
 async fn run(s: &Scenario, fleet: &str, log: bool) -> (f64, u64, Option<u64>, Option<u64>) {
-    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let ep = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port().unwrap());
     let sim_session = open(&ZenohArgs::loopback(vec![ep.clone()], vec![]))
         .await
         .unwrap();

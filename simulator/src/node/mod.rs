@@ -328,6 +328,9 @@ fn summarize(
 }
 
 /// The whole run: returns the summary (also put on `sim/summary`). Also the world's trajectory.
+///
+/// Long, on purpose: the declarations in the order the contract needs (the liveliness token
+/// last), then the tick loop, whose steps are the functions above.
 pub async fn run_simulator(
     session: Session,
     scenario: Scenario,
