@@ -194,3 +194,27 @@ impl Drop for ChildGuard {
         let _ = self.0.wait();
     }
 }
+
+/// Starts a real `zenohd` (`$ZENOHD`, else `zenohd` on the PATH) with `args` and waits until it
+/// listens on 127.0.0.1:`port`; killed when the guard drops (a failing test must not leave it).
+pub fn start_zenohd(args: &[&std::ffi::OsStr], port: u16) -> ChildGuard {
+    let zenohd = std::env::var("ZENOHD").unwrap_or_else(|_| "zenohd".into());
+    let child = Command::new(&zenohd)
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| {
+            panic!("cannot start {zenohd} ({e}): .ci/run installs it with cargo install zenohd --version 1.10.2 --locked")
+        });
+    let guard = ChildGuard(child);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "zenohd did not listen on port {port}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    guard
+}

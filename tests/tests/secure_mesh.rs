@@ -7,10 +7,10 @@
 use common::Scenario;
 use fleet::launcher::free_port;
 use fleet::reference::ReferenceLoop;
-use fleet_tests::{binary, read_summary, repo, run_ok, tmp, ChildGuard};
+use fleet_tests::{binary, read_summary, repo, run_ok, start_zenohd, tmp, ChildGuard};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Writes the mesh's configuration for `fleet` (robots 0..=3) into a fresh directory.
 fn secure_mesh(name: &str, fleet: &str, endpoint: &str, tls: Option<&Path>) -> PathBuf {
@@ -102,21 +102,8 @@ fn certificates(name: &str) -> PathBuf {
 
 /// Starts zenohd with the mesh's router config and waits for its port.
 fn router(dir: &Path, port: u16) -> ChildGuard {
-    let zenohd = std::env::var("ZENOHD").unwrap_or_else(|_| "zenohd".into());
-    let child = Command::new(&zenohd)
-        .arg("-c")
-        .arg(dir.join("router.json5"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {zenohd} ({e}): .ci/run installs it"));
-    let guard = ChildGuard(child);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "zenohd did not listen on {port}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    guard
+    let config = dir.join("router.json5");
+    start_zenohd(&["-c".as_ref(), config.as_os_str()], port)
 }
 
 /// The outside checks (refused clients, forged puts, the barrier, liveliness) all pass.

@@ -8,7 +8,7 @@ use common::zenoh_args::ZenohArgs;
 use common::Scenario;
 use fleet::launcher::{free_port, run_embedded, RunOptions};
 use fleet::reference::ReferenceLoop;
-use fleet_tests::{binary, read_summary, repo, run_ok, tmp, ChildGuard};
+use fleet_tests::{binary, read_summary, repo, run_ok, start_zenohd, tmp, ChildGuard};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -81,23 +81,14 @@ fn run_through_zenohd_router_equals_reference() {
     let (ref_sum, _) = reference(&s);
     let port = free_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let zenohd = std::env::var("ZENOHD").unwrap_or_else(|_| "zenohd".into());
-    let router = Command::new(&zenohd)
-        .args(["-l", &endpoint, "--no-multicast-scouting"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {zenohd} ({e}): .ci/run installs it with cargo install zenohd --version 1.10.2 --locked"));
-    let _router = ChildGuard(router);
-    // Wait for the router's port.
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(
-            Instant::now() < deadline,
-            "zenohd did not listen on {endpoint}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let _router = start_zenohd(
+        &[
+            "-l".as_ref(),
+            endpoint.as_ref(),
+            "--no-multicast-scouting".as_ref(),
+        ],
+        port,
+    );
     let summary = tmp("router.json");
     run_ok(
         Command::new(binary("fleet"))
