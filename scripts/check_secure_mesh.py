@@ -74,7 +74,7 @@ def main() -> int:
         except Exception as e:
             check("a TLS client that does not trust the router's CA is refused", True, type(e).__name__)
 
-    sessions = {r: zenoh.open(config(role(r))) for r in ["simulator", "agent-0", "agent-1", "operator", "observer"]}
+    sessions = {r: zenoh.open(config(role(r))) for r in ["simulator", "agent-0", "agent-1", "agent-2", "operator", "observer"]}
     got = {}
     lock = threading.Lock()
 
@@ -115,13 +115,15 @@ def main() -> int:
     check("an observer reads everything that was allowed",
           {"agent-0 own plan", "simulator tick", "operator goal"} <= set(seen_by_observer), seen_by_observer)
 
-    # The barrier: agent 0 serves its plan; agent 1 may ask for it, may not serve it, and an
-    # operator may not ask.
+    # The barrier: agent 0 serves its plan; agent 2 may ask for it, agent 1 may not serve it, and
+    # an operator may not ask.
     q0 = sessions["agent-0"].declare_queryable(f"{p}/agent/0/plan", lambda q: q.reply(f"{p}/agent/0/plan", "from agent-0"))
     q1 = sessions["agent-1"].declare_queryable(f"{p}/agent/0/plan", lambda q: q.reply(f"{p}/agent/0/plan", "from agent-1"))
     time.sleep(1.0)
-    replies = [r.ok.payload.to_bytes().decode() for r in sessions["agent-1"].get(f"{p}/agent/0/plan?cycle=1", timeout=2.0) if r.ok is not None]
-    check("agent 1 gets agent 0's plan from agent 0 only", replies == ["from agent-0"], replies)
+    # Asked by agent 2: agent 1's own gets would reach its own queryable inside its session,
+    # never passing the router.
+    replies = [r.ok.payload.to_bytes().decode() for r in sessions["agent-2"].get(f"{p}/agent/0/plan?cycle=1", timeout=2.0) if r.ok is not None]
+    check("agent 2 gets agent 0's plan from agent 0 only (agent 1 may not serve it)", replies == ["from agent-0"], replies)
     replies = [r.ok.payload.to_bytes().decode() for r in sessions["operator"].get(f"{p}/agent/0/plan?cycle=1", timeout=2.0) if r.ok is not None]
     check("an operator cannot query the barrier", replies == [], replies)
 
