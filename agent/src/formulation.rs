@@ -128,14 +128,7 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
         {
             b.square(&terms, p.target[k] - constant, w * s.q[k]);
         }
-        let to_goal = [p.target[0] - nom[0], p.target[1] - nom[1]];
-        let near = to_goal[0].hypot(to_goal[1]) < s.heading_deweight_radius;
-        let (heading_w, wanted) = match (near, p.facing) {
-            (false, _) => (s.q[2], to_goal[1].atan2(to_goal[0])),
-            (true, Some(h)) => (s.q[2], h),
-            (true, None) => (0.0, 0.0),
-        };
-        let heading_ref = nom[2] + wrap_angle(wanted - nom[2]);
+        let (heading_w, heading_ref) = heading_reference(&nom, p.target, p.facing, s);
         b.square(&[(xi(l, t, 2), 1.0)], heading_ref, w * heading_w);
     }
     for t in 0..t_len {
@@ -143,6 +136,44 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
         b.quadratic(ui(l, t, 1), s.r[1]);
     }
     b.linear(l.s_terminal, s.lambda_terminal);
+}
+
+/// The heading the predicted state `nom` is pulled towards, and the weight of the pull, unwrapped
+/// next to `nom`'s heading.
+///
+/// Far from the target (beyond `heading_deweight_radius`): the bearing to it. Near it, the *axis*
+/// through the target: the bearing or its opposite, whichever is closer to the nominal heading, so
+/// the robot may back onto a goal behind it rather than turn around it. This is what keeps the
+/// linearised model controllable at rest: about `v = 0` the position rows cannot see that turning
+/// and then driving reaches a goal beside the robot (the look-ahead point alone gives a lever of
+/// `lookahead·δθ`, 3 cm per radian, and robots crawled 7 cm off their goals for seconds), while
+/// the heading is a state that `ω` moves directly. The pull fades from full at twice the goal
+/// tolerance to nothing at the tolerance, where the bearing of a point a few cm away is noise;
+/// there, an operator's final heading (`facing`) is tracked instead.
+fn heading_reference(
+    nom: &Pose,
+    target: [f64; 2],
+    facing: Option<f64>,
+    s: &MpcSettings,
+) -> (f64, f64) {
+    let to_goal = [target[0] - nom[0], target[1] - nom[1]];
+    let d = to_goal[0].hypot(to_goal[1]);
+    let bearing = to_goal[1].atan2(to_goal[0]);
+    let unwrapped = |h: f64| nom[2] + wrap_angle(h - nom[2]);
+    if d >= s.heading_deweight_radius {
+        return (s.q[2], unwrapped(bearing));
+    }
+    if let Some(h) = facing {
+        return (s.q[2], unwrapped(h));
+    }
+    let fade = ((d - s.goal_tolerance) / s.goal_tolerance).clamp(0.0, 1.0);
+    let forward = wrap_angle(bearing - nom[2]);
+    let axis = if forward.abs() <= std::f64::consts::FRAC_PI_2 {
+        forward
+    } else {
+        wrap_angle(forward + std::f64::consts::PI)
+    };
+    (s.q[2] * fade, nom[2] + axis)
 }
 
 /// Initial condition, then the LTV dynamics with the affine term
@@ -267,5 +298,51 @@ pub fn build(p: &Problem) -> LocalQp {
         active: pairs.iter().map(|c| c.id).collect(),
         qp: b.finish(),
         target: p.target,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::{FRAC_PI_2, PI};
+
+    fn close(a: f64, b: f64) -> bool {
+        wrap_angle(a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn far_from_the_target_the_heading_is_its_bearing() {
+        let s = MpcSettings::default();
+        let (w, h) = heading_reference(&[0.0, 0.0, 0.0], [0.0, -2.0], None, &s);
+        assert_eq!(w, s.q[2]);
+        assert!(close(h, -FRAC_PI_2), "{h}");
+    }
+
+    #[test]
+    fn near_the_target_the_heading_is_the_axis_through_it() {
+        let s = MpcSettings::default();
+        // 12 cm behind the robot: back onto it rather than turn around.
+        let (w, h) = heading_reference(&[0.0, 0.0, 0.0], [-0.12, 0.01], None, &s);
+        assert_eq!(w, s.q[2]);
+        assert!(wrap_angle(h).abs() < 0.1, "{h}");
+        // Beside it: turn a quarter, either way is the same axis.
+        let (_, h) = heading_reference(&[0.0, 0.0, 0.3], [0.0, 0.12], None, &s);
+        assert!(close(h, FRAC_PI_2), "{h}");
+        // The result is unwrapped next to the nominal heading.
+        let (_, h) = heading_reference(&[0.0, 0.0, 4.0 * PI], [0.12, 0.0], None, &s);
+        assert!((h - 4.0 * PI).abs() < 1e-9, "{h}");
+    }
+
+    #[test]
+    fn the_pull_fades_inside_twice_the_tolerance_and_an_operator_heading_wins() {
+        let s = MpcSettings::default();
+        let tol = s.goal_tolerance;
+        let at = |d: f64| heading_reference(&[0.0, 0.0, 0.0], [0.0, d], None, &s).0;
+        assert_eq!(at(0.9 * tol), 0.0);
+        assert!((at(1.5 * tol) - 0.5 * s.q[2]).abs() < 1e-9);
+        assert_eq!(at(2.0 * tol), s.q[2]);
+        let (w, h) = heading_reference(&[0.0, 0.0, 0.0], [0.0, 0.01], Some(1.0), &s);
+        assert_eq!(w, s.q[2]);
+        assert!(close(h, 1.0));
     }
 }

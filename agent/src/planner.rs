@@ -10,10 +10,11 @@
 
 use crate::controller::Neighbour;
 use common::messages::Pose;
-use common::model::dist;
+use common::model::{dist, wrap_angle};
 use common::scenario::Arena;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
+use std::f64::consts::FRAC_PI_2;
 
 /// Grid cell size (m).
 const CELL: f64 = 0.08;
@@ -77,6 +78,90 @@ impl PartialOrd for Open {
     fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
         Some(self.cmp(o))
     }
+}
+
+/// How far ahead an oncoming robot is passed on the right (m): about the reach of a horizon.
+const PASS_RANGE: f64 = 1.2;
+/// Clearance beyond `d_min` of the tangent an oncoming robot is passed along (m).
+const PASS_CLEARANCE: f64 = 0.05;
+/// The most the way to the target is turned to pass (radians).
+const MAX_PASS_TURN: f64 = std::f64::consts::FRAC_PI_3;
+
+/// Keep right: the direction to `steer` turned clockwise, just enough to pass every *oncoming*
+/// robot ahead (one that is not moving our way) along the right tangent of its disc of
+/// `d_min + PASS_CLEARANCE`, at most a quarter turn. Two robots that meet head on both turn right
+/// and pass; four that meet at a crossing circulate counter-clockwise, like a roundabout. Without
+/// it, each cost pulls its robot straight into the other's half-plane, the rows' turn fades to
+/// nothing as the robots close in (it must, to keep the shifted plan feasible, see
+/// `crate::collision::yield_angle`), and a symmetric jam waits for the stall timers (measured: the
+/// paper's four-robot intersection stood 8 s in the centre). The rule picks the same side for
+/// both robots of every pair, so it never turns one into the other; robots moving our way
+/// (followers, leaders) and crossing traffic are left to the rows. It moves a target only, so
+/// safety never depends on it.
+pub fn pass_on_the_right(
+    pose: &Pose,
+    steer: [f64; 2],
+    neighbours: &[Neighbour],
+    d_min: f64,
+) -> [f64; 2] {
+    let p = [pose[0], pose[1]];
+    let to = [steer[0] - p[0], steer[1] - p[1]];
+    let len = to[0].hypot(to[1]);
+    let rho = d_min + PASS_CLEARANCE;
+    if len < rho {
+        return steer;
+    }
+    let straight = to[1].atan2(to[0]);
+    let mut heading = straight;
+    // A turn can bring another robot into the way: a few passes settle it.
+    for _ in 0..3 {
+        let e = [heading.cos(), heading.sin()];
+        let mut turned = false;
+        for n in neighbours.iter().filter(|n| oncoming(n, p, e, rho)) {
+            let c = [n.poses[0][0] - p[0], n.poses[0][1] - p[1]];
+            let dc = c[0].hypot(c[1]);
+            let ahead = c[0] * e[0] + c[1] * e[1];
+            let lateral = e[0] * c[1] - e[1] * c[0];
+            if dc > PASS_RANGE || dc > len + rho || ahead <= 0.0 || lateral.abs() >= rho {
+                continue;
+            }
+            let half_width = if dc > rho {
+                (rho / dc).asin()
+            } else {
+                FRAC_PI_2
+            };
+            let right = c[1].atan2(c[0]) - half_width;
+            if wrap_angle(heading - right) > 1e-9 {
+                heading = straight - wrap_angle(straight - right).clamp(0.0, MAX_PASS_TURN);
+                turned = true;
+            }
+        }
+        if !turned {
+            break;
+        }
+    }
+    if heading == straight {
+        return steer;
+    }
+    [p[0] + len * heading.cos(), p[1] + len * heading.sin()]
+}
+
+/// Whether a neighbour's prediction does not carry it our way (direction `e`): standing in a jam,
+/// coming towards us, or crossing. A robot driving ahead of us in our direction needs no passing.
+fn oncoming(n: &Neighbour, p: [f64; 2], e: [f64; 2], rho: f64) -> bool {
+    if n.poses.len() < 2 || is_standing(n) || !n.poses.iter().flatten().all(|v| v.is_finite()) {
+        return false;
+    }
+    let (first, last) = (n.poses[0], n.poses[n.poses.len() - 1]);
+    let motion = [last[0] - first[0], last[1] - first[1]];
+    let travel = motion[0].hypot(motion[1]);
+    if travel < 0.05 || motion[0] * e[0] + motion[1] * e[1] > -0.5 * travel {
+        return false;
+    }
+    // Its way, prolonged, runs into us: a head-on meeting, not a robot going past.
+    let to_us = [p[0] - first[0], p[1] - first[1]];
+    let lateral = (motion[0] * to_us[1] - motion[1] * to_us[0]) / travel;
+    lateral.abs() < rho
 }
 
 /// The point to steer for: `goal` if the way there is clear of standing robots, else the
@@ -229,6 +314,7 @@ fn plan(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     const ARENA: Arena = Arena {
         min: [0.0, 0.0],
@@ -259,6 +345,83 @@ mod tests {
         assert!(
             t[1] > 1.27 + 0.2 || t[1] < 0.75 - 0.2 || t[0] < 1.0 - 0.2,
             "{t:?}"
+        );
+    }
+
+    /// A neighbour driving from `from` towards `to` over a 2 s horizon (21 poses).
+    fn driving(id: u32, from: [f64; 2], to: [f64; 2]) -> Neighbour {
+        let h = (to[1] - from[1]).atan2(to[0] - from[0]);
+        let poses = (0..=20)
+            .map(|t| {
+                let f = t as f64 / 20.0;
+                [
+                    from[0] + f * (to[0] - from[0]),
+                    from[1] + f * (to[1] - from[1]),
+                    h,
+                ]
+            })
+            .collect();
+        Neighbour {
+            id,
+            poses,
+            en_route: true,
+        }
+    }
+
+    /// The signed turn (radians, counter-clockwise positive) from the way to `goal` to the way
+    /// to `steer`, seen from `p`.
+    fn turn(p: [f64; 2], goal: [f64; 2], steer: [f64; 2]) -> f64 {
+        let a = (goal[1] - p[1]).atan2(goal[0] - p[0]);
+        wrap_angle((steer[1] - p[1]).atan2(steer[0] - p[0]) - a)
+    }
+
+    #[test]
+    fn two_robots_head_on_both_turn_right_and_so_pass() {
+        let (a, b) = ([0.0, 0.0], [0.8, 0.02]);
+        let a_goal = [2.0, 0.0];
+        let b_goal = [-1.2, 0.0];
+        let sa = pass_on_the_right(
+            &[a[0], a[1], 0.0],
+            a_goal,
+            &[driving(1, b, [0.4, 0.02])],
+            0.3,
+        );
+        let sb = pass_on_the_right(&[b[0], b[1], PI], b_goal, &[driving(0, a, [0.4, 0.0])], 0.3);
+        let (ta, tb) = (turn(a, a_goal, sa), turn(b, b_goal, sb));
+        assert!(ta < -0.3 && tb < -0.3, "both right: {ta} {tb}");
+        assert!(ta >= -MAX_PASS_TURN - 1e-9 && tb >= -MAX_PASS_TURN - 1e-9);
+        // The new way clears the other robot's disc.
+        assert!(segment_distance(a, sa, b) >= 0.35 - 1e-6 || dist(&a, &b) < 0.35);
+        // The distance to the target is kept: only the direction changes.
+        assert!((dist(&a, &sa) - dist(&a, &a_goal)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn followers_crossers_and_parked_robots_are_not_passed() {
+        let p = [0.0, 0.0, 0.0];
+        let goal = [2.0, 0.0];
+        let ahead_same_way = driving(1, [0.6, 0.0], [1.0, 0.0]);
+        let crossing = driving(2, [0.8, -0.6], [0.8, -0.2]);
+        let parked = driving(3, [0.7, 0.0], [0.7, 0.0]);
+        let beside_its_way = driving(4, [1.0, 0.5], [0.4, 0.5]);
+        for n in [ahead_same_way, crossing, parked, beside_its_way] {
+            assert_eq!(
+                pass_on_the_right(&p, goal, std::slice::from_ref(&n), 0.3),
+                goal,
+                "{n:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_oncoming_robot_beyond_the_target_or_out_of_range_is_not_passed() {
+        let p = [0.0, 0.0, 0.0];
+        let far = driving(1, [1.6, 0.0], [1.2, 0.0]);
+        assert_eq!(pass_on_the_right(&p, [2.0, 0.0], &[far], 0.3), [2.0, 0.0]);
+        let behind_target = driving(1, [0.9, 0.0], [0.5, 0.0]);
+        assert_eq!(
+            pass_on_the_right(&p, [0.4, 0.0], &[behind_target], 0.3),
+            [0.4, 0.0]
         );
     }
 }

@@ -228,6 +228,7 @@ impl Supervisor {
             s.d_min,
         )
         .unwrap_or(goal);
+        let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min);
         self.progress.push_back((d_goal, [pose[0], pose[1]]));
         while self.progress.len() > window + 1 {
             self.progress.pop_front();

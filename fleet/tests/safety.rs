@@ -108,6 +108,20 @@ fn a_robot_beside_its_goal_arrives_with_a_neighbour_near() {
     assert!(sum.success, "{}", sum.table());
 }
 
+/// A robot at rest 8–20 cm beside its goal, facing across it, alone: about `v = 0` the position
+/// rows cannot see "turn, then drive", and the previous controller crept there (11.3, 12.6 and
+/// 12.2 s for 8, 12 and 20 cm, measured); with the heading pulled onto the axis through the goal
+/// it turns and drives (2.6–3.1 s).
+#[test]
+fn a_robot_beside_its_goal_turns_and_drives_onto_it_in_seconds() {
+    for offset in [0.08, 0.12, 0.2] {
+        let s = Scenario::parse(&format!("name='beside'\nmax_time=30\narena={{min=[-2,-2],max=[2,2]}}\n[[agents]]\nstart=[0,0,1.5707963]\ngoal=[{offset},0]\n"), "x", "x").unwrap();
+        let sum = ReferenceLoop::new(&s).run();
+        assert!(sum.success, "{}", sum.table());
+        assert!(sum.makespan_s <= 5.0, "{offset} m beside: {}", sum.table());
+    }
+}
+
 /// The 32-robot antipodal circle (0.55 m between neighbours): issue 9 measured a pair at 0.178 m.
 #[test]
 fn a_32_robot_circle_keeps_d_safe_and_arrives() {
