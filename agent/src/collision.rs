@@ -115,78 +115,114 @@ pub fn add_collision_rows(
     pose: &Pose,
     pairs: &[CollisionPair],
 ) {
-    let t_len = s.horizon;
-    let xi = |t: usize, k: usize| layout.x.start + 3 * t + k;
-    let d = s.d_min + s.d_margin;
     for (j, pair) in pairs.iter().enumerate() {
-        for t in 1..=t_len {
-            let q = pair.poses[t];
-            let active = step_is_active(s, dt, t, nominal[t], q);
+        for t in 1..=s.horizon {
+            let active = step_is_active(s, dt, t, nominal[t], pair.poses[t]);
             if s.collision == CollisionMode::Paper {
-                let slack = layout.s_collision.start + j * t_len + (t - 1);
-                b.linear(slack, s.lambda_s);
-                if !active {
-                    // A step without a row: its slack is pinned to 0 by its cost and one bound.
-                    b.at_most(&[(slack, -1.0)], 0.0);
-                    continue;
-                }
-                b.bounds(slack, 0.0, s.s_max);
-                let ax = layout.aux.start + 2 * (j * t_len + (t - 1));
-                let ay = ax + 1;
-                b.linear(ax, s.lambda_a);
-                b.linear(ay, s.lambda_a);
-                // |x - qx| <= a_x, |y - qy| <= a_y
-                b.at_most(&[(xi(t, 0), 1.0), (ax, -1.0)], q[0]);
-                b.at_most(&[(xi(t, 0), -1.0), (ax, -1.0)], -q[0]);
-                b.at_most(&[(xi(t, 1), 1.0), (ay, -1.0)], q[1]);
-                b.at_most(&[(xi(t, 1), -1.0), (ay, -1.0)], -q[1]);
-                // a_x + a_y + s >= d_min, a >= 0
-                b.at_most(&[(ax, -1.0), (ay, -1.0), (slack, -1.0)], -s.d_min);
-                b.at_most(&[(ax, -1.0)], 0.0);
-                b.at_most(&[(ay, -1.0)], 0.0);
-                continue;
+                add_paper_rows(b, s, layout, j, t, pair.poses[t], active);
+            } else if active {
+                let row = separating_row(s, dt, nominal, pose, pair, t);
+                b.at_most(
+                    &[(xi(layout, t, 0), row.a[0]), (xi(layout, t, 1), row.a[1])],
+                    row.b,
+                );
             }
-            if !active {
-                continue;
-            }
-            let nom = [nominal[t][0], nominal[t][1]];
-            let unit = separation_direction(
-                nom,
-                [q[0], q[1]],
-                [pose[0], pose[1]],
-                [pair.poses[0][0], pair.poses[0][1]],
-            );
-            let distance = dist(&nom, &q);
-            // Turn only as much as the pair is closing in: full for a head-on encounter at full
-            // speed, none for a robot that stands, follows or moves away.
-            let closing = if pair.standing || t == 0 {
-                0.0
-            } else {
-                let q0 = pair.poses[t - 1];
-                let rel = [
-                    (q[0] - q0[0]) - (nominal[t][0] - nominal[t - 1][0]),
-                    (q[1] - q0[1]) - (nominal[t][1] - nominal[t - 1][1]),
-                ];
-                ((rel[0] * unit[0] + rel[1] * unit[1]) / (2.0 * s.v_max * dt)).clamp(0.0, 1.0)
-            };
-            let turn = closing * yield_angle(distance, d, s.yield_angle_deg);
-            let dir = rotate(unit, turn);
-            let (normal, want) = match s.collision {
-                CollisionMode::Manhattan => {
-                    let (sx, sy) = manhattan_face([nom[0] - q[0], nom[1] - q[1]], dir);
-                    ([sx, sy], std::f64::consts::SQRT_2 * d)
-                }
-                _ => (dir, d),
-            };
-            // normal·(p - q) >= min(want, normal·(p̄ - q)):  -normal·p <= -(rhs + normal·q)
-            let at_nominal = normal[0] * (nom[0] - q[0]) + normal[1] * (nom[1] - q[1]);
-            let rhs = want.min(at_nominal);
-            b.at_most(
-                &[(xi(t, 0), -normal[0]), (xi(t, 1), -normal[1])],
-                -(rhs + normal[0] * q[0] + normal[1] * q[1]),
-            );
         }
     }
+}
+
+fn xi(layout: &VarLayout, t: usize, k: usize) -> usize {
+    layout.x.start + 3 * t + k
+}
+
+/// One row `a·p_t ≤ b` on the position at step `t`.
+struct PositionRow {
+    a: [f64; 2],
+    b: f64,
+}
+
+/// The convex modes' row at step `t` against `pair`:
+/// `normal·(p − q) ≥ min(want, normal·(p̄ − q))`, written `−normal·p ≤ −(rhs + normal·q)`.
+fn separating_row(
+    s: &MpcSettings,
+    dt: f64,
+    nominal: &[Pose],
+    pose: &Pose,
+    pair: &CollisionPair,
+    t: usize,
+) -> PositionRow {
+    let d = s.d_min + s.d_margin;
+    let q = pair.poses[t];
+    let nom = [nominal[t][0], nominal[t][1]];
+    let unit = separation_direction(
+        nom,
+        [q[0], q[1]],
+        [pose[0], pose[1]],
+        [pair.poses[0][0], pair.poses[0][1]],
+    );
+    let distance = dist(&nom, &q);
+    // Turn only as much as the pair is closing in: full for a head-on encounter at full
+    // speed, none for a robot that stands, follows or moves away.
+    let closing = if pair.standing || t == 0 {
+        0.0
+    } else {
+        let q0 = pair.poses[t - 1];
+        let rel = [
+            (q[0] - q0[0]) - (nominal[t][0] - nominal[t - 1][0]),
+            (q[1] - q0[1]) - (nominal[t][1] - nominal[t - 1][1]),
+        ];
+        ((rel[0] * unit[0] + rel[1] * unit[1]) / (2.0 * s.v_max * dt)).clamp(0.0, 1.0)
+    };
+    let turn = closing * yield_angle(distance, d, s.yield_angle_deg);
+    let dir = rotate(unit, turn);
+    let (normal, want) = match s.collision {
+        CollisionMode::Manhattan => {
+            let (sx, sy) = manhattan_face([nom[0] - q[0], nom[1] - q[1]], dir);
+            ([sx, sy], std::f64::consts::SQRT_2 * d)
+        }
+        _ => (dir, d),
+    };
+    let at_nominal = normal[0] * (nom[0] - q[0]) + normal[1] * (nom[1] - q[1]);
+    let rhs = want.min(at_nominal);
+    PositionRow {
+        a: [-normal[0], -normal[1]],
+        b: -(rhs + normal[0] * q[0] + normal[1] * q[1]),
+    }
+}
+
+/// Mode `paper`, eqs. (13)–(14) at step `t` against the `j`-th pair, with its slack and
+/// auxiliaries; a step without a row has its slack pinned to 0 by its cost and one bound.
+fn add_paper_rows(
+    b: &mut QpBuilder,
+    s: &MpcSettings,
+    layout: &VarLayout,
+    j: usize,
+    t: usize,
+    q: Pose,
+    active: bool,
+) {
+    let t_len = s.horizon;
+    let slack = layout.s_collision.start + j * t_len + (t - 1);
+    b.linear(slack, s.lambda_s);
+    if !active {
+        b.at_most(&[(slack, -1.0)], 0.0);
+        return;
+    }
+    b.bounds(slack, 0.0, s.s_max);
+    let ax = layout.aux.start + 2 * (j * t_len + (t - 1));
+    let ay = ax + 1;
+    b.linear(ax, s.lambda_a);
+    b.linear(ay, s.lambda_a);
+    let (x, y) = (xi(layout, t, 0), xi(layout, t, 1));
+    // |x - qx| <= a_x, |y - qy| <= a_y
+    b.at_most(&[(x, 1.0), (ax, -1.0)], q[0]);
+    b.at_most(&[(x, -1.0), (ax, -1.0)], -q[0]);
+    b.at_most(&[(y, 1.0), (ay, -1.0)], q[1]);
+    b.at_most(&[(y, -1.0), (ay, -1.0)], -q[1]);
+    // a_x + a_y + s >= d_min, a >= 0
+    b.at_most(&[(ax, -1.0), (ay, -1.0), (slack, -1.0)], -s.d_min);
+    b.at_most(&[(ax, -1.0)], 0.0);
+    b.at_most(&[(ay, -1.0)], 0.0);
 }
 
 #[cfg(test)]

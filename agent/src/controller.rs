@@ -174,24 +174,7 @@ impl Controller {
         let started = Instant::now();
         let t_len = self.settings.horizon;
         if obs.pose.iter().any(|v| !v.is_finite()) {
-            // Nothing sensible can be planned from a broken state: stop, and tell the neighbours
-            // the robot stands where it was last seen (its spec's start before any measurement).
-            let stop = vec![[0.0, 0.0]; t_len];
-            let poses = rollout_exact(&self.last_seen(), &stop, self.dt);
-            let out = Certified {
-                inputs: stop,
-                poses,
-                alpha: 0.0,
-            };
-            return self.finish(
-                obs,
-                out,
-                ControlStatus::FallbackBrake,
-                vec![],
-                started,
-                0.0,
-                0,
-            );
+            return self.brake_on_broken_state(obs, started);
         }
         self.last_pose = Some(obs.pose);
         let nominal_inputs = self.nominal_inputs(obs.tick);
@@ -226,18 +209,14 @@ impl Controller {
         }
         let active = local.active;
         let Some((proposal, violation)) = accepted else {
-            self.fallbacks += 1;
-            let status = if nominal_inputs.iter().all(|u| *u == [0.0, 0.0]) {
-                ControlStatus::FallbackBrake
-            } else {
-                ControlStatus::FallbackShifted
-            };
-            let out = Certified {
-                inputs: nominal_inputs,
-                poses: nominal,
-                alpha: 0.0,
-            };
-            return self.finish(obs, out, status, active, started, 0.0, iterations);
+            return self.fall_back_to_nominal(
+                obs,
+                nominal_inputs,
+                nominal,
+                active,
+                started,
+                iterations,
+            );
         };
         let out = if self.settings.collision == CollisionMode::Paper {
             // The paper's constraint, reproduced as it is: no filter (it is expected to fail).
@@ -262,6 +241,52 @@ impl Controller {
             violation,
             iterations,
         )
+    }
+
+    /// Nothing sensible can be planned from a broken state: stop, and tell the neighbours the
+    /// robot stands where it was last seen (its spec's start before any measurement).
+    fn brake_on_broken_state(&mut self, obs: &Observation, started: Instant) -> StepOutput {
+        let stop = vec![[0.0, 0.0]; self.settings.horizon];
+        let poses = rollout_exact(&self.last_seen(), &stop, self.dt);
+        let out = Certified {
+            inputs: stop,
+            poses,
+            alpha: 0.0,
+        };
+        self.finish(
+            obs,
+            out,
+            ControlStatus::FallbackBrake,
+            vec![],
+            started,
+            0.0,
+            0,
+        )
+    }
+
+    /// No acceptable solve: send the nominal, the shifted previous plan, which every neighbour
+    /// was checked against and which runs out at rest.
+    fn fall_back_to_nominal(
+        &mut self,
+        obs: &Observation,
+        nominal_inputs: Vec<Input>,
+        nominal: Vec<Pose>,
+        active: Vec<u32>,
+        started: Instant,
+        iterations: u32,
+    ) -> StepOutput {
+        self.fallbacks += 1;
+        let status = if nominal_inputs.iter().all(|u| *u == [0.0, 0.0]) {
+            ControlStatus::FallbackBrake
+        } else {
+            ControlStatus::FallbackShifted
+        };
+        let out = Certified {
+            inputs: nominal_inputs,
+            poses: nominal,
+            alpha: 0.0,
+        };
+        self.finish(obs, out, status, active, started, 0.0, iterations)
     }
 
     /// Keeps the previous plan, shifted to this tick (it runs out at rest), instead of solving:

@@ -199,117 +199,162 @@ fn plan(
     if clear(start, goal, &obstacles, radius) {
         return Some(goal);
     }
-    let lo = [
-        (arena.min[0] + robot_radius).max(start[0].min(goal[0]) - WINDOW),
-        (arena.min[1] + robot_radius).max(start[1].min(goal[1]) - WINDOW),
-    ];
-    let hi = [
-        (arena.max[0] - robot_radius).min(start[0].max(goal[0]) + WINDOW),
-        (arena.max[1] - robot_radius).min(start[1].max(goal[1]) + WINDOW),
-    ];
-    let obstacles: Vec<[f64; 2]> = obstacles
-        .into_iter()
-        .filter(|o| {
-            o[0] > lo[0] - radius
-                && o[0] < hi[0] + radius
-                && o[1] > lo[1] - radius
-                && o[1] < hi[1] + radius
-        })
-        .collect();
-    let nx = (((hi[0] - lo[0]) / CELL).ceil() as usize + 1).max(2);
-    let ny = (((hi[1] - lo[1]) / CELL).ceil() as usize + 1).max(2);
-    let centre = |c: usize| {
-        [
-            lo[0] + (c % nx) as f64 * CELL,
-            lo[1] + (c / nx) as f64 * CELL,
-        ]
-    };
-    let cell_of = |p: [f64; 2]| {
-        let i = (((p[0] - lo[0]) / CELL).round().max(0.0) as usize).min(nx - 1);
-        let j = (((p[1] - lo[1]) / CELL).round().max(0.0) as usize).min(ny - 1);
-        j * nx + i
-    };
-    let blocked: Vec<bool> = (0..nx * ny)
-        .map(|c| {
-            let p = centre(c);
-            obstacles.iter().any(|o| dist(&p, o) < radius)
-        })
-        .collect();
-    let (s, g) = (cell_of(start), cell_of(goal));
-    let h = |c: usize| dist(&centre(c), &centre(g));
-    let mut cost = vec![f64::INFINITY; nx * ny];
-    let mut parent = vec![usize::MAX; nx * ny];
-    let mut open = BinaryHeap::new();
-    cost[s] = 0.0;
-    open.push(Open { f: h(s), cell: s });
-    while let Some(Open { cell, .. }) = open.pop() {
-        if cell == g {
-            break;
-        }
-        let (i, j) = ((cell % nx) as i64, (cell / nx) as i64);
-        for (di, dj) in [
-            (1, 0),
-            (-1, 0),
-            (0, 1),
-            (0, -1),
-            (1, 1),
-            (1, -1),
-            (-1, 1),
-            (-1, -1),
-        ] {
-            let (a, b) = (i + di, j + dj);
-            if a < 0 || b < 0 || a >= nx as i64 || b >= ny as i64 {
-                continue;
-            }
-            let next = b as usize * nx + a as usize;
-            // Leaving a blocked cell is allowed (the robot may start inside a disc), entering
-            // one is not, except the goal's.
-            if blocked[next] && next != g {
-                continue;
-            }
-            let step = if di != 0 && dj != 0 {
-                std::f64::consts::SQRT_2 * CELL
-            } else {
-                CELL
-            };
-            let c = cost[cell] + step;
-            if c < cost[next] {
-                cost[next] = c;
-                parent[next] = cell;
-                open.push(Open {
-                    f: c + h(next),
-                    cell: next,
-                });
-            }
-        }
-    }
-    if !cost[g].is_finite() {
-        return None;
-    }
-    let mut path = vec![g];
-    while let Some(&c) = path.last() {
-        if c == s {
-            break;
-        }
-        path.push(parent[c]);
-    }
-    path.reverse();
+    let grid = Grid::new(start, goal, &obstacles, arena, robot_radius, radius);
+    let (s, g) = (grid.cell_of(start), grid.cell_of(goal));
+    let path = grid.shortest_path(s, g)?;
     // The farthest path point in a straight line from the robot.
-    let mut best = centre(path[path.len().min(2) - 1]);
+    let mut best = grid.centre(path[path.len().min(2) - 1]);
     for &c in path.iter().skip(1) {
-        let p = centre(c);
-        if clear(start, p, &obstacles, radius) {
+        let p = grid.centre(c);
+        if clear(start, p, &grid.obstacles, radius) {
             best = p;
         } else {
             break;
         }
     }
-    Some(if path.last() == Some(&g) && best == centre(g) {
+    Some(if path.last() == Some(&g) && best == grid.centre(g) {
         goal
     } else {
         best
     })
 }
+
+/// The planning grid: `CELL` cells over the box around start and goal widened by `WINDOW`,
+/// within the arena shrunk by the robot's radius; a cell is blocked when its centre is inside an
+/// obstacle's disc.
+struct Grid {
+    lo: [f64; 2],
+    nx: usize,
+    ny: usize,
+    blocked: Vec<bool>,
+    /// The obstacles that reach into the grid.
+    obstacles: Vec<[f64; 2]>,
+}
+
+impl Grid {
+    fn new(
+        start: [f64; 2],
+        goal: [f64; 2],
+        obstacles: &[[f64; 2]],
+        arena: &Arena,
+        robot_radius: f64,
+        radius: f64,
+    ) -> Self {
+        let lo = [
+            (arena.min[0] + robot_radius).max(start[0].min(goal[0]) - WINDOW),
+            (arena.min[1] + robot_radius).max(start[1].min(goal[1]) - WINDOW),
+        ];
+        let hi = [
+            (arena.max[0] - robot_radius).min(start[0].max(goal[0]) + WINDOW),
+            (arena.max[1] - robot_radius).min(start[1].max(goal[1]) + WINDOW),
+        ];
+        let obstacles: Vec<[f64; 2]> = obstacles
+            .iter()
+            .copied()
+            .filter(|o| {
+                o[0] > lo[0] - radius
+                    && o[0] < hi[0] + radius
+                    && o[1] > lo[1] - radius
+                    && o[1] < hi[1] + radius
+            })
+            .collect();
+        let nx = (((hi[0] - lo[0]) / CELL).ceil() as usize + 1).max(2);
+        let ny = (((hi[1] - lo[1]) / CELL).ceil() as usize + 1).max(2);
+        let mut grid = Grid {
+            lo,
+            nx,
+            ny,
+            blocked: Vec::new(),
+            obstacles,
+        };
+        grid.blocked = (0..nx * ny)
+            .map(|c| {
+                let p = grid.centre(c);
+                grid.obstacles.iter().any(|o| dist(&p, o) < radius)
+            })
+            .collect();
+        grid
+    }
+
+    fn centre(&self, c: usize) -> [f64; 2] {
+        [
+            self.lo[0] + (c % self.nx) as f64 * CELL,
+            self.lo[1] + (c / self.nx) as f64 * CELL,
+        ]
+    }
+
+    fn cell_of(&self, p: [f64; 2]) -> usize {
+        let i = (((p[0] - self.lo[0]) / CELL).round().max(0.0) as usize).min(self.nx - 1);
+        let j = (((p[1] - self.lo[1]) / CELL).round().max(0.0) as usize).min(self.ny - 1);
+        j * self.nx + i
+    }
+
+    /// A* over the 8-connected grid from cell `s` to cell `g`: the cells of the path, `s` first.
+    /// Leaving a blocked cell is allowed (the robot may start inside a disc), entering one is
+    /// not, except the goal's.
+    fn shortest_path(&self, s: usize, g: usize) -> Option<Vec<usize>> {
+        let (nx, ny) = (self.nx, self.ny);
+        let h = |c: usize| dist(&self.centre(c), &self.centre(g));
+        let mut cost = vec![f64::INFINITY; nx * ny];
+        let mut parent = vec![usize::MAX; nx * ny];
+        let mut open = BinaryHeap::new();
+        cost[s] = 0.0;
+        open.push(Open { f: h(s), cell: s });
+        while let Some(Open { cell, .. }) = open.pop() {
+            if cell == g {
+                break;
+            }
+            let (i, j) = ((cell % nx) as i64, (cell / nx) as i64);
+            for (di, dj) in NEIGHBOUR_CELLS {
+                let (a, b) = (i + di, j + dj);
+                if a < 0 || b < 0 || a >= nx as i64 || b >= ny as i64 {
+                    continue;
+                }
+                let next = b as usize * nx + a as usize;
+                if self.blocked[next] && next != g {
+                    continue;
+                }
+                let step = if di != 0 && dj != 0 {
+                    std::f64::consts::SQRT_2 * CELL
+                } else {
+                    CELL
+                };
+                let c = cost[cell] + step;
+                if c < cost[next] {
+                    cost[next] = c;
+                    parent[next] = cell;
+                    open.push(Open {
+                        f: c + h(next),
+                        cell: next,
+                    });
+                }
+            }
+        }
+        if !cost[g].is_finite() {
+            return None;
+        }
+        let mut path = vec![g];
+        while let Some(&c) = path.last() {
+            if c == s {
+                break;
+            }
+            path.push(parent[c]);
+        }
+        path.reverse();
+        Some(path)
+    }
+}
+
+const NEIGHBOUR_CELLS: [(i64, i64); 8] = [
+    (1, 0),
+    (-1, 0),
+    (0, 1),
+    (0, -1),
+    (1, 1),
+    (1, -1),
+    (-1, 1),
+    (-1, -1),
+];
 
 #[cfg(test)]
 mod tests {

@@ -194,29 +194,9 @@ impl Supervisor {
         }
         let window = self.window(s);
         let d_goal = dist(pose, &goal);
-        // Parked at its goal in the way of a robot that is going somewhere: give way for a while
-        // (a parked robot is the one member of a jam that has nothing to lose by moving).
-        if let Some((id, since)) = self.pressed_by_traveller {
-            let parked = self.on_final_waypoint() && d_goal <= 2.0 * s.goal_tolerance;
-            if parked && tick >= since + (window / 2) as u64 {
-                let from = obs
-                    .neighbours
-                    .iter()
-                    .find(|n| n.id == id)
-                    .map(|n| n.poses[0]);
-                if let Some(from) = from {
-                    let away = (pose[1] - from[1]).atan2(pose[0] - from[0]);
-                    let point =
-                        clear_point(pose, away, &GIVE_WAY, obs.neighbours, arena, radius, s);
-                    self.pressed_by_traveller = None;
-                    self.detour = Some(Detour {
-                        point,
-                        until_tick: tick + s.detour_ticks as u64,
-                    });
-                    self.detours += 1;
-                    return point;
-                }
-            }
+        if let Some(point) = self.give_way_point(obs, d_goal, window, arena, radius, s) {
+            self.pressed_by_traveller = None;
+            return self.start_detour(point, tick, s);
         }
         // The way to the goal around robots that stand still (the goal itself when clear).
         let steer = planner::target(
@@ -229,32 +209,9 @@ impl Supervisor {
         )
         .unwrap_or(goal);
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min);
-        self.progress.push_back((d_goal, [pose[0], pose[1]]));
-        while self.progress.len() > window + 1 {
-            self.progress.pop_front();
-        }
-        if self.progress.len() <= window {
+        if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
         }
-        let (d_then, p_then) = *self.progress.front().unwrap();
-        // Progress is getting closer, or going somewhere (the way around a parked robot may lead
-        // away from the goal for a while).
-        let moving = dist(&p_then, pose) >= 2.0 * s.stall_progress;
-        if d_then - d_goal >= s.stall_progress || moving || d_goal <= 2.0 * s.goal_tolerance {
-            self.stalls = 0;
-            return steer;
-        }
-        if self.constrained_by.is_empty() {
-            // Slow but alone (turning towards a goal behind it, say): not a jam.
-            return steer;
-        }
-        self.stalls += 1;
-        self.progress.clear();
-        let outranked = self.constrained_by.iter().any(|(id, _)| *id < self.id);
-        if !outranked && self.stalls < 2 {
-            return steer;
-        }
-        self.stalls = 0;
         // Out of the way of the robot that goes first: sideways to the line towards it (in a
         // head-on jam, backing off along that line only leads it on, measured: a pair of
         // robots swapped back and forth 0.5 m for 100 s). Alone in the jam's lead, sideways to the
@@ -274,12 +231,86 @@ impl Supervisor {
             radius,
             s,
         );
+        self.start_detour(point, tick, s)
+    }
+
+    fn start_detour(&mut self, point: [f64; 2], tick: u64, s: &MpcSettings) -> [f64; 2] {
         self.detour = Some(Detour {
             point,
             until_tick: tick + s.detour_ticks as u64,
         });
         self.detours += 1;
         point
+    }
+
+    /// Parked at its goal in the way of a robot that is going somewhere, for half a window: the
+    /// point to give way to, away from that robot (a parked robot is the one member of a jam
+    /// that has nothing to lose by moving).
+    fn give_way_point(
+        &self,
+        obs: &Observation,
+        d_goal: f64,
+        window: usize,
+        arena: &Arena,
+        radius: f64,
+        s: &MpcSettings,
+    ) -> Option<[f64; 2]> {
+        let (id, since) = self.pressed_by_traveller?;
+        let parked = self.on_final_waypoint() && d_goal <= 2.0 * s.goal_tolerance;
+        if !parked || obs.tick < since + (window / 2) as u64 {
+            return None;
+        }
+        let from = obs.neighbours.iter().find(|n| n.id == id)?.poses[0];
+        let pose = &obs.pose;
+        let away = (pose[1] - from[1]).atan2(pose[0] - from[0]);
+        Some(clear_point(
+            pose,
+            away,
+            &GIVE_WAY,
+            obs.neighbours,
+            arena,
+            radius,
+            s,
+        ))
+    }
+
+    /// Records this cycle's progress and decides whether the robot gives way now: stalled over
+    /// its window while constrained, and outranked by a robot constraining it (or stalled for a
+    /// second window in a row, when nobody outranks it).
+    fn gives_way_in_a_jam(
+        &mut self,
+        pose: &Pose,
+        d_goal: f64,
+        window: usize,
+        s: &MpcSettings,
+    ) -> bool {
+        self.progress.push_back((d_goal, [pose[0], pose[1]]));
+        while self.progress.len() > window + 1 {
+            self.progress.pop_front();
+        }
+        if self.progress.len() <= window {
+            return false;
+        }
+        let (d_then, p_then) = *self.progress.front().unwrap();
+        // Progress is getting closer, or going somewhere (the way around a parked robot may lead
+        // away from the goal for a while).
+        let moving = dist(&p_then, pose) >= 2.0 * s.stall_progress;
+        if d_then - d_goal >= s.stall_progress || moving || d_goal <= 2.0 * s.goal_tolerance {
+            self.stalls = 0;
+            return false;
+        }
+        if self.constrained_by.is_empty() {
+            // Slow but alone (turning towards a goal behind it, say): not a jam.
+            return false;
+        }
+        self.stalls += 1;
+        self.progress.clear();
+        let outranked = self.constrained_by.iter().any(|(id, _)| *id < self.id);
+        if !outranked && self.stalls < 2 {
+            return false;
+        }
+        self.stalls = 0;
+        true
     }
 }
 

@@ -9,9 +9,10 @@
 //! usual with RVO2: without it, symmetric swaps stall (velocity obstacles cancel exactly).
 
 use common::model::dist;
-use common::Scenario;
+use common::{MpcSettings, Scenario};
 use dodgy_2d::{Agent, AvoidanceOptions, Vec2};
 use std::borrow::Cow;
+use std::collections::BTreeSet;
 
 /// The outcome of one ORCA run, in the bench's terms.
 #[derive(Debug, Clone)]
@@ -48,73 +49,18 @@ pub fn run(scenario: &Scenario) -> OrcaRun {
     let mut path = vec![0.0; n];
     let straight: f64 = (0..n).map(|i| dist(&pos[i], &goals[i])).sum();
     let mut arrived_at: Vec<Option<f64>> = vec![None; n];
-    let mut bad = std::collections::BTreeSet::new();
-    let mut touched = std::collections::BTreeSet::new();
-    let mut min_distance = f64::INFINITY;
-    let options = AvoidanceOptions {
-        obstacle_margin: 0.0,
-        time_horizon: 2.0,
-        obstacle_time_horizon: 2.0,
-    };
-    let radius = scenario.robot_radius as f32;
+    let mut closeness = Closeness::default();
     let max_ticks = scenario.max_ticks();
     let mut tick = 0;
     while tick < max_ticks {
-        let agents: Vec<Agent> = (0..n)
-            .map(|i| Agent {
-                position: Vec2::new(pos[i][0] as f32, pos[i][1] as f32),
-                velocity: Vec2::new(vel[i][0] as f32, vel[i][1] as f32),
-                radius,
-                avoidance_responsibility: 1.0,
-            })
-            .collect();
-        let mut next = vel.clone();
-        for i in 0..n {
-            let to_goal = [goals[i][0] - pos[i][0], goals[i][1] - pos[i][1]];
-            let d = to_goal[0].hypot(to_goal[1]);
-            let speed = s.v_max.min(d / dt);
-            let mut pref = if d > 1e-9 {
-                [to_goal[0] / d * speed, to_goal[1] / d * speed]
-            } else {
-                [0.0, 0.0]
-            };
-            if d > s.goal_tolerance {
-                pref[0] += -0.01 * to_goal[1] / d;
-                pref[1] += 0.01 * to_goal[0] / d;
-            }
-            let neighbours: Vec<Cow<Agent>> = (0..n)
-                .filter(|&j| j != i && dist(&pos[i], &pos[j]) < 2.5)
-                .map(|j| Cow::Borrowed(&agents[j]))
-                .collect();
-            let v = agents[i].compute_avoiding_velocity(
-                &neighbours,
-                &[],
-                Vec2::new(pref[0] as f32, pref[1] as f32),
-                s.v_max as f32,
-                dt as f32,
-                &options,
-            );
-            next[i] = [v.x as f64, v.y as f64];
-        }
-        vel = next;
+        vel = avoiding_velocities(&pos, &vel, &goals, scenario.robot_radius, s, dt);
         for i in 0..n {
             let p = [pos[i][0] + vel[i][0] * dt, pos[i][1] + vel[i][1] * dt];
             path[i] += dist(&pos[i], &p);
             pos[i] = p;
         }
         tick += 1;
-        for i in 0..n {
-            for j in i + 1..n {
-                let d = dist(&pos[i], &pos[j]);
-                min_distance = min_distance.min(d);
-                if d < scenario.d_safe {
-                    bad.insert((i, j));
-                }
-                if d < 2.0 * scenario.robot_radius {
-                    touched.insert((i, j));
-                }
-            }
-        }
+        closeness.record(&pos, scenario.d_safe, 2.0 * scenario.robot_radius);
         let t = tick as f64 * dt;
         let mut all = true;
         for i in 0..n {
@@ -140,9 +86,9 @@ pub fn run(scenario: &Scenario) -> OrcaRun {
     OrcaRun {
         arrived,
         agents: n,
-        collisions: bad.len(),
-        contacts: touched.len(),
-        min_distance,
+        collisions: closeness.collisions.len(),
+        contacts: closeness.contacts.len(),
+        min_distance: closeness.min_distance,
         makespan_s,
         path_ratio: if straight > 0.0 {
             path.iter().sum::<f64>() / straight
@@ -150,4 +96,95 @@ pub fn run(scenario: &Scenario) -> OrcaRun {
             1.0
         },
     }
+}
+
+/// Pairs closer than `d_safe` and than contact, and the closest distance, over a run.
+struct Closeness {
+    collisions: BTreeSet<(usize, usize)>,
+    contacts: BTreeSet<(usize, usize)>,
+    min_distance: f64,
+}
+
+impl Default for Closeness {
+    fn default() -> Self {
+        Closeness {
+            collisions: BTreeSet::new(),
+            contacts: BTreeSet::new(),
+            min_distance: f64::INFINITY,
+        }
+    }
+}
+
+impl Closeness {
+    fn record(&mut self, pos: &[[f64; 2]], d_safe: f64, contact: f64) {
+        for i in 0..pos.len() {
+            for j in i + 1..pos.len() {
+                let d = dist(&pos[i], &pos[j]);
+                self.min_distance = self.min_distance.min(d);
+                if d < d_safe {
+                    self.collisions.insert((i, j));
+                }
+                if d < contact {
+                    self.contacts.insert((i, j));
+                }
+            }
+        }
+    }
+}
+
+/// One ORCA step for every disc: the preferred velocity (straight to the goal at up to
+/// `v_max`, slowing to land on it, nudged 1 cm/s to the left to break exact symmetry) made
+/// collision-free against the discs within 2.5 m, as RVO2 does.
+fn avoiding_velocities(
+    pos: &[[f64; 2]],
+    vel: &[[f64; 2]],
+    goals: &[[f64; 2]],
+    radius: f64,
+    s: &MpcSettings,
+    dt: f64,
+) -> Vec<[f64; 2]> {
+    let options = AvoidanceOptions {
+        obstacle_margin: 0.0,
+        time_horizon: 2.0,
+        obstacle_time_horizon: 2.0,
+    };
+    let agents: Vec<Agent> = pos
+        .iter()
+        .zip(vel)
+        .map(|(p, v)| Agent {
+            position: Vec2::new(p[0] as f32, p[1] as f32),
+            velocity: Vec2::new(v[0] as f32, v[1] as f32),
+            radius: radius as f32,
+            avoidance_responsibility: 1.0,
+        })
+        .collect();
+    (0..pos.len())
+        .map(|i| {
+            let to_goal = [goals[i][0] - pos[i][0], goals[i][1] - pos[i][1]];
+            let d = to_goal[0].hypot(to_goal[1]);
+            let speed = s.v_max.min(d / dt);
+            let mut pref = if d > 1e-9 {
+                [to_goal[0] / d * speed, to_goal[1] / d * speed]
+            } else {
+                [0.0, 0.0]
+            };
+            if d > s.goal_tolerance {
+                pref[0] += -0.01 * to_goal[1] / d;
+                pref[1] += 0.01 * to_goal[0] / d;
+            }
+            let neighbours: Vec<Cow<Agent>> = (0..pos.len())
+                .filter(|&j| j != i && dist(&pos[i], &pos[j]) < 2.5)
+                .map(|j| Cow::Borrowed(&agents[j]))
+                .collect();
+            let v = agents[i].compute_avoiding_velocity(
+                &neighbours,
+                &[],
+                Vec2::new(pref[0] as f32, pref[1] as f32),
+                s.v_max as f32,
+                dt as f32,
+                &options,
+            );
+            [v.x as f64, v.y as f64]
+        })
+        .collect()
 }
