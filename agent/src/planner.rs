@@ -164,6 +164,12 @@ fn oncoming(n: &Neighbour, p: [f64; 2], e: [f64; 2], rho: f64) -> bool {
     lateral.abs() < rho
 }
 
+/// Whether the straight way from `pose` to `point` keeps `d_min + 1 cm` from every standing
+/// robot (the planner's narrowest clearance): a waypoint it chose is still worth driving to.
+pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: f64) -> bool {
+    clear([pose[0], pose[1]], point, obstacles, d_min + 0.01)
+}
+
 /// The point to steer for: `goal` if the way there is clear of standing robots, else the
 /// farthest point of an A* path around them that is in a straight line from `pose`. `None` when
 /// there is no way at all (the goal itself is enclosed): then the caller steers for the goal.

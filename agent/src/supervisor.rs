@@ -53,6 +53,8 @@ pub struct Supervisor {
     /// given tick, without a break.
     pressed_by_traveller: Option<(u32, u64)>,
     detours: u64,
+    /// The waypoint around standing robots the planner chose, held until reached.
+    waypoint_around: Option<[f64; 2]>,
 }
 
 impl Supervisor {
@@ -69,6 +71,7 @@ impl Supervisor {
             stalls: 0,
             pressed_by_traveller: None,
             detours: 0,
+            waypoint_around: None,
         }
     }
 
@@ -108,6 +111,7 @@ impl Supervisor {
         self.progress.clear();
         self.detour = None;
         self.stalls = 0;
+        self.waypoint_around = None;
     }
 
     /// Passes the waypoints the robot has reached (intermediate ones with a looser tolerance, so
@@ -198,16 +202,7 @@ impl Supervisor {
             self.pressed_by_traveller = None;
             return self.start_detour(point, tick, s);
         }
-        // The way to the goal around robots that stand still (the goal itself when clear).
-        let steer = planner::target(
-            pose,
-            goal,
-            &planner::standing(obs.neighbours),
-            arena,
-            radius,
-            s.d_min,
-        )
-        .unwrap_or(goal);
+        let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min);
         if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
@@ -234,7 +229,38 @@ impl Supervisor {
         self.start_detour(point, tick, s)
     }
 
+    /// The way to the goal around robots that stand still: the goal itself when the way is
+    /// clear, else the waypoint the planner chose last, while it is not reached and still in
+    /// clear sight, else a new plan. Holding on to a waypoint is what makes the robot go one way
+    /// round: replanned every cycle, the A* answer flipped between the two ways around a group
+    /// of parked robots as the robot moved, and it went back and forth for 100 s (34 m driven,
+    /// measured, fresh seed 5004).
+    fn way_around_standing(
+        &mut self,
+        pose: &Pose,
+        goal: [f64; 2],
+        obs: &Observation,
+        arena: &Arena,
+        radius: f64,
+        s: &MpcSettings,
+    ) -> [f64; 2] {
+        let standing = planner::standing(obs.neighbours);
+        if let Some(w) = self.waypoint_around {
+            let reached = dist(pose, &w) < 0.1;
+            if !reached
+                && planner::still_clear(pose, w, &standing, s.d_min)
+                && !planner::still_clear(pose, goal, &standing, s.d_min)
+            {
+                return w;
+            }
+        }
+        let steer = planner::target(pose, goal, &standing, arena, radius, s.d_min).unwrap_or(goal);
+        self.waypoint_around = (steer != goal).then_some(steer);
+        steer
+    }
+
     fn start_detour(&mut self, point: [f64; 2], tick: u64, s: &MpcSettings) -> [f64; 2] {
+        self.waypoint_around = None;
         self.detour = Some(Detour {
             point,
             until_tick: tick + s.detour_ticks as u64,
@@ -299,12 +325,19 @@ impl Supervisor {
             self.stalls = 0;
             return false;
         }
-        if self.constrained_by.is_empty() {
-            // Slow but alone (turning towards a goal behind it, say): not a jam.
-            return false;
-        }
         self.stalls += 1;
         self.progress.clear();
+        if self.constrained_by.is_empty() {
+            // Slow but not pressed against anyone (turning towards a goal behind it, say): not a
+            // jam, unless it lasts — a robot that stood 2.3 m off its goal for 100 s between
+            // parked neighbours 8 cm beyond d_min, its target flipping between two ways around
+            // them, was never pressed and so never gave way (measured, fresh seed 5005).
+            if self.stalls < UNPRESSED_STALLS {
+                return false;
+            }
+            self.stalls = 0;
+            return true;
+        }
         let outranked = self.constrained_by.iter().any(|(id, _)| *id < self.id);
         if !outranked && self.stalls < 2 {
             return false;
@@ -329,6 +362,9 @@ fn detour_point(
     let heading = (towards[1] - pose[1]).atan2(towards[0] - pose[0]);
     clear_point(pose, heading, &DETOUR, neighbours, arena, radius, s)
 }
+
+/// Stall windows in a row after which a robot that nobody presses against detours anyway.
+const UNPRESSED_STALLS: u32 = 3;
 
 /// Directions (degrees from the direction it is blocked in) a stalled robot tries: right first,
 /// then left, then sideways and back, straight back last.

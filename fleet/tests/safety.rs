@@ -122,6 +122,20 @@ fn a_robot_beside_its_goal_turns_and_drives_onto_it_in_seconds() {
     }
 }
 
+/// Two failure modes of fresh seeds (issue 9, `fleet bench --seed-base 5000`), 32 robots at one
+/// per 0.8 m²: in seed 5004 a robot went back and forth for 100 s between the two ways around a
+/// group of parked robots (the planner's answer flipped as it moved; it now holds a waypoint
+/// until reached), in seed 5005 one stood 2.3 m off its goal, never pressed against anyone, so
+/// it never gave way (it now detours after three stalled windows). Both arrive now.
+#[test]
+fn random32_scenes_that_livelocked_arrive() {
+    for seed in [5004, 5005] {
+        let s = fleet::bench::random(32, 0.8, seed);
+        let sum = ReferenceLoop::new(&s).run();
+        assert!(sum.success, "seed {seed}: {}", sum.table());
+    }
+}
+
 /// The 32-robot antipodal circle (0.55 m between neighbours): issue 9 measured a pair at 0.178 m.
 #[test]
 fn a_32_robot_circle_keeps_d_safe_and_arrives() {
