@@ -492,6 +492,7 @@ impl Controller {
             barrier_timeouts: 0,
             fallbacks: self.fallbacks,
             detours: self.supervisor.detours(),
+            rejected_inbound: 0,
             en_route: self
                 .supervisor
                 .en_route(&obs.pose, self.settings.goal_tolerance),

@@ -168,6 +168,7 @@ mod tests {
             barrier_timeouts: 0,
             fallbacks: 0,
             detours: 0,
+            rejected_inbound: 0,
             en_route: true,
             solve_started_unix_us: 0,
             published_unix_us: 0,

@@ -70,6 +70,9 @@ pub struct PlanMsg {
     pub fallbacks: u64,
     #[serde(default)]
     pub detours: u64,
+    /// This agent's running total of inbound messages it refused (ticks, plans).
+    #[serde(default)]
+    pub rejected_inbound: u64,
     /// The robot has a goal it has not reached yet (parked robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
@@ -264,6 +267,10 @@ pub struct Summary {
     /// tick in the future or too old, or a non-finite input.
     #[serde(default)]
     pub rejected_commands: u64,
+    /// Inbound messages the agents refused (sim/tick out of range or broken, plans no cycle can
+    /// use), summed over agents (each agent's latest running total).
+    #[serde(default)]
+    pub rejected_by_agents: u64,
     /// Why the run ended (`all_arrived`, `max_time` or `stopped` on the wire).
     #[serde(default)]
     pub ended: Ended,
@@ -280,6 +287,7 @@ impl Summary {
             late_commands: 0,
             watchdog_holds: 0,
             rejected_commands: 0,
+            rejected_by_agents: 0,
             ..self.clone()
         }
     }
@@ -317,11 +325,11 @@ impl Summary {
             self.ticks, self.ended, self.wall_s, self.barrier_timeouts, self.late_commands, self.fallbacks, self.detours,
             self.solve_us.p50, self.solve_us.p99, self.solve_us.max
         );
-        if self.watchdog_holds > 0 || self.rejected_commands > 0 {
+        if self.watchdog_holds > 0 || self.rejected_commands > 0 || self.rejected_by_agents > 0 {
             let _ = writeln!(
                 s,
-                "watchdog_holds {}  rejected_commands {}",
-                self.watchdog_holds, self.rejected_commands
+                "watchdog_holds {}  rejected_commands {}  rejected_by_agents {}",
+                self.watchdog_holds, self.rejected_commands, self.rejected_by_agents
             );
         }
         let _ = writeln!(
@@ -409,6 +417,7 @@ mod tests {
             barrier_timeouts: 0,
             fallbacks: 0,
             detours: 0,
+            rejected_inbound: 0,
             en_route: false,
             solve_started_unix_us: 0,
             published_unix_us: 0,

@@ -299,6 +299,7 @@ impl World {
             late_commands: 0,
             watchdog_holds: 0,
             rejected_commands: self.rejected_commands,
+            rejected_by_agents: 0,
             ended: if self.all_arrived() {
                 Ended::AllArrived
             } else if self.tick >= self.scenario.max_ticks() {

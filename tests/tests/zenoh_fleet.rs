@@ -333,3 +333,67 @@ async fn hostile_plans_change_nothing() {
     assert!(sum.success, "{}", sum.table());
     same_result(&sum, &ref_sum);
 }
+
+/// A stranger on the mesh forges the fleet's clock once the run is under way: ticks far ahead
+/// (2⁶⁴ − 1, which would have made every real tick look stale and stopped every agent), the
+/// same with `done` (which would have ended them), a `done` of tick 0, states with an infinite
+/// pose or a robot not in the scenario, and junk — every 20 ms on `sim/tick`. The agents refuse
+/// them all (counted in the summary) and the run equals the reference loop.
+#[tokio::test(flavor = "multi_thread")]
+async fn forged_ticks_change_nothing() {
+    let (_, s) = scenario("intersection4.toml");
+    let (ref_sum, _) = reference(&s);
+    let port = free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let opts = RunOptions::new(
+        "it-forged-ticks",
+        ZenohArgs::loopback(vec![endpoint.clone()], vec![]),
+    );
+    let stranger = tokio::spawn(async move {
+        let z = loop {
+            match common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()]))
+                .await
+            {
+                Ok(z) => break z,
+                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        };
+        let key = "dmpc/it-forged-ticks/sim/tick";
+        // Start once the real clock runs (a forged *first* tick is the resynchronisation's case,
+        // tested in `agent::node::ticks`; it costs a few ticks, so the run would differ).
+        let ticks = z.declare_subscriber(key).await.unwrap();
+        let _ = ticks.recv_async().await;
+        // Undeclared at once: a subscriber that stops draining its queue backs up the
+        // simulator's `Block` publisher (docs/design.md, "Delivery") — a different attack.
+        drop(ticks);
+        let state = |id: u32, x: &str| {
+            format!(r#"{{"id":{id},"tick":5,"t":0.5,"pose":[{x},0,0],"vel":[0,0]}}"#)
+        };
+        let forged = [
+            format!(
+                r#"{{"tick":18446744073709551615,"t":0,"states":[{}]}}"#,
+                state(0, "0")
+            ),
+            r#"{"tick":18446744073709551615,"t":0,"states":[],"done":true}"#.to_string(),
+            r#"{"tick":0,"t":0,"states":[],"done":true}"#.to_string(),
+            format!(
+                r#"{{"tick":100000,"t":1e4,"states":[{}]}}"#,
+                state(0, "1e999")
+            ),
+            format!(r#"{{"tick":3,"t":0.3,"states":[{}]}}"#, state(77, "0")),
+            "not json".to_string(),
+            "{}".to_string(),
+        ];
+        loop {
+            for payload in &forged {
+                let _ = z.put(key, payload.as_str()).await;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    });
+    let (sum, _) = run_embedded(&s, &opts).await.unwrap();
+    stranger.abort();
+    assert!(sum.success, "{}", sum.table());
+    same_result(&sum, &ref_sum);
+    assert!(sum.rejected_by_agents > 0, "{}", sum.table());
+}

@@ -27,6 +27,8 @@ pub fn admissible(p: &PlanMsg, key_id: Option<u32>, horizon: usize, ids: &[u32],
 #[derive(Clone, Default)]
 pub struct PlanCache {
     plans: Arc<Mutex<BTreeMap<(u32, u64), PlanMsg>>>,
+    /// Plans on the key that decode badly or are not [`admissible`].
+    rejected: Arc<AtomicU64>,
 }
 
 impl PlanCache {
@@ -41,13 +43,17 @@ impl PlanCache {
     ) -> anyhow::Result<(Self, zenoh::pubsub::Subscriber<()>)> {
         let cache = PlanCache::default();
         let (plans, keys_cb) = (cache.plans.clone(), keys.clone());
+        let rejected = cache.rejected.clone();
         let sub = session
             .declare_subscriber(keys.plans())
             .callback(move |s| {
-                if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
-                    let key_id = keys_cb.agent_id_of(s.key_expr().as_str());
-                    if admissible(&p, key_id, horizon, &ids, tick.load(Ordering::SeqCst)) {
+                let key_id = keys_cb.agent_id_of(s.key_expr().as_str());
+                match serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                    Ok(p) if admissible(&p, key_id, horizon, &ids, tick.load(Ordering::SeqCst)) => {
                         plans.lock().unwrap().insert((p.id, p.cycle), p);
+                    }
+                    _ => {
+                        rejected.fetch_add(1, Ordering::Relaxed);
                     }
                 }
             })
@@ -58,6 +64,11 @@ impl PlanCache {
 
     pub fn lock(&self) -> MutexGuard<'_, BTreeMap<(u32, u64), PlanMsg>> {
         self.plans.lock().unwrap()
+    }
+
+    /// Plans refused so far.
+    pub fn rejected(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed)
     }
 
     pub fn insert(&self, p: PlanMsg) {

@@ -18,6 +18,7 @@ mod barrier;
 mod cache;
 mod events;
 mod goals;
+mod ticks;
 
 use crate::{neighbours, Controller, Neighbour, Observation, StepOutput};
 use anyhow::anyhow;
@@ -71,6 +72,8 @@ pub struct AgentReport {
     /// Cycles in which a late neighbour made the agent keep its previous plan.
     pub holds: u64,
     pub fallbacks: u64,
+    /// Inbound messages refused (ticks out of range or broken, plans no cycle can use).
+    pub rejected_inbound: u64,
 }
 
 /// Whether the simulator is still there (its liveliness token), and a wake-up when it goes.
@@ -228,6 +231,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         reached: 0,
         blocked_by: None,
     };
+    let mut tick_gate = ticks::TickGate::new(scenario.ids(), scenario.dt);
     loop {
         let sample = tokio::select! {
             s = ticks.recv_async() => match s { Ok(s) => s, Err(_) => break },
@@ -237,10 +241,21 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 continue;
             }
         };
-        let Ok(tick) = serde_json::from_slice::<TickMsg>(&sample.payload().to_bytes()) else {
-            tracing::warn!("ignoring a malformed sim/tick message");
-            continue;
+        let tick = match tick_gate.admit(&sample.payload().to_bytes()) {
+            Ok(tick) => tick,
+            Err(why) => {
+                // Counted always, said once per kind: a flood of junk must not flood the log.
+                if tick_gate.rejected[why.label()] == 1 {
+                    tracing::warn!(
+                        id,
+                        reason = why.label(),
+                        "ignoring a sim/tick message (counted; said once per reason)"
+                    );
+                }
+                continue;
+            }
         };
+        node.report.rejected_inbound = tick_gate.rejected_total() + node.cache.rejected();
         if tick.done {
             node.last_progress(&tick).await;
             break;
@@ -253,6 +268,8 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         cycles = report.cycles,
         barrier_timeouts = report.barrier_timeouts,
         holds = report.holds,
+        rejected_ticks = ?tick_gate.rejected,
+        rejected_plans = node.cache.rejected(),
         "agent done"
     );
     Ok(report)
@@ -295,6 +312,7 @@ impl AgentNode {
         out.plan.solve_started_unix_us = solve_started;
         out.plan.barrier_wait_us = barrier_wait_us;
         out.plan.barrier_timeouts = self.report.barrier_timeouts;
+        out.plan.rejected_inbound = self.report.rejected_inbound;
         self.report.cycles += 1;
         self.report.fallbacks = self.controller.fallbacks();
         self.cycle_events(k, &out, &me.pose).await;

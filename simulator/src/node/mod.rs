@@ -75,8 +75,8 @@ impl SimOptions {
 #[derive(Default)]
 struct PlanStats {
     solve_us: Vec<u64>,
-    /// Latest running totals per agent: (barrier_timeouts, fallbacks, detours).
-    totals: BTreeMap<u32, (u64, u64, u64)>,
+    /// Latest running totals per agent: (barrier_timeouts, fallbacks, detours, rejected_inbound).
+    totals: BTreeMap<u32, (u64, u64, u64, u64)>,
 }
 
 fn z(e: zenoh::Error) -> anyhow::Error {
@@ -134,8 +134,15 @@ async fn watch_plans(
                 }
                 let mut st = stats_cb.lock().unwrap();
                 st.solve_us.push(p.solve_us);
-                st.totals
-                    .insert(p.id, (p.barrier_timeouts, p.fallbacks, p.detours));
+                st.totals.insert(
+                    p.id,
+                    (
+                        p.barrier_timeouts,
+                        p.fallbacks,
+                        p.detours,
+                        p.rejected_inbound,
+                    ),
+                );
             }
         })
         .await
@@ -307,11 +314,11 @@ fn summarize(
     max_ticks: u64,
     wall_s: f64,
 ) -> Summary {
-    let (bt, fb, de) = stats
-        .totals
-        .values()
-        .fold((0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
+    let (bt, fb, de, rj) = stats.totals.values().fold((0, 0, 0, 0), |a, t| {
+        (a.0 + t.0, a.1 + t.1, a.2 + t.2, a.3 + t.3)
+    });
     let mut s = world.summary(wall_s, &stats.solve_us, bt, fb, de);
+    s.rejected_by_agents = rj;
     if opts.until != RunEnd::Arrived {
         // A run without an end of its own succeeds when nobody came too close.
         s.success = s.collisions == 0;
