@@ -41,6 +41,8 @@ pub struct RunOptions {
     pub cmd_timeout: Duration,
     /// Record the run to this `.rrd` file (starts the Rerun logger, waited for before tick 0).
     pub record: Option<PathBuf>,
+    /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
+    pub keep_trajectory: bool,
 }
 
 impl RunOptions {
@@ -56,6 +58,7 @@ impl RunOptions {
             wait_observers: 0,
             cmd_timeout: Duration::from_secs(2),
             record: None,
+            keep_trajectory: false,
         }
     }
 }
@@ -97,7 +100,8 @@ pub fn wiring(user: &ZenohArgs) -> anyhow::Result<(ZenohArgs, ZenohArgs)> {
     Ok((sim, agents))
 }
 
-/// Runs the fleet in this process; returns the summary and the world's trajectory.
+/// Runs the fleet in this process; returns the summary and the world's trajectory (empty unless
+/// `opts.keep_trajectory`).
 pub async fn run_embedded(
     scenario: &Scenario,
     opts: &RunOptions,
@@ -111,6 +115,7 @@ pub async fn run_embedded(
     sim_opts.startup_timeout = opts.startup_timeout;
     sim_opts.wait_observers = opts.wait_observers + usize::from(opts.record.is_some());
     sim_opts.cmd_timeout = opts.cmd_timeout;
+    sim_opts.keep_trajectory = opts.keep_trajectory;
     let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
     let logger = match &opts.record {
         Some(path) => {

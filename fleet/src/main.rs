@@ -244,6 +244,7 @@ fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
         .enable_all()
         .build()?;
     let (trace, plot) = (args.trace, args.plot);
+    opts.keep_trajectory = trace.is_some() || plot.is_some();
     let result = rt.block_on(async {
         common::shutdown::stop_on_signal(opts.stop.clone());
         if !args.processes {

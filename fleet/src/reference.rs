@@ -5,6 +5,7 @@
 
 use agent::{neighbours, Controller, Neighbour, Observation, StepOutput};
 use common::messages::{PlanMsg, StateMsg, Summary};
+use common::metrics::LogHistogram;
 use common::Scenario;
 use simulator::World;
 use std::collections::BTreeMap;
@@ -18,7 +19,7 @@ pub struct ReferenceLoop {
     pub plans: BTreeMap<(u32, u64), PlanMsg>,
     /// Every robot's pose at every tick, by id order (index = tick).
     pub trajectory: Vec<Vec<[f64; 3]>>,
-    solve_us: Vec<u64>,
+    solve_us: LogHistogram,
     started: Instant,
 }
 
@@ -44,7 +45,7 @@ impl ReferenceLoop {
             controllers,
             plans: BTreeMap::new(),
             trajectory,
-            solve_us: Vec::new(),
+            solve_us: LogHistogram::default(),
             started: Instant::now(),
         }
     }
@@ -95,7 +96,7 @@ impl ReferenceLoop {
                 pose,
                 neighbours: &nbrs,
             });
-            self.solve_us.push(out.plan.solve_us);
+            self.solve_us.record(out.plan.solve_us);
             self.plans
                 .insert((out.plan.id, out.plan.cycle), out.plan.clone());
             outputs.push(out);

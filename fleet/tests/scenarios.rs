@@ -13,8 +13,7 @@ fn check(mut s: Scenario, mode: CollisionMode) {
     s.controller.collision = mode;
     let mut r = ReferenceLoop::new(&s);
     let sum = r.run();
-    let series = r.world.min_distance_series();
-    let worst = series.iter().cloned().fold(f64::INFINITY, f64::min);
+    let worst = r.world.min_distance();
     println!("{}", sum.table());
     assert!(
         sum.success,
@@ -27,7 +26,7 @@ fn check(mut s: Scenario, mode: CollisionMode) {
         "{} {mode}: min distance {worst} < d_safe",
         s.name
     );
-    assert_eq!(series.len() as u64, sum.ticks + 1);
+    assert_eq!(worst, sum.min_distance);
 }
 
 #[test]

@@ -63,6 +63,7 @@ async fn main() -> ExitCode {
     opts.until = args.clock.until();
     common::shutdown::stop_on_signal(opts.stop.clone());
     opts.wait_observers = args.wait_observers;
+    opts.keep_trajectory = args.trace.is_some();
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
     opts.watchdog_ticks = args.watchdog_ticks;
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));

@@ -1,7 +1,7 @@
 //! `World`: the robots' true states and everything the summary reports.
 
 use common::messages::{AgentSummary, Ended, SolveStats, StateMsg, Summary};
-use common::metrics::percentile;
+use common::metrics::LogHistogram;
 use common::model::{dist, step_exact, wrap_angle};
 use common::scenario::Scenario;
 use std::collections::BTreeSet;
@@ -51,7 +51,8 @@ pub struct World {
     robots: Vec<Robot>,
     tick: u64,
     min_distance: f64,
-    min_distance_series: Vec<f64>,
+    /// The minimum pairwise distance at the latest tick (no series: constant memory).
+    tick_min_distance: f64,
     collision_pairs: BTreeSet<(u32, u32)>,
     rejected_commands: u64,
 }
@@ -87,7 +88,7 @@ impl World {
             robots,
             tick: 0,
             min_distance: f64::INFINITY,
-            min_distance_series: Vec::new(),
+            tick_min_distance: f64::INFINITY,
             collision_pairs: BTreeSet::new(),
             rejected_commands: 0,
         };
@@ -116,9 +117,13 @@ impl World {
             .map(|r| (r.id, [r.pose[0], r.pose[1]]))
             .collect()
     }
-    /// Minimum pairwise distance at every tick so far (index = tick).
-    pub fn min_distance_series(&self) -> &[f64] {
-        &self.min_distance_series
+    /// Minimum pairwise distance at the latest tick.
+    pub fn tick_min_distance(&self) -> f64 {
+        self.tick_min_distance
+    }
+    /// Minimum pairwise distance over every tick so far.
+    pub fn min_distance(&self) -> f64 {
+        self.min_distance
     }
     /// Commands that were not finite and were replaced by a stop.
     pub fn rejected_commands(&self) -> u64 {
@@ -185,7 +190,7 @@ impl World {
             }
         }
         self.min_distance = self.min_distance.min(tick_min);
-        self.min_distance_series.push(tick_min);
+        self.tick_min_distance = tick_min;
         let tol = self.scenario.controller.goal_tolerance;
         let tick = self.tick;
         for r in &mut self.robots {
@@ -246,11 +251,11 @@ impl World {
         self.all_arrived() || self.tick >= self.scenario.max_ticks()
     }
 
-    /// The end-of-run summary. `solve_us` are all solve times seen; the rest is from the world.
+    /// The end-of-run summary. `solve_us` holds all solve times seen; the rest is from the world.
     pub fn summary(
         &self,
         wall_s: f64,
-        solve_us: &[u64],
+        solve_us: &LogHistogram,
         barrier_timeouts: u64,
         fallbacks: u64,
         detours: u64,
@@ -292,9 +297,9 @@ impl World {
             fallbacks,
             detours,
             solve_us: SolveStats {
-                p50: percentile(solve_us, 50.0),
-                p99: percentile(solve_us, 99.0),
-                max: solve_us.iter().copied().max().unwrap_or(0),
+                p50: solve_us.percentile(50.0),
+                p99: solve_us.percentile(99.0),
+                max: solve_us.max(),
             },
             late_commands: 0,
             watchdog_holds: 0,
@@ -342,7 +347,7 @@ mod tests {
         assert_eq!(
             (
                 w.arrived(),
-                w.summary(0.0, &[], 0, 0, 0).per_agent[1].goals_reached
+                w.summary(0.0, &LogHistogram::default(), 0, 0, 0).per_agent[1].goals_reached
             ),
             (1, 1)
         );
@@ -351,7 +356,7 @@ mod tests {
         assert_eq!(w.arrived(), 0);
         w.step(&[(1, [0.2, 0.0])]);
         w.step(&[(1, [0.0, 0.0])]);
-        let s = w.summary(0.0, &[], 0, 0, 0);
+        let s = w.summary(0.0, &LogHistogram::default(), 0, 0, 0);
         assert_eq!(
             (s.per_agent[1].arrived, s.per_agent[1].goals_reached),
             (false, 1)
@@ -360,7 +365,7 @@ mod tests {
             w.step(&[(1, [0.2, 0.0])]);
         }
         w.step(&[]);
-        let s = w.summary(0.0, &[], 0, 0, 0);
+        let s = w.summary(0.0, &LogHistogram::default(), 0, 0, 0);
         assert_eq!(
             (s.per_agent[1].arrived, s.per_agent[1].goals_reached),
             (true, 2),
@@ -369,7 +374,10 @@ mod tests {
         // A cancel makes robot 0 idle: nothing left to do counts as arrived.
         w.set_route(0, &[]);
         assert!(w.all_arrived());
-        assert_eq!(w.summary(0.0, &[], 0, 0, 0).ended, Ended::AllArrived);
+        assert_eq!(
+            w.summary(0.0, &LogHistogram::default(), 0, 0, 0).ended,
+            Ended::AllArrived
+        );
     }
 
     #[test]
@@ -379,7 +387,7 @@ mod tests {
             w.step(&[(0, [0.0, 0.0])]);
         }
         assert!(w.done());
-        let s = w.summary(0.0, &[], 0, 0, 0);
+        let s = w.summary(0.0, &LogHistogram::default(), 0, 0, 0);
         assert_eq!(s.arrived, 1);
         assert!(!s.success);
         assert_eq!(s.collisions, 0);

@@ -39,7 +39,8 @@ fn same_result(a: &Summary, b: &Summary) {
 async fn embedded_run_equals_reference_loop_bit_for_bit() {
     let (_, s) = scenario("intersection4.toml");
     let (ref_sum, ref_trace) = reference(&s);
-    let opts = RunOptions::new("it-embedded", ZenohArgs::default());
+    let mut opts = RunOptions::new("it-embedded", ZenohArgs::default());
+    opts.keep_trajectory = true;
     let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
     assert!(sum.success, "{}", sum.table());
     same_result(&sum, &ref_sum);

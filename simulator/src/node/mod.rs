@@ -17,6 +17,7 @@ use crate::World;
 use anyhow::anyhow;
 use common::keys::Keys;
 use common::messages::{Ended, EventKind, MetricsMsg, PlanMsg, Summary, TickMsg};
+use common::metrics::LogHistogram;
 use common::tasks::Tasks;
 use common::zenoh_args::AliveSet;
 use common::{RunEnd, Scenario};
@@ -53,6 +54,9 @@ pub struct SimOptions {
     /// Wait (within `startup_timeout`) for this many observers (`alive/observer/*` tokens:
     /// loggers, scripts) before the first tick, so that they miss nothing.
     pub wait_observers: usize,
+    /// Keep every tick's poses and return them (for `--trace`, plots, tests). Off by default: a
+    /// fleet that runs until it is stopped would grow without bound (24 bytes per robot-tick).
+    pub keep_trajectory: bool,
 }
 
 impl SimOptions {
@@ -67,6 +71,7 @@ impl SimOptions {
             max_missed_ticks: 3,
             watchdog_ticks: 3,
             wait_observers: 0,
+            keep_trajectory: false,
         }
     }
 }
@@ -74,7 +79,8 @@ impl SimOptions {
 /// Statistics gathered from the agents' plans.
 #[derive(Default)]
 struct PlanStats {
-    solve_us: Vec<u64>,
+    /// Bounded: a fleet that runs until stopped keeps constant memory.
+    solve_us: LogHistogram,
     /// Latest running totals per agent: (barrier_timeouts, fallbacks, detours, rejected_inbound).
     totals: BTreeMap<u32, (u64, u64, u64, u64)>,
 }
@@ -133,7 +139,7 @@ async fn watch_plans(
                     return;
                 }
                 let mut st = stats_cb.lock().unwrap();
-                st.solve_us.push(p.solve_us);
+                st.solve_us.record(p.solve_us);
                 st.totals.insert(
                     p.id,
                     (
@@ -202,7 +208,7 @@ impl Outputs {
         let m = MetricsMsg {
             tick: world.tick(),
             t: world.time(),
-            min_distance: *world.min_distance_series().last().unwrap_or(&f64::INFINITY),
+            min_distance: world.tick_min_distance(),
             collisions: world.collisions(),
             arrived: world.arrived(),
             d_safe: self.d_safe,
@@ -334,7 +340,8 @@ fn summarize(
     s
 }
 
-/// The whole run: returns the summary (also put on `sim/summary`). Also the world's trajectory.
+/// The whole run: returns the summary (also put on `sim/summary`), and the world's trajectory
+/// when `opts.keep_trajectory` (else empty).
 ///
 /// Long, on purpose: the declarations in the order the contract needs (the liveliness token
 /// last), then the tick loop, whose steps are the functions above.
@@ -367,7 +374,11 @@ pub async fn run_simulator(
     let started = Instant::now();
     let max_ticks = scenario.max_ticks();
     let mut world = World::new(&scenario);
-    let mut trajectory = vec![world.states().iter().map(|s| s.pose).collect::<Vec<_>>()];
+    let keep = opts.keep_trajectory;
+    let mut trajectory = Vec::new();
+    if keep {
+        trajectory.push(world.states().iter().map(|s| s.pose).collect::<Vec<_>>());
+    }
     let mut gate = CommandGate::new(
         ids.iter().copied(),
         opts.realtime,
@@ -395,7 +406,9 @@ pub async fn run_simulator(
         apply_events(&events, &mut world, &keys, &ids);
         let alive_now = alive.lock().unwrap().clone();
         world.step(&gate.take(k, &alive_now));
-        trajectory.push(world.states().iter().map(|s| s.pose).collect());
+        if keep {
+            trajectory.push(world.states().iter().map(|s| s.pose).collect());
+        }
         outputs.metrics(&world).await?;
     }
     if gate.rejected_total() > 0 {
