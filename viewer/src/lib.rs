@@ -501,6 +501,9 @@ impl Logger {
 }
 
 /// The logging thread: owns the recording stream and its time cursor (which is per thread).
+/// Messages waiting for the logging thread, at most (about 4 s of a 64-robot fleet at 10 Hz).
+pub const VIEWER_QUEUE: usize = 4096;
+
 fn log_loop(mut logger: Logger, rx: mpsc::Receiver<Msg>) -> ViewerReport {
     logger.set_time(0, 0.0);
     if let Err(e) = logger.log_goals() {
@@ -530,7 +533,10 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         common::zenoh_args::fetch_scenario(&session, &keys, opts.startup_timeout).await?;
     let ids = scenario.ids();
     let logger = Logger::new(recording(&opts)?, scenario)?;
-    let (tx, rx) = mpsc::channel::<Msg>();
+    // Bounded: when the file sink falls behind, the subscribers' callbacks wait, zenoh's `Block`
+    // publishers wait on them, and the fleet slows — nothing is dropped and the logger's memory
+    // stays flat (docs/design.md, "Delivery").
+    let (tx, rx) = mpsc::sync_channel::<Msg>(VIEWER_QUEUE);
     let logger = std::thread::Builder::new()
         .name("rerun-logger".into())
         .spawn(move || log_loop(logger, rx))?;
