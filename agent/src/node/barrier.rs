@@ -14,6 +14,14 @@ use zenoh::Session;
 
 /// Plans kept for late queries (a successor asking for an older cycle still gets the one after).
 const PLANS_KEPT: usize = 16;
+/// Barrier queries held at most. Only a predecessor's successors (one per cycle) should ever wait
+/// here; beyond the bound, the query for the farthest cycle is dropped (its asker's timeout ends
+/// it), so a flood of queries for cycles nobody will reach cannot grow the agent or push out the
+/// successor's query.
+const PENDING_KEPT: usize = 64;
+/// A query for a cycle further than this beyond our latest plan is not held (no such cycle is
+/// coming soon; the asker's timeout ends it).
+const PENDING_AHEAD: u64 = 100;
 
 /// Plans this agent has published, and barrier queries waiting for a future cycle.
 #[derive(Default)]
@@ -26,6 +34,20 @@ impl PlanStore {
     /// The oldest stored plan with `cycle >= wanted` (a skipped cycle is answered by the next).
     fn answer_for(&self, wanted: u64) -> Option<&PlanMsg> {
         self.plans.range(wanted..).next().map(|(_, p)| p)
+    }
+
+    /// Holds a query for a cycle not published yet, within [`PENDING_AHEAD`] of the latest plan
+    /// and [`PENDING_KEPT`] queries (the farthest cycle goes first). A query not held is dropped,
+    /// which ends it without a reply.
+    fn hold<Q>(pending: &mut Vec<(u64, Q)>, latest: Option<u64>, cycle: u64, query: Q) {
+        if latest.is_some_and(|l| cycle > l.saturating_add(PENDING_AHEAD)) {
+            return;
+        }
+        pending.push((cycle, query));
+        if pending.len() > PENDING_KEPT {
+            let farthest = (0..pending.len()).max_by_key(|&i| pending[i].0).unwrap();
+            pending.swap_remove(farthest);
+        }
     }
 }
 
@@ -60,7 +82,8 @@ impl Barrier {
                         None => st.plans.values().next_back().cloned(),
                     };
                     if let (None, Some(c)) = (&found, wanted) {
-                        st.pending.push((c, query.clone()));
+                        let latest = st.plans.keys().next_back().copied();
+                        PlanStore::hold(&mut st.pending, latest, c, query.clone());
                     }
                     found
                 };
@@ -147,4 +170,24 @@ pub async fn get_plans(
         out[i] = p;
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn held_queries_stay_bounded_and_keep_the_nearest_cycles() {
+        let mut pending: Vec<(u64, u32)> = Vec::new();
+        // A flood for cycles nobody reaches, then the successor's query for the next cycle.
+        for i in 0..1000u32 {
+            PlanStore::hold(&mut pending, Some(10), 10 + u64::from(i % 100), i);
+        }
+        PlanStore::hold(&mut pending, Some(10), 11, 9999);
+        assert_eq!(pending.len(), PENDING_KEPT);
+        assert!(pending.iter().any(|(c, q)| *c == 11 && *q == 9999));
+        // Too far ahead of the latest plan: not held at all.
+        PlanStore::hold(&mut pending, Some(10), u64::MAX, 7);
+        assert!(!pending.iter().any(|(_, q)| *q == 7));
+    }
 }
