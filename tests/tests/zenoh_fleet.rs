@@ -293,6 +293,24 @@ fn every_binary_answers_help() {
     );
 }
 
+/// Options of an embedded fleet that listens on a fresh loopback port, and that endpoint.
+fn listening_fleet(fleet: &str) -> (RunOptions, String) {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+    let opts = RunOptions::new(fleet, ZenohArgs::loopback(vec![endpoint.clone()], vec![]));
+    (opts, endpoint)
+}
+
+/// An outside client's session on `endpoint`, retried until the fleet listens there.
+async fn stranger_session(endpoint: &str) -> zenoh::Session {
+    loop {
+        let args = ZenohArgs::loopback(vec![], vec![endpoint.to_string()]);
+        match common::zenoh_args::open(&args).await {
+            Ok(z) => return z,
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
 /// A stranger on the mesh puts plans that no agent may use — cycle 2⁶⁴ − 1 (which once made every
 /// agent panic on `cycle + 1`), poses of the wrong length — every 20 ms on robot 1's plan key.
 /// The run neither crashes nor changes: it equals the reference loop.
@@ -300,21 +318,9 @@ fn every_binary_answers_help() {
 async fn hostile_plans_change_nothing() {
     let (_, s) = scenario("intersection4.toml");
     let (ref_sum, _) = reference(&s);
-    let port = free_port().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let opts = RunOptions::new(
-        "it-hostile",
-        ZenohArgs::loopback(vec![endpoint.clone()], vec![]),
-    );
+    let (opts, endpoint) = listening_fleet("it-hostile");
     let stranger = tokio::spawn(async move {
-        let z = loop {
-            match common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()]))
-                .await
-            {
-                Ok(z) => break z,
-                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-            }
-        };
+        let z = stranger_session(&endpoint).await;
         let pose = "[0.0,0.0,0.0]";
         let poses21 = vec![pose; 21].join(",");
         let inputs20 = vec!["[0.0,0.0]"; 20].join(",");
@@ -344,21 +350,9 @@ async fn hostile_plans_change_nothing() {
 async fn forged_ticks_change_nothing() {
     let (_, s) = scenario("intersection4.toml");
     let (ref_sum, _) = reference(&s);
-    let port = free_port().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let opts = RunOptions::new(
-        "it-forged-ticks",
-        ZenohArgs::loopback(vec![endpoint.clone()], vec![]),
-    );
+    let (opts, endpoint) = listening_fleet("it-forged-ticks");
     let stranger = tokio::spawn(async move {
-        let z = loop {
-            match common::zenoh_args::open(&ZenohArgs::loopback(vec![], vec![endpoint.clone()]))
-                .await
-            {
-                Ok(z) => break z,
-                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-            }
-        };
+        let z = stranger_session(&endpoint).await;
         let key = "dmpc/it-forged-ticks/sim/tick";
         // Start once the real clock runs (a forged *first* tick is the resynchronisation's case,
         // tested in `agent::node::ticks`; it costs a few ticks, so the run would differ).
