@@ -75,3 +75,56 @@ impl PlanCache {
         self.lock().insert((p.id, p.cycle), p);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn plan(id: u32, cycle: u64, horizon: usize) -> String {
+        let poses = vec!["[0.5,0.5,0.0]"; horizon + 1].join(",");
+        let inputs = vec!["[0.1,0.0]"; horizon].join(",");
+        format!(
+            r#"{{"id":{id},"cycle":{cycle},"tick":{cycle},"dt":0.1,"poses":[{poses}],"inputs":[{inputs}],"active":[],"solve_us":0,"status":"solved"}}"#
+        )
+    }
+
+    #[test]
+    fn a_plan_of_our_scene_on_its_own_key_and_cycle_is_admitted() {
+        let p: PlanMsg = serde_json::from_str(&plan(1, 10, 20)).unwrap();
+        assert!(admissible(&p, Some(1), 20, &[0, 1], 10));
+        assert!(
+            !admissible(&p, Some(2), 20, &[0, 1], 10),
+            "someone else's key"
+        );
+        assert!(
+            !admissible(&p, Some(1), 20, &[0, 2], 10),
+            "not of the scenario"
+        );
+        assert!(!admissible(&p, Some(1), 10, &[0, 1], 10), "wrong horizon");
+        assert!(!admissible(&p, Some(1), 20, &[0, 1], 13), "too old");
+        assert!(!admissible(&p, Some(1), 20, &[0, 1], 8), "too far ahead");
+    }
+
+    proptest! {
+        /// Arbitrary bytes on a plan key: decoding and the check never panic.
+        #[test]
+        fn arbitrary_bytes_never_panic(junk in proptest::collection::vec(any::<u8>(), 0..400), now in any::<u64>()) {
+            if let Ok(p) = serde_json::from_slice::<PlanMsg>(&junk) {
+                let _ = admissible(&p, Some(p.id), 20, &[0, 1], now);
+            }
+        }
+
+        /// Hostile well-typed plans (any id, cycle, horizon, at any current cycle): whatever is
+        /// admitted is a plan the cache may hold — of the scenario, of its key, of the horizon,
+        /// within `now − 2 ..= now + 1` — so at most 4 per robot.
+        #[test]
+        fn admitted_plans_are_in_range(id in 0u32..4, key in 0u32..4, cycle in any::<u64>(), now in any::<u64>(), horizon in 0usize..30) {
+            let p: PlanMsg = serde_json::from_str(&plan(id, cycle, horizon)).unwrap();
+            if admissible(&p, Some(key), 20, &[0, 1], now) {
+                prop_assert!(id == key && id < 2 && horizon == 20);
+                prop_assert!(cycle.saturating_add(2) >= now && cycle <= now.saturating_add(1));
+            }
+        }
+    }
+}
