@@ -70,6 +70,18 @@ pub enum RunEnd {
     Stopped,
 }
 
+/// The output flags shared by `fleet reference`, `fleet run` and `simulator`.
+#[cfg(feature = "net")]
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct OutputArgs {
+    /// Write the summary JSON here.
+    #[arg(long)]
+    pub summary: Option<std::path::PathBuf>,
+    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
+    #[arg(long)]
+    pub trace: Option<std::path::PathBuf>,
+}
+
 /// The clock flags shared by `fleet run` and `simulator`.
 #[cfg(feature = "net")]
 #[derive(Debug, Clone, Default, clap::Args)]

@@ -56,12 +56,8 @@ enum Command {
 struct ReferenceArgs {
     #[command(flatten)]
     scenario: ScenarioArgs,
-    /// Write the summary JSON here.
-    #[arg(long)]
-    summary: Option<PathBuf>,
-    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
-    #[arg(long)]
-    trace: Option<PathBuf>,
+    #[command(flatten)]
+    output: common::config::OutputArgs,
 }
 
 #[derive(clap::Args)]
@@ -73,12 +69,8 @@ struct RunArgs {
     processes: bool,
     #[command(flatten)]
     clock: common::config::ClockArgs,
-    /// Write the summary JSON here.
-    #[arg(long)]
-    summary: Option<PathBuf>,
-    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
-    #[arg(long)]
-    trace: Option<PathBuf>,
+    #[command(flatten)]
+    output: common::config::OutputArgs,
     /// Key prefix: dmpc/<fleet>/...
     #[arg(long, default_value = "demo")]
     fleet: String,
@@ -217,8 +209,8 @@ fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
     let mut reference = ReferenceLoop::new(&s);
     let result = reference.run();
     print!("{}", result.table());
-    write_summary(&args.summary, &result)?;
-    if let Some(path) = args.trace {
+    write_summary(&args.output.summary, &result)?;
+    if let Some(path) = args.output.trace {
         std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory))
             .with_context(|| format!("writing {}", path.display()))?;
     }
@@ -243,7 +235,7 @@ fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    let (trace, plot) = (args.trace, args.plot);
+    let (trace, plot) = (args.output.trace, args.plot);
     opts.keep_trajectory = trace.is_some() || plot.is_some();
     let result = rt.block_on(async {
         common::shutdown::stop_on_signal(opts.stop.clone());
@@ -277,7 +269,7 @@ fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
         Ok(summary)
     })?;
     print!("{}", result.table());
-    write_summary(&args.summary, &result)?;
+    write_summary(&args.output.summary, &result)?;
     Ok(result.success)
 }
 

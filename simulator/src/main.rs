@@ -23,12 +23,8 @@ struct Args {
     fleet: String,
     #[command(flatten)]
     clock: common::config::ClockArgs,
-    /// Write the summary JSON here.
-    #[arg(long)]
-    summary: Option<PathBuf>,
-    /// Write every robot's pose at every tick as CSV (`tick,id,x,y,theta`).
-    #[arg(long)]
-    trace: Option<PathBuf>,
+    #[command(flatten)]
+    output: common::config::OutputArgs,
     /// Longest wait for the scenario's agents at start-up, seconds.
     #[arg(long, default_value_t = 20.0)]
     startup_timeout_s: f64,
@@ -63,7 +59,7 @@ async fn main() -> ExitCode {
     opts.until = args.clock.until();
     common::shutdown::stop_on_signal(opts.stop.clone());
     opts.wait_observers = args.wait_observers;
-    opts.keep_trajectory = args.trace.is_some();
+    opts.keep_trajectory = args.output.trace.is_some();
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
     opts.watchdog_ticks = args.watchdog_ticks;
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
@@ -71,10 +67,10 @@ async fn main() -> ExitCode {
         let session = open(&args.zenoh).await?;
         let ids = scenario.ids();
         let (summary, trajectory) = simulator::node::run_simulator(session, scenario, opts).await?;
-        if let Some(p) = &args.trace {
+        if let Some(p) = &args.output.trace {
             std::fs::write(p, simulator::trace_csv(&ids, &trajectory))?;
         }
-        if let Some(p) = &args.summary {
+        if let Some(p) = &args.output.summary {
             std::fs::write(p, serde_json::to_string_pretty(&summary)?)?;
         }
         anyhow::Ok(summary)
