@@ -114,8 +114,8 @@ pub fn active_pairs<'a>(p: &Problem<'a>) -> Vec<CollisionPair<'a>> {
 }
 
 /// Tracking of the target by the look-ahead point on every predicted state (the last one
-/// weighted `terminal_weight` times), heading towards the target (wrapped, de-weighted near it,
-/// or the operator's heading once there), input effort, the terminal slack's penalty.
+/// weighted `terminal_weight` times), heading towards the target ([`heading_reference`]: the
+/// bearing, the axis through it when near, or the operator's heading once there), input effort, the terminal slack's penalty.
 pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     let s = p.settings;
     let t_len = s.horizon;
