@@ -493,6 +493,7 @@ impl Controller {
             fallbacks: self.fallbacks,
             detours: self.supervisor.detours(),
             rejected_inbound: 0,
+            missing_plans: 0,
             en_route: self
                 .supervisor
                 .en_route(&obs.pose, self.settings.goal_tolerance),

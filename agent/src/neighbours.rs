@@ -100,10 +100,28 @@ pub fn late(
 /// nothing about where it goes.
 pub const PLAN_TRUST_M: f64 = 0.05;
 
+/// How far the input a robot last drove (`StateMsg::vel`) may be from its plan's for the plan to
+/// still count: the simulator applies exactly the plan's input, so anything more is a robot held
+/// (or driven by something else) in the last tick.
+pub const PLAN_INPUT_TRUST: f64 = 1e-6;
+
+/// Whether the robot in `state` drove `plan`'s input over the tick before `tick` (a plan made at
+/// `tick` itself says nothing about that tick; past its end a plan is at rest).
+fn drove_plan_input(plan: &common::PlanMsg, state: &common::StateMsg, tick: u64) -> bool {
+    if tick <= plan.tick {
+        return true;
+    }
+    let index = (tick - plan.tick - 1) as usize;
+    let u = plan.inputs.get(index).copied().unwrap_or([0.0, 0.0]);
+    (u[0] - state.vel[0]).abs() <= PLAN_INPUT_TRUST
+        && (u[1] - state.vel[1]).abs() <= PLAN_INPUT_TRUST
+}
+
 /// A neighbour's predicted poses at our steps `0..=horizon` of `tick`: its plan shifted to `tick`
-/// when it has one that it is following (within [`PLAN_TRUST_M`] of its measured state), else a
-/// constant-velocity prediction from its latest state (a robot without a plan, never started,
-/// crashed or held, is still in the world and still avoided).
+/// when it has one that it is following (within [`PLAN_TRUST_M`] of its measured state, and it
+/// drove the plan's input over the last tick), else a constant-velocity prediction from its
+/// latest state (a robot without a plan, never started, crashed or held, is still in the world and
+/// still avoided; a held robot is seen standing the tick after it was held).
 pub fn predict(
     plan: Option<&common::PlanMsg>,
     state: &common::StateMsg,
@@ -113,6 +131,7 @@ pub fn predict(
 ) -> Vec<common::Pose> {
     let followed = plan
         .filter(|p| p.tick <= tick && !p.poses.is_empty() && (tick - p.tick) as usize <= horizon)
+        .filter(|p| drove_plan_input(p, state, tick))
         .map(|p| p.shifted_poses(tick, horizon + 1))
         .filter(|poses| common::model::dist(&poses[0], &state.pose) <= PLAN_TRUST_M);
     followed.unwrap_or_else(|| {
@@ -169,6 +188,7 @@ mod tests {
             fallbacks: 0,
             detours: 0,
             rejected_inbound: 0,
+            missing_plans: 0,
             en_route: true,
             solve_started_unix_us: 0,
             published_unix_us: 0,
@@ -181,6 +201,13 @@ mod tests {
             vel: [0.2, 0.0],
         };
         assert_eq!(predict(Some(&plan), &state, 12, 4, 0.1)[0], poses[2]);
+        // Held over the last tick: 2 cm off its plan only, but it did not drive the plan's input,
+        // so it is seen where it stands at once.
+        state.pose = poses[1];
+        state.vel = [0.0, 0.0];
+        let held_once = predict(Some(&plan), &state, 12, 4, 0.1);
+        assert!(held_once.iter().all(|p| *p == poses[1]), "{held_once:?}");
+        state.vel = [0.2, 0.0];
         // Held since tick 10: still at the plan's first pose, standing.
         state.pose = poses[0];
         state.vel = [0.0, 0.0];

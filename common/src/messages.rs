@@ -73,6 +73,11 @@ pub struct PlanMsg {
     /// This agent's running total of inbound messages it refused (ticks, plans).
     #[serde(default)]
     pub rejected_inbound: u64,
+    /// This agent's running total of neighbours it predicted from their state because the plan
+    /// the cycle needed (an alive neighbour's plan of cycle k or k − 1, by the sequence order) was
+    /// not there in time. Zero in a lockstep run that equals the reference.
+    #[serde(default)]
+    pub missing_plans: u64,
     /// The robot has a goal it has not reached yet (parked robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
@@ -94,6 +99,12 @@ pub struct TickMsg {
     /// The run is over: agents stop.
     #[serde(default)]
     pub done: bool,
+    /// The agents alive as the simulator saw them when it published this tick (sorted): the
+    /// sequence order of the cycle. Every agent takes the same order from the same tick, so a
+    /// token that reached some agents and not yet others (at start-up, on a restart) cannot make
+    /// two agents solve in different orders. Absent: each agent uses its own liveliness view.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alive: Option<Vec<u32>>,
 }
 
 /// What an event says happened; on the wire the snake_case name (`"goal_accepted"`), so that a
@@ -255,14 +266,21 @@ pub struct Summary {
     #[serde(default)]
     pub detours: u64,
     pub solve_us: SolveStats,
-    /// Real time: commands that missed their tick (the robot got its previous one again),
-    /// summed over robots and ticks.
+    /// Real time: alive agents' commands that had not come when their tick was stepped (the
+    /// clock's stretch included; the robot was held for that tick), summed over robots and ticks.
     #[serde(default)]
     pub late_commands: u64,
-    /// Real time: robot-ticks in which the simulator held a robot because its latest command was
-    /// older than the watchdog (a dead, hung or cut-off agent).
+    /// Real time: robot-ticks in which the simulator held a robot (zero input) because its command
+    /// for the tick did not come (a late, dead, hung or cut-off agent).
     #[serde(default)]
     pub watchdog_holds: u64,
+    /// Real time: ticks the clock stepped after their wall-clock beat because a command was
+    /// missing (the clock stretches rather than step a robot on a stale command).
+    #[serde(default)]
+    pub stretched_ticks: u64,
+    /// Real time: the wall time those ticks added, seconds.
+    #[serde(default)]
+    pub stretch_s: f64,
     /// Commands the simulator dropped: malformed, an id not of the scenario or not of its key, a
     /// tick in the future or too old, or a non-finite input.
     #[serde(default)]
@@ -271,6 +289,10 @@ pub struct Summary {
     /// use), summed over agents (each agent's latest running total).
     #[serde(default)]
     pub rejected_by_agents: u64,
+    /// Neighbour predictions made from a state because the plan the cycle needed had not come
+    /// (summed over agents): in lockstep, each one is a place where a run may leave the reference.
+    #[serde(default)]
+    pub missing_plans: u64,
     /// Why the run ended (`all_arrived`, `max_time` or `stopped` on the wire).
     #[serde(default)]
     pub ended: Ended,
@@ -286,8 +308,11 @@ impl Summary {
             barrier_timeouts: 0,
             late_commands: 0,
             watchdog_holds: 0,
+            stretched_ticks: 0,
+            stretch_s: 0.0,
             rejected_commands: 0,
             rejected_by_agents: 0,
+            missing_plans: 0,
             ..self.clone()
         }
     }
@@ -325,11 +350,25 @@ impl Summary {
             self.ticks, self.ended, self.wall_s, self.barrier_timeouts, self.late_commands, self.fallbacks, self.detours,
             self.solve_us.p50, self.solve_us.p99, self.solve_us.max
         );
-        if self.watchdog_holds > 0 || self.rejected_commands > 0 || self.rejected_by_agents > 0 {
+        if self.watchdog_holds > 0
+            || self.rejected_commands > 0
+            || self.rejected_by_agents > 0
+            || self.missing_plans > 0
+        {
             let _ = writeln!(
                 s,
-                "watchdog_holds {}  rejected_commands {}  rejected_by_agents {}",
-                self.watchdog_holds, self.rejected_commands, self.rejected_by_agents
+                "watchdog_holds {}  rejected_commands {}  rejected_by_agents {}  missing_plans {}",
+                self.watchdog_holds,
+                self.rejected_commands,
+                self.rejected_by_agents,
+                self.missing_plans
+            );
+        }
+        if self.stretched_ticks > 0 {
+            let _ = writeln!(
+                s,
+                "real time stretched: {} ticks, {:.2} s added",
+                self.stretched_ticks, self.stretch_s
             );
         }
         let _ = writeln!(
@@ -418,6 +457,7 @@ mod tests {
             fallbacks: 0,
             detours: 0,
             rejected_inbound: 0,
+            missing_plans: 0,
             en_route: false,
             solve_started_unix_us: 0,
             published_unix_us: 0,

@@ -39,6 +39,9 @@ pub struct RunOptions {
     pub wait_observers: usize,
     /// Lockstep: longest wait for one tick's commands.
     pub cmd_timeout: Duration,
+    /// Real time: how long past its beat a tick may wait for a missing command (see
+    /// `SimOptions::max_stretch`).
+    pub max_stretch: Duration,
     /// Record the run to this `.rrd` file (starts the Rerun logger, waited for before tick 0).
     pub record: Option<PathBuf>,
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
@@ -57,10 +60,19 @@ impl RunOptions {
             startup_timeout: Duration::from_secs(20),
             wait_observers: 0,
             cmd_timeout: Duration::from_secs(2),
+            max_stretch: Duration::from_millis(300),
             record: None,
             keep_trajectory: false,
         }
     }
+}
+
+/// Real time: how long an agent waits for its predecessor's plan. Three quarters of the clock's
+/// stretch: a ring that is late but working completes in order (every plan checked against the
+/// ones before it, as in lockstep) and its last agent still has time to solve before the clock
+/// gives up on it.
+pub fn realtime_barrier_timeout(max_stretch: Duration) -> Duration {
+    max_stretch * 3 / 4
 }
 
 /// A free loopback TCP port (bound, read, released).
@@ -115,6 +127,7 @@ pub async fn run_embedded(
     sim_opts.startup_timeout = opts.startup_timeout;
     sim_opts.wait_observers = opts.wait_observers + usize::from(opts.record.is_some());
     sim_opts.cmd_timeout = opts.cmd_timeout;
+    sim_opts.max_stretch = opts.max_stretch;
     sim_opts.keep_trajectory = opts.keep_trajectory;
     let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
     let logger = match &opts.record {
@@ -139,7 +152,7 @@ pub async fn run_embedded(
         let session = open(&agent_args).await?;
         let mut a = AgentOptions::new(id, &opts.fleet);
         if opts.realtime {
-            a.barrier_timeout = Duration::from_secs_f64(scenario.dt * 0.5);
+            a.barrier_timeout = realtime_barrier_timeout(opts.max_stretch);
         }
         agents.spawn(async move {
             run_agent(session, a)
@@ -268,6 +281,10 @@ pub async fn run_processes(
     }
     if opts.realtime {
         sim.arg("--realtime");
+        sim.args([
+            "--max-stretch-ms",
+            &opts.max_stretch.as_millis().to_string(),
+        ]);
     }
     sim.args(["--until", &opts.until.to_string()]);
     sim.args(zenoh_flags(&sim_args))
@@ -283,10 +300,8 @@ pub async fn run_processes(
         let mut a = tokio::process::Command::new(sibling_binary("agent")?);
         a.args(["--id", &id.to_string(), "--fleet", &opts.fleet]);
         if opts.realtime {
-            a.args([
-                "--barrier-timeout-ms",
-                &((scenario.dt * 500.0) as u64).to_string(),
-            ]);
+            let t = realtime_barrier_timeout(opts.max_stretch);
+            a.args(["--barrier-timeout-ms", &t.as_millis().to_string()]);
         }
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         own_process_group(&mut a);

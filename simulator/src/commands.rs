@@ -1,20 +1,31 @@
 //! `CommandGate`: which input each robot gets at a tick — the one place between the agents'
 //! `agent/{id}/cmd` puts and [`crate::World::step`].
 //!
-//! * Lockstep: a robot gets its command for exactly this tick; without one it stands still. An
-//!   alive agent that missed `max_missed` ticks in a row is no longer waited for until it sends
-//!   again, so a hung agent slows the fleet only briefly.
-//! * Real time: a robot gets its latest command while that command is at most `watchdog_ticks`
-//!   old; after that the robot is **held** (zero input), as a TurtleBot base stops when `cmd_vel`
-//!   goes quiet. An agent that dies, hangs or loses the network therefore stops its robot within
-//!   `watchdog_ticks · dt`, instead of leaving it driving its last arc.
+//! A robot gets its command for exactly this tick, in both clocks; without one it is **held**
+//! (zero input), as a TurtleBot base stops when `cmd_vel` goes quiet. A command made for an earlier
+//! tick is never applied: it was planned from a state the robot has left, and its neighbours have
+//! planned against the plan it came from, not against that plan shifted in time.
+//!
+//! * Lockstep: the simulator waits for every alive agent's command ([`CommandGate::complete`]); an
+//!   alive agent that missed `max_missed` ticks in a row is no longer waited for until it shows a
+//!   sign of life, so a hung agent slows the fleet only briefly.
+//! * Real time: the same wait, within the clock's stretch ([`crate::clock::Clock`]); an agent that
+//!   misses one stretched deadline is no longer waited for until it shows a sign of life. Its robot
+//!   is held from that tick on (`held`, the watchdog): an agent that dies, hangs or loses the
+//!   network stops its robot at the next tick instead of leaving it driving its last arc.
+//!
+//! A sign of life is a command for this tick or one of the last [`SIGN_OF_LIFE_TICKS`] from the
+//! agent's own key: a recovering agent is waited for again, and its next command is on time.
 //!
 //! A command is taken only from the key of its own id, for a robot of the scenario, for a tick
-//! that is not in the future and (real time) not already past the watchdog; everything else is
-//! counted as rogue and dropped. Pure: no I/O, unit-tested below.
+//! that is not in the future; everything else is counted as rogue and dropped. Pure: no I/O,
+//! unit-tested below.
 
 use common::messages::CmdMsg;
 use std::collections::{BTreeMap, BTreeSet};
+
+/// A command this many ticks old still shows that its agent is alive and working.
+pub const SIGN_OF_LIFE_TICKS: u64 = 10;
 
 /// Why a command was not taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -25,7 +36,7 @@ pub enum Rejected {
     WrongId,
     /// For a tick that has not come yet.
     FromTheFuture,
-    /// Too old to be applied (lockstep: not this tick's; real time: past the watchdog).
+    /// For a tick already stepped.
     Stale,
 }
 
@@ -33,41 +44,36 @@ pub enum Rejected {
 pub struct CommandGate {
     ids: BTreeSet<u32>,
     realtime: bool,
-    watchdog_ticks: u64,
-    /// Real time: each robot's latest command and the tick it was made for.
-    latest: BTreeMap<u32, (u64, [f64; 2])>,
     /// The commands for the current tick.
     current: BTreeMap<u32, [f64; 2]>,
+    /// Robots that have had a command (a robot whose agent never started is not "held").
+    commanded: BTreeSet<u32>,
     /// Commands dropped, by reason.
     pub rejected: BTreeMap<&'static str, u64>,
     /// Real time: alive robots whose command for a tick did not come in time (robot-ticks).
     pub late: u64,
-    /// Real time: robot-ticks held by the watchdog (the latest command too old).
+    /// Real time: robot-ticks in which a robot that had been commanded got no command for the tick
+    /// and was held.
     pub held: u64,
-    /// Lockstep: consecutive ticks each alive agent missed, and how many make it no longer waited
-    /// for.
+    /// Consecutive ticks each alive agent missed, and how many make it no longer waited for.
     missed: BTreeMap<u32, u32>,
     max_missed: u32,
 }
 
 impl CommandGate {
-    pub fn new(
-        ids: impl IntoIterator<Item = u32>,
-        realtime: bool,
-        watchdog_ticks: u64,
-        max_missed: u32,
-    ) -> Self {
+    /// `max_missed` applies to lockstep; real time stops waiting after one miss (the stretch is
+    /// the wait).
+    pub fn new(ids: impl IntoIterator<Item = u32>, realtime: bool, max_missed: u32) -> Self {
         CommandGate {
             ids: ids.into_iter().collect(),
             realtime,
-            watchdog_ticks,
-            latest: BTreeMap::new(),
             current: BTreeMap::new(),
+            commanded: BTreeSet::new(),
             rejected: BTreeMap::new(),
             late: 0,
             held: 0,
             missed: BTreeMap::new(),
-            max_missed,
+            max_missed: if realtime { 1 } else { max_missed.max(1) },
         }
     }
 
@@ -88,77 +94,57 @@ impl CommandGate {
         if c.tick > now {
             return Err(Rejected::FromTheFuture);
         }
-        let u = [c.v, c.omega];
-        if self.realtime {
-            if now - c.tick > self.watchdog_ticks {
-                return Err(Rejected::Stale);
-            }
-            let newer = self.latest.get(&c.id).is_none_or(|(t, _)| c.tick >= *t);
-            if newer {
-                self.latest.insert(c.id, (c.tick, u));
-            }
-            if c.tick == now {
-                self.current.insert(c.id, u);
-            }
-            Ok(())
-        } else if c.tick == now {
-            self.current.insert(c.id, u);
-            Ok(())
-        } else {
-            Err(Rejected::Stale)
+        if now - c.tick <= SIGN_OF_LIFE_TICKS {
+            self.missed.remove(&c.id);
         }
+        if c.tick < now {
+            return Err(Rejected::Stale);
+        }
+        self.current.insert(c.id, [c.v, c.omega]);
+        Ok(())
     }
 
-    /// Lockstep: whether every alive agent still waited for has its command for the current tick
-    /// (then the tick can be stepped at once). Real time never completes early: it keeps the beat.
+    /// Whether every alive agent still waited for has its command for the current tick (then the
+    /// tick can be stepped: at once in lockstep, at its beat in real time).
     pub fn complete(&self, alive: &BTreeSet<u32>) -> bool {
-        !self.realtime
-            && self
-                .ids
-                .iter()
-                .filter(|i| alive.contains(i))
-                .filter(|i| self.missed.get(i).copied().unwrap_or(0) < self.max_missed)
-                .all(|i| self.current.contains_key(i))
+        self.ids
+            .iter()
+            .filter(|i| alive.contains(i))
+            .filter(|i| self.missed.get(i).copied().unwrap_or(0) < self.max_missed)
+            .all(|i| self.current.contains_key(i))
     }
 
-    /// The inputs to apply at tick `now` (a robot left out stands still), and the start of the
-    /// next tick. `alive`: the agents that are up (a late command of a dead agent is not "late").
+    /// The inputs to apply at tick `now` (a robot left out is held: zero input). `alive`: the
+    /// agents that are up (a missing command of a dead agent is not "late").
     pub fn take(&mut self, now: u64, alive: &BTreeSet<u32>) -> Vec<(u32, [f64; 2])> {
         let current = std::mem::take(&mut self.current);
-        if !self.realtime {
-            for &i in &self.ids {
-                if current.contains_key(&i) {
-                    self.missed.remove(&i);
-                } else if alive.contains(&i) {
-                    let m = self.missed.entry(i).or_insert(0);
-                    *m += 1;
-                    if *m == self.max_missed {
-                        tracing::warn!(
-                            id = i,
-                            tick = now,
-                            "agent misses its commands; no longer waited for"
-                        );
-                    }
-                }
+        for &i in &self.ids {
+            if current.contains_key(&i) {
+                self.missed.remove(&i);
+                self.commanded.insert(i);
+                continue;
             }
-            return current.into_iter().collect();
-        }
-        self.late += self
-            .ids
-            .iter()
-            .filter(|i| alive.contains(i) && !current.contains_key(i))
-            .count() as u64;
-        let mut out = Vec::new();
-        for &id in &self.ids {
-            match self.latest.get(&id) {
-                Some((tick, u)) if now.saturating_sub(*tick) <= self.watchdog_ticks => {
-                    out.push((id, *u))
-                }
-                Some(_) => self.held += 1,
-                None => {}
+            if self.realtime && self.commanded.contains(&i) {
+                self.held += 1;
+            }
+            if !alive.contains(&i) {
+                continue;
+            }
+            if self.realtime {
+                self.late += 1;
+            }
+            let m = self.missed.entry(i).or_insert(0);
+            *m = m.saturating_add(1);
+            if *m == self.max_missed {
+                tracing::warn!(
+                    id = i,
+                    tick = now,
+                    "agent misses its commands; its robot is held and it is no longer waited for \
+                     until it sends again"
+                );
             }
         }
-        out
+        current.into_iter().collect()
     }
 
     /// Commands dropped, all reasons together.
@@ -193,28 +179,38 @@ mod tests {
     }
 
     #[test]
-    fn real_time_holds_a_robot_whose_commands_stop() {
+    fn real_time_holds_a_robot_at_once_and_waits_for_it_again_when_it_recovers() {
         let alive: BTreeSet<u32> = [0, 1].into();
-        let mut g = CommandGate::new([0, 1], true, 3, 3);
+        let mut g = CommandGate::new([0, 1], true, 3);
         for k in 0..10u64 {
-            // Robot 0's agent dies after tick 2; robot 1's keeps sending.
-            if k <= 2 {
-                g.offer(Some(0), &cmd(0, k, 0.2), k).unwrap();
+            // Robot 0's agent freezes after tick 2 and comes back at tick 8, one tick behind.
+            match k {
+                0..=2 => g.offer(Some(0), &cmd(0, k, 0.2), k).unwrap(),
+                8 => assert_eq!(g.offer(Some(0), &cmd(0, 7, 0.2), k), Err(Rejected::Stale)),
+                9 => g.offer(Some(0), &cmd(0, 9, 0.2), k).unwrap(),
+                _ => {}
             }
             g.offer(Some(1), &cmd(1, k, 0.1), k).unwrap();
+            // Waited for until its first miss; then not, until a sign of life (tick 8).
+            let waits_for_0 = !g.complete(&alive) || g.current.contains_key(&0);
+            assert_eq!(waits_for_0, k <= 3 || k >= 8, "tick {k}");
             let applied = g.take(k, &alive);
             let v0 = applied.iter().find(|(i, _)| *i == 0).map(|(_, u)| u[0]);
-            // Ticks 3..=5: the last command repeats (late); from tick 6 on the robot is held.
-            assert_eq!(v0, if k <= 5 { Some(0.2) } else { None }, "tick {k}");
+            // Never a repeated command: held at once (ticks 3..=8).
+            assert_eq!(
+                v0,
+                if k <= 2 || k == 9 { Some(0.2) } else { None },
+                "tick {k}"
+            );
             assert!(applied.contains(&(1, [0.1, 0.0])));
         }
-        assert_eq!((g.late, g.held), (7, 4));
+        assert_eq!((g.late, g.held), (6, 6));
     }
 
     #[test]
     fn lockstep_takes_only_this_ticks_command() {
         let alive: BTreeSet<u32> = [0].into();
-        let mut g = CommandGate::new([0], false, 3, 3);
+        let mut g = CommandGate::new([0], false, 3);
         assert_eq!(g.offer(Some(0), &cmd(0, 4, 0.2), 5), Err(Rejected::Stale));
         assert!(!g.complete(&alive));
         g.offer(Some(0), &cmd(0, 5, 0.2), 5).unwrap();
@@ -228,7 +224,7 @@ mod tests {
     #[test]
     fn lockstep_stops_waiting_for_a_hung_agent() {
         let alive: BTreeSet<u32> = [0, 1].into();
-        let mut g = CommandGate::new([0, 1, 2], false, 3, 2);
+        let mut g = CommandGate::new([0, 1, 2], false, 2);
         for k in 0..2 {
             g.offer(Some(0), &cmd(0, k, 0.1), k).unwrap();
             assert!(!g.complete(&alive), "tick {k}: agent 1 is still waited for");
@@ -249,7 +245,7 @@ mod tests {
 
     #[test]
     fn rogue_commands_are_counted_by_reason() {
-        let mut g = CommandGate::new([0, 1], true, 3, 3);
+        let mut g = CommandGate::new([0, 1], true, 3);
         assert_eq!(g.offer(Some(0), b"{", 5), Err(Rejected::Malformed));
         assert_eq!(g.offer(Some(1), &cmd(0, 5, 0.2), 5), Err(Rejected::WrongId));
         assert_eq!(g.offer(Some(7), &cmd(7, 5, 0.2), 5), Err(Rejected::WrongId));
@@ -262,7 +258,7 @@ mod tests {
         assert!(g.take(5, &[0, 1].into()).is_empty());
         // An older command arriving after a newer one does not replace it.
         g.offer(Some(0), &cmd(0, 6, 0.2), 6).unwrap();
-        g.offer(Some(0), &cmd(0, 5, -0.2), 6).unwrap();
+        assert_eq!(g.offer(Some(0), &cmd(0, 5, -0.2), 6), Err(Rejected::Stale));
         assert_eq!(g.take(6, &[0].into()), vec![(0, [0.2, 0.0])]);
     }
 }

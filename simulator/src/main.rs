@@ -35,10 +35,11 @@ struct Args {
     /// Lockstep: longest wait for one tick's commands, milliseconds.
     #[arg(long, default_value_t = 2000)]
     cmd_timeout_ms: u64,
-    /// Real time: hold a robot (zero input) once its latest command is more than this many ticks
-    /// old, as a robot base does when its command stream goes quiet.
-    #[arg(long, default_value_t = 3)]
-    watchdog_ticks: u64,
+    /// Real time: how long past its wall-clock beat a tick may wait for a missing command before
+    /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
+    /// on a stale command; the stretch is in the summary.
+    #[arg(long, default_value_t = 300)]
+    max_stretch_ms: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -61,7 +62,7 @@ async fn main() -> ExitCode {
     opts.wait_observers = args.wait_observers;
     opts.keep_trajectory = args.output.trace.is_some();
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
-    opts.watchdog_ticks = args.watchdog_ticks;
+    opts.max_stretch = Duration::from_millis(args.max_stretch_ms);
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
     let result = async {
         let session = open(&args.zenoh).await?;

@@ -303,8 +303,11 @@ impl World {
             },
             late_commands: 0,
             watchdog_holds: 0,
+            stretched_ticks: 0,
+            stretch_s: 0.0,
             rejected_commands: self.rejected_commands,
             rejected_by_agents: 0,
+            missing_plans: 0,
             ended: if self.all_arrived() {
                 Ended::AllArrived
             } else if self.tick >= self.scenario.max_ticks() {

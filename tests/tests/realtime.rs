@@ -433,8 +433,8 @@ fn agent_pid(fleet: &str, id: u32) -> Option<i32> {
         })
 }
 
-/// Real time, processes: SIGKILL one agent while its robot drives. The simulator's watchdog
-/// holds the robot within a few ticks (it does not drive on along its last command); the other
+/// Real time, processes: SIGKILL one agent while its robot drives. The simulator holds the robot
+/// at the first tick without its command (it does not drive on along its last command); the other
 /// robot carries on; the same agent started again joins the running fleet and its robot
 /// reaches its goal, and the run ends with everyone arrived and nobody too close.
 #[tokio::test(flavor = "multi_thread")]
@@ -475,12 +475,13 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
         k_later >= killed_at + 15,
         "the clock kept running: {killed_at} -> {k_later}"
     );
-    // At most the watchdog's 3 ticks, the tick in flight and the states still on their way, at
-    // v_max (0.022 m a tick); without the watchdog it drives on (0.44 m in these 2 s).
+    // Held at the first tick without its command: at most the tick in flight and the states
+    // still on their way, at v_max (0.022 m a tick; measured 0.022 m). Driving on its last
+    // command, it would move 0.44 m in these 2 s.
     let drift = dist(&pose_at_kill, &pose_later);
     eprintln!("killed {pid} at tick {killed_at} {pose_at_kill:?}; tick {k_later} {pose_later:?}: drift {drift:.3}");
     assert!(
-        drift <= 7.0 * 0.022,
+        drift <= 3.0 * 0.022 + 1e-9,
         "robot 1 drove {drift:.3} m after its agent died"
     );
     let (_, still) = latest(1).unwrap();

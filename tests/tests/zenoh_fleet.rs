@@ -52,6 +52,43 @@ async fn embedded_run_equals_reference_loop_bit_for_bit() {
     assert_eq!(sum.barrier_timeouts, 0);
 }
 
+/// Real time whose cycle does not fit in dt (2 ms here; four solves in sequence need more on any
+/// machine): the clock stretches instead of stepping a robot on a command made for an earlier
+/// tick, so the run computes exactly what the reference computes. Before, a late command landed
+/// on the next tick and the robots left their plans (32 real-time robots: 95 pairs closer than
+/// d_safe).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_late_real_time_fleet_stretches_its_clock_and_equals_the_reference() {
+    let (_, mut s) = scenario("intersection4.toml");
+    s.dt = 0.002;
+    s.max_time = 0.4;
+    s.check("test").unwrap();
+    let (_, ref_trace) = reference(&s);
+    let mut opts = RunOptions::new("it-rt-stretch", ZenohArgs::default());
+    opts.realtime = true;
+    opts.until = common::RunEnd::MaxTime;
+    opts.keep_trajectory = true;
+    let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
+    eprintln!("{}", sum.table());
+    assert_eq!(sum.ticks, 200, "{}", sum.table());
+    assert!(
+        sum.stretched_ticks > 100,
+        "a 2 ms clock should have stretched: {}",
+        sum.table()
+    );
+    assert_eq!(
+        (sum.late_commands, sum.watchdog_holds),
+        (0, 0),
+        "{}",
+        sum.table()
+    );
+    assert_eq!(
+        fleet::trace_csv(&s.ids(), &traj),
+        ref_trace,
+        "the late real-time run left the reference"
+    );
+}
+
 #[test]
 fn processes_run_equals_reference_loop() {
     let (path, s) = scenario("intersection4.toml");

@@ -74,6 +74,9 @@ pub struct AgentReport {
     pub fallbacks: u64,
     /// Inbound messages refused (ticks out of range or broken, plans no cycle can use).
     pub rejected_inbound: u64,
+    /// Alive neighbours predicted from their state because the plan the cycle needed had not
+    /// come (late ones excepted: those make the agent hold).
+    pub missing_plans: u64,
 }
 
 /// Whether the simulator is still there (its liveliness token), and a wake-up when it goes.
@@ -132,6 +135,9 @@ struct AgentNode {
     reached: usize,
     /// The robot standing on this robot's goal, as last reported.
     blocked_by: Option<u32>,
+    /// The predecessor whose barrier wait timed out, and the cycle it did: waited for briefly
+    /// until it publishes again.
+    silent_predecessor: Option<(u32, u64)>,
 }
 
 /// Runs one agent until the simulator says the run is over (or disappears).
@@ -230,6 +236,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         last_tick: None,
         reached: 0,
         blocked_by: None,
+        silent_predecessor: None,
     };
     let mut tick_gate = ticks::TickGate::new(scenario.ids(), scenario.dt);
     loop {
@@ -241,20 +248,30 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
                 continue;
             }
         };
-        let tick = match tick_gate.admit(&sample.payload().to_bytes()) {
-            Ok(tick) => tick,
-            Err(why) => {
-                // Counted always, said once per kind: a flood of junk must not flood the log.
-                if tick_gate.rejected[why.label()] == 1 {
-                    tracing::warn!(
-                        id,
-                        reason = why.label(),
-                        "ignoring a sim/tick message (counted; said once per reason)"
-                    );
+        // Ticks that queued while this agent was busy (frozen, not waited for, catching up): act
+        // on the newest only. A plan for a tick the world has left would be stale on arrival.
+        let mut newest = None;
+        let mut next = Some(sample);
+        while let Some(sample) = next {
+            match tick_gate.admit(&sample.payload().to_bytes()) {
+                Ok(tick) => newest = Some(tick),
+                Err(why) => {
+                    // Counted always, said once per kind: a flood of junk must not flood the log.
+                    if tick_gate.rejected[why.label()] == 1 {
+                        tracing::warn!(
+                            id,
+                            reason = why.label(),
+                            "ignoring a sim/tick message (counted; said once per reason)"
+                        );
+                    }
                 }
-                continue;
             }
-        };
+            if newest.as_ref().is_some_and(|t: &TickMsg| t.done) {
+                break;
+            }
+            next = ticks.try_recv().ok().flatten();
+        }
+        let Some(tick) = newest else { continue };
         node.report.rejected_inbound = tick_gate.rejected_total() + node.cache.rejected();
         if tick.done {
             node.last_progress(&tick).await;
@@ -268,6 +285,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         cycles = report.cycles,
         barrier_timeouts = report.barrier_timeouts,
         holds = report.holds,
+        missing_plans = report.missing_plans,
         rejected_ticks = ?tick_gate.rejected,
         rejected_plans = node.cache.rejected(),
         "agent done"
@@ -288,7 +306,7 @@ impl AgentNode {
             return Ok(());
         };
         self.apply_goals(k).await;
-        let order = self.order();
+        let order = self.order(tick.alive.as_deref());
         let barrier_wait_us = self.wait_for_predecessor(&order, k).await;
         let (neighbours, late) = self.observe_neighbours(tick, &order).await;
         let solve_started = common::messages::unix_us();
@@ -313,6 +331,7 @@ impl AgentNode {
         out.plan.barrier_wait_us = barrier_wait_us;
         out.plan.barrier_timeouts = self.report.barrier_timeouts;
         out.plan.rejected_inbound = self.report.rejected_inbound;
+        out.plan.missing_plans = self.report.missing_plans;
         self.report.cycles += 1;
         self.report.fallbacks = self.controller.fallbacks();
         self.cycle_events(k, &out, &me.pose).await;
@@ -339,13 +358,18 @@ impl AgentNode {
         }
     }
 
-    /// The sequence order: the alive agents, sorted by id, with us in it.
-    fn order(&self) -> Vec<u32> {
-        let mut order: Vec<u32> = self.alive.lock().unwrap().iter().copied().collect();
+    /// The sequence order: the alive agents, sorted by id, with us in it — as the tick says
+    /// (the same for every agent), else as this agent's liveliness view says.
+    fn order(&self, from_tick: Option<&[u32]>) -> Vec<u32> {
+        let mut order: Vec<u32> = match from_tick {
+            Some(alive) => alive.to_vec(),
+            None => self.alive.lock().unwrap().iter().copied().collect(),
+        };
         if !order.contains(&self.id) {
             order.push(self.id);
-            order.sort_unstable();
         }
+        order.sort_unstable();
+        order.dedup();
         order
     }
 
@@ -356,10 +380,33 @@ impl AgentNode {
         let Some(p) = order.iter().copied().rfind(|&o| o < self.id) else {
             return 0;
         };
-        let timeout = self.opts.barrier_timeout;
+        // A predecessor we timed out on, and which has published nothing since, is waited for
+        // briefly: a frozen or cut-off agent must not cost the rest of the ring a whole timeout
+        // every cycle (in real time that would push every successor past the clock's stretch).
+        if let Some((silent, since)) = self.silent_predecessor {
+            let spoke = self
+                .cache
+                .lock()
+                .keys()
+                .any(|&(j, cy)| j == silent && cy >= since);
+            if silent != p || spoke {
+                self.silent_predecessor = None;
+            }
+        }
+        let timeout = if self.silent_predecessor.is_some() {
+            (self.opts.barrier_timeout / 10).max(Duration::from_millis(10))
+        } else {
+            self.opts.barrier_timeout
+        };
         match barrier::get_plan(&self.session, &self.keys, p, k, timeout).await {
-            Some(plan) => self.admit(plan),
+            Some(plan) => {
+                self.silent_predecessor = None;
+                self.admit(plan)
+            }
             None => {
+                if self.silent_predecessor.is_none() {
+                    self.silent_predecessor = Some((p, k));
+                }
                 self.report.barrier_timeouts += 1;
                 // Logged at the 1st, 2nd, 4th, 8th, … timeout: an overloaded fleet times out
                 // every tick, and the count is in every plan and the summary anyway.
@@ -448,6 +495,13 @@ impl AgentNode {
         // A late neighbour (working, one cycle behind): keep our previous plan, see
         // `neighbours::late`.
         let late = neighbours::late(&wanted, order, |j, cy| c.contains_key(&(j, cy)));
+        self.report.missing_plans += wanted
+            .iter()
+            .filter(|&&(j, cy)| {
+                cy.is_some_and(|cy| order.contains(&j) && !c.contains_key(&(j, cy)))
+                    && !late.contains(&j)
+            })
+            .count() as u64;
         // Nothing older than k − 2 is needed again (k − 2 tells a late neighbour from a dead one
         // at the next cycle).
         c.retain(|&(_, cy), _| cy.saturating_add(2) >= k);

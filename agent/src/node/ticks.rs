@@ -109,7 +109,11 @@ impl TickGate {
         if tick.tick > MAX_TICK || (tick.t - tick.tick as f64 * self.dt).abs() > 0.5 * self.dt {
             return Err(TickRejection::OutOfRange);
         }
-        if tick.states.iter().any(|s| !self.ids.contains(&s.id)) {
+        let alive_known = tick
+            .alive
+            .as_ref()
+            .is_none_or(|a| a.len() <= self.ids.len() && a.iter().all(|i| self.ids.contains(i)));
+        if !alive_known || tick.states.iter().any(|s| !self.ids.contains(&s.id)) {
             return Err(TickRejection::UnknownRobot);
         }
         if tick.done && self.last.is_none() {

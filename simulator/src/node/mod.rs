@@ -2,16 +2,17 @@
 //!
 //! Lockstep (default): publish tick k (`sim/tick` with every state, and each `agent/{id}/state`),
 //! wait for every alive agent's command for tick k (bounded by `cmd_timeout`), integrate, repeat —
-//! deterministic and faster than real time. Real time: step on the wall clock every dt with the
-//! latest command of each robot; a late command lands on the next tick, and a tick the clock has
-//! already passed is dropped rather than run in a burst.
+//! deterministic and faster than real time. Real time: the same, but never before the wall-clock
+//! beat, and past it at most `max_stretch` ([`crate::clock::Clock`]): a late fleet runs slower
+//! than real time instead of driving on stale commands; a robot without its command at the end of
+//! the window is held.
 //!
 //! When the run ends is [`RunEnd`]'s choice; a stop (the [`SimOptions::stop`] flag, set by the
 //! binaries on SIGINT/SIGTERM, or a get on `sim/stop`) always ends it with a summary.
 
 mod services;
 
-use crate::clock::Clock;
+use crate::clock::{Clock, Window};
 use crate::commands::CommandGate;
 use crate::World;
 use anyhow::anyhow;
@@ -47,10 +48,9 @@ pub struct SimOptions {
     /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
     /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
     pub max_missed_ticks: u32,
-    /// Real time: a robot whose latest command is more than this many ticks old is held (zero
-    /// input) until its agent sends again — a dead or cut-off agent stops its robot (see
-    /// [`crate::commands::CommandGate`]).
-    pub watchdog_ticks: u64,
+    /// Real time: how long past its beat a tick may wait for a missing command before the robot
+    /// is held (see [`crate::clock::Clock`]).
+    pub max_stretch: Duration,
     /// Wait (within `startup_timeout`) for this many observers (`alive/observer/*` tokens:
     /// loggers, scripts) before the first tick, so that they miss nothing.
     pub wait_observers: usize,
@@ -69,7 +69,7 @@ impl SimOptions {
             startup_timeout: Duration::from_secs(20),
             cmd_timeout: Duration::from_secs(2),
             max_missed_ticks: 3,
-            watchdog_ticks: 3,
+            max_stretch: Duration::from_millis(300),
             wait_observers: 0,
             keep_trajectory: false,
         }
@@ -81,8 +81,18 @@ impl SimOptions {
 struct PlanStats {
     /// Bounded: a fleet that runs until stopped keeps constant memory.
     solve_us: LogHistogram,
-    /// Latest running totals per agent: (barrier_timeouts, fallbacks, detours, rejected_inbound).
-    totals: BTreeMap<u32, (u64, u64, u64, u64)>,
+    /// Latest running totals per agent.
+    totals: BTreeMap<u32, AgentTotals>,
+}
+
+/// One agent's running totals, as its latest plan carries them.
+#[derive(Debug, Clone, Copy, Default)]
+struct AgentTotals {
+    barrier_timeouts: u64,
+    fallbacks: u64,
+    detours: u64,
+    rejected_inbound: u64,
+    missing_plans: u64,
 }
 
 fn z(e: zenoh::Error) -> anyhow::Error {
@@ -142,12 +152,13 @@ async fn watch_plans(
                 st.solve_us.record(p.solve_us);
                 st.totals.insert(
                     p.id,
-                    (
-                        p.barrier_timeouts,
-                        p.fallbacks,
-                        p.detours,
-                        p.rejected_inbound,
-                    ),
+                    AgentTotals {
+                        barrier_timeouts: p.barrier_timeouts,
+                        fallbacks: p.fallbacks,
+                        detours: p.detours,
+                        rejected_inbound: p.rejected_inbound,
+                        missing_plans: p.missing_plans,
+                    },
                 );
             }
         })
@@ -186,7 +197,7 @@ impl Outputs {
     }
 
     /// Every robot's `agent/{id}/state`, then `sim/tick` (`done`: the run is over).
-    async fn tick(&self, world: &World, done: bool) -> anyhow::Result<()> {
+    async fn tick(&self, world: &World, done: bool, alive: &AliveSet) -> anyhow::Result<()> {
         let states = world.states();
         for st in &states {
             self.states[&st.id]
@@ -199,6 +210,7 @@ impl Outputs {
             t: world.time(),
             states,
             done,
+            alive: Some(alive.lock().unwrap().iter().copied().collect()),
         };
         self.tick.put(serde_json::to_vec(&msg)?).await.map_err(z)
     }
@@ -241,31 +253,37 @@ async fn wait_for_start(
     }
 }
 
-/// Offers tick `k`'s commands to the gate until it has all it waits for (lockstep) or the
-/// deadline passes (lockstep: the command timeout; real time: the next tick).
+/// Offers tick `k`'s commands to the gate within the clock's window: until it has all it waits
+/// for, but not before `window.earliest` (real time keeps the beat), and not after
+/// `window.latest`. Returns when it stopped gathering.
 async fn gather_commands(
     gate: &mut CommandGate,
     cmds: &Subscriber<FifoChannelHandler<Sample>>,
     alive: &AliveSet,
     keys: &Keys,
     k: u64,
-    deadline: Instant,
-) {
+    window: Window,
+) -> Instant {
     loop {
-        if gate.complete(&alive.lock().unwrap()) {
-            return;
+        let now = Instant::now();
+        let complete = gate.complete(&alive.lock().unwrap());
+        if (complete && now >= window.earliest) || now >= window.latest {
+            return now;
         }
-        let remaining = deadline.saturating_duration_since(Instant::now());
-        if remaining.is_zero() {
-            return;
-        }
-        match tokio::time::timeout(remaining, cmds.recv_async()).await {
+        // Complete early (real time): sleep until the beat, still taking what comes in.
+        let wake = if complete {
+            window.earliest
+        } else {
+            window.latest
+        };
+        match tokio::time::timeout(wake - now, cmds.recv_async()).await {
             Ok(Ok(sample)) => {
                 let key_id = keys.agent_id_of(sample.key_expr().as_str());
                 // Rejections are counted by reason and reported once, at the end.
                 let _ = gate.offer(key_id, &sample.payload().to_bytes(), k);
             }
-            Ok(Err(_)) | Err(_) => return,
+            Ok(Err(_)) => return Instant::now(),
+            Err(_) => {}
         }
     }
 }
@@ -316,21 +334,30 @@ fn summarize(
     world: &World,
     stats: &PlanStats,
     gate: &CommandGate,
+    clock: &Clock,
     opts: &SimOptions,
     max_ticks: u64,
     wall_s: f64,
 ) -> Summary {
-    let (bt, fb, de, rj) = stats.totals.values().fold((0, 0, 0, 0), |a, t| {
-        (a.0 + t.0, a.1 + t.1, a.2 + t.2, a.3 + t.3)
-    });
-    let mut s = world.summary(wall_s, &stats.solve_us, bt, fb, de);
-    s.rejected_by_agents = rj;
+    let sum = |f: fn(&AgentTotals) -> u64| stats.totals.values().map(f).sum::<u64>();
+    let mut s = world.summary(
+        wall_s,
+        &stats.solve_us,
+        sum(|t| t.barrier_timeouts),
+        sum(|t| t.fallbacks),
+        sum(|t| t.detours),
+    );
+    s.rejected_by_agents = sum(|t| t.rejected_inbound);
+    s.missing_plans = sum(|t| t.missing_plans);
     if opts.until != RunEnd::Arrived {
         // A run without an end of its own succeeds when nobody came too close.
         s.success = s.collisions == 0;
     }
     s.late_commands = gate.late;
     s.watchdog_holds = gate.held;
+    let (stretched, stretch) = clock.stretch();
+    s.stretched_ticks = stretched;
+    s.stretch_s = stretch.as_secs_f64();
     s.rejected_commands += gate.rejected_total();
     if !finished(world, opts.until, max_ticks) {
         s.ended = Ended::Stopped;
@@ -379,30 +406,22 @@ pub async fn run_simulator(
     if keep {
         trajectory.push(world.states().iter().map(|s| s.pose).collect::<Vec<_>>());
     }
-    let mut gate = CommandGate::new(
-        ids.iter().copied(),
-        opts.realtime,
-        opts.watchdog_ticks,
-        opts.max_missed_ticks,
-    );
-    let mut clock = Clock::new(
-        opts.realtime,
-        Duration::from_secs_f64(scenario.dt),
-        opts.cmd_timeout,
-        Instant::now(),
-    );
+    let mut gate = CommandGate::new(ids.iter().copied(), opts.realtime, opts.max_missed_ticks);
+    let mut clock = if opts.realtime {
+        let dt = Duration::from_secs_f64(scenario.dt);
+        Clock::real_time(dt, opts.max_stretch, Instant::now())
+    } else {
+        Clock::lockstep(opts.cmd_timeout)
+    };
     outputs.metrics(&world).await?;
     while !finished(&world, opts.until, max_ticks) && !opts.stop.load(Ordering::SeqCst) {
         let k = world.tick();
         tick_now.store(k, Ordering::SeqCst);
-        outputs.tick(&world, false).await?;
-        // All alive agents' commands for tick k (lockstep), or whatever came in by the next
-        // wall-clock tick (real time).
-        let (deadline, dropped) = clock.deadline(Instant::now());
-        if dropped {
-            tracing::warn!(tick = k, "real time: behind the wall clock, ticks dropped");
-        }
-        gather_commands(&mut gate, &cmds, &alive, &keys, k, deadline).await;
+        outputs.tick(&world, false, &alive).await?;
+        // All waited-for agents' commands for tick k, within the clock's window.
+        let window = clock.window(Instant::now());
+        let stepped = gather_commands(&mut gate, &cmds, &alive, &keys, k, window).await;
+        clock.stepped(stepped);
         apply_events(&events, &mut world, &keys, &ids);
         let alive_now = alive.lock().unwrap().clone();
         world.step(&gate.take(k, &alive_now));
@@ -416,12 +435,13 @@ pub async fn run_simulator(
     }
     // Let the last plans arrive, then tell the agents to stop.
     tokio::time::sleep(Duration::from_millis(50)).await;
-    outputs.tick(&world, true).await?;
+    outputs.tick(&world, true, &alive).await?;
     let wall_s = started.elapsed().as_secs_f64();
     let summary = summarize(
         &world,
         &stats.lock().unwrap(),
         &gate,
+        &clock,
         &opts,
         max_ticks,
         wall_s,
