@@ -1,8 +1,9 @@
 //! One local QP (T = 20), built and solved with Clarabel, with 0, 2 and 4 active neighbours.
 //!
-//! `cargo bench -p agent --bench qp_solve` runs criterion, then prints a table of p50 / p99 / max
-//! over 2000 timed solves per case, with the ratio to the 0-neighbour case measured in the same
-//! process.
+//! `cargo bench -p agent --bench qp_solve` runs criterion, then prints two tables: a whole cycle
+//! (p50 / p99 / max over 2000 timed cycles per case, ratio to the 0-neighbour case), and the QP
+//! alone over 20 consecutive cycles, solved cold (a new Clarabel solver each time) and warm (one
+//! kept and updated in place), with the iteration counts, all in the same process.
 
 use agent::{Controller, Neighbour, Observation};
 use common::model::rollout_midpoint;
@@ -75,8 +76,49 @@ fn bench(cr: &mut Criterion) {
 
 criterion_group!(benches, bench);
 
+/// The QPs of 20 consecutive cycles of case `n` (the robot stepping, the neighbours moving on).
+fn cycle_sequence(n: usize) -> Vec<agent::formulation::LocalQp> {
+    let (mut c, mut pose, nbrs) = case(n);
+    let mut qps = Vec::new();
+    for i in 0..20u64 {
+        let moved: Vec<Neighbour> = nbrs
+            .iter()
+            .map(|nb| {
+                let far = rollout_midpoint(&nb.poses[0], &[[0.15, 0.0]; 40], 0.1);
+                Neighbour {
+                    poses: far[i as usize..i as usize + 21].to_vec(),
+                    ..nb.clone()
+                }
+            })
+            .collect();
+        let obs = Observation {
+            tick: 10 + i,
+            pose,
+            neighbours: &moved,
+        };
+        if let Some(q) = c.build_qp(&obs) {
+            qps.push(q);
+        }
+        let out = c.step(&obs);
+        pose = common::model::step_exact(&pose, &[out.cmd.v, out.cmd.omega], 0.1);
+    }
+    qps
+}
+
+fn percentiles(mut t: Vec<f64>) -> (f64, f64, f64) {
+    t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let p = |q: f64| t[((q * t.len() as f64).ceil() as usize).clamp(1, t.len()) - 1];
+    (p(0.5), p(0.99), t[t.len() - 1])
+}
+
+fn timed<T>(f: impl FnOnce() -> T) -> (T, f64) {
+    let s = Instant::now();
+    let out = std::hint::black_box(f());
+    (out, s.elapsed().as_secs_f64() * 1e6)
+}
+
 fn percentile_table() {
-    println!("\none QP build + solve, T = 20 (2000 solves per row, same process)");
+    println!("\none controller cycle (build + solve + filter), T = 20, cold solver (2000 per row)");
     println!(
         "{:>11} {:>7} {:>5} {:>9} {:>9} {:>9} {:>10}",
         "neighbours", "active", "rows", "p50 us", "p99 us", "max us", "p50 ratio"
@@ -92,16 +134,10 @@ fn percentile_table() {
                 neighbours: &nbrs,
             })
             .map_or(0, |q| q.qp.m());
-        let mut t: Vec<f64> = (0..2000)
-            .map(|_| {
-                let s = Instant::now();
-                std::hint::black_box(solve_once(&c, pose, &nbrs));
-                s.elapsed().as_secs_f64() * 1e6
-            })
+        let t: Vec<f64> = (0..2000)
+            .map(|_| timed(|| solve_once(&c, pose, &nbrs)).1)
             .collect();
-        t.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        let p = |q: f64| t[((q * t.len() as f64).ceil() as usize).clamp(1, t.len()) - 1];
-        let p50 = p(0.5);
+        let (p50, p99, max) = percentiles(t);
         let b = *base.get_or_insert(p50);
         println!(
             "{:>11} {:>7} {:>5} {:>9.0} {:>9.0} {:>9.0} {:>10.2}",
@@ -109,9 +145,69 @@ fn percentile_table() {
             active,
             rows,
             p50,
-            p(0.99),
-            t[t.len() - 1],
+            p99,
+            max,
             p50 / b
+        );
+    }
+    println!(
+        "\nthe QP alone, 20 consecutive cycles x 100 (2000 solves per row): a new Clarabel solver \
+         each time (cold) or one kept and updated in place (warm, qp::SolverCache)"
+    );
+    println!(
+        "{:>11} {:>5} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>11}",
+        "neighbours",
+        "rows",
+        "iters",
+        "build p50",
+        "cold p50",
+        "cold p99",
+        "warm p50",
+        "warm p99",
+        "reused",
+        "warm/cold"
+    );
+    for n in [0, 2, 4] {
+        let qps = cycle_sequence(n);
+        let mut cache = agent::qp::SolverCache::default();
+        let (mut build, mut cold, mut warm, mut iters) = (vec![], vec![], vec![], vec![]);
+        let (c, pose, nbrs) = case(n);
+        let obs = Observation {
+            tick: 10,
+            pose,
+            neighbours: &nbrs,
+        };
+        for round in 0..100 {
+            build.push(timed(|| c.build_qp(&obs)).1);
+            for l in &qps {
+                let (sol, us) = timed(|| l.qp.solve_with(false, 100));
+                cold.push(us);
+                let (w, us) = timed(|| cache.solve(&l.qp, 100));
+                warm.push(us);
+                if round == 0 {
+                    iters.push(sol.map_or(0, |s| s.iterations));
+                    assert!(w.is_some());
+                }
+            }
+        }
+        iters.sort_unstable();
+        let rows = qps.iter().map(|l| l.qp.m()).max().unwrap_or(0);
+        let (b50, _, _) = percentiles(build);
+        let (c50, c99, _) = percentiles(cold);
+        let (w50, w99, _) = percentiles(warm);
+        let reused = cache.reused as f64 / (cache.reused + cache.set_up).max(1) as f64;
+        println!(
+            "{:>11} {:>5} {:>6} {:>9.0} {:>9.0} {:>9.0} {:>9.0} {:>9.0} {:>8.0}% {:>11.2}",
+            n,
+            rows,
+            format!("{}-{}", iters[0], iters[iters.len() - 1]),
+            b50,
+            c50,
+            c99,
+            w50,
+            w99,
+            100.0 * reused,
+            w50 / c50
         );
     }
 }

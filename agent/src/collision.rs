@@ -120,8 +120,18 @@ pub fn add_collision_rows(
             let active = step_is_active(s, dt, t, nominal[t], pair.poses[t]);
             if s.collision == CollisionMode::Paper {
                 add_paper_rows(b, s, layout, j, t, pair.poses[t], active);
-            } else if active {
-                let row = separating_row(s, dt, nominal, pose, pair, t);
+            } else {
+                // A step that needs no row still gets one that restricts nothing (`0·p ≤ 1`):
+                // every pair then has a row per step, and the QP's sparsity pattern depends on
+                // the number of pairs only, which lets `qp::SolverCache` reuse its solver.
+                let row = if active {
+                    separating_row(s, dt, nominal, pose, pair, t)
+                } else {
+                    PositionRow {
+                        a: [0.0, 0.0],
+                        b: 1.0,
+                    }
+                };
                 b.at_most(
                     &[(xi(layout, t, 0), row.a[0]), (xi(layout, t, 1), row.a[1])],
                     row.b,

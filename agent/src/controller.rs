@@ -13,7 +13,7 @@
 //!    `d_min`); a failed solve sends the nominal itself, which runs out at rest.
 
 use crate::formulation::{self, LocalQp, Problem};
-use crate::qp::{QpProblem, QpSolution};
+use crate::qp::{QpProblem, QpSolution, SolverCache};
 use crate::safety::{certify, Certified, ClearanceBounds};
 use crate::supervisor::Supervisor;
 use clarabel::solver::SolverStatus;
@@ -80,6 +80,8 @@ pub struct Controller {
     blocked_by: Option<u32>,
     keep_last_qp: bool,
     last_qp: Option<(LocalQp, Option<QpSolution>)>,
+    /// Clarabel solvers kept across cycles (updated in place when the pattern allows).
+    solvers: SolverCache,
     /// The spec's start pose.
     start: Pose,
     /// The last finite measured pose: where a broken (non-finite) measurement's stop plan is
@@ -109,6 +111,7 @@ impl Controller {
             blocked_by: None,
             keep_last_qp: false,
             last_qp: None,
+            solvers: SolverCache::default(),
             last_pose: None,
             start: spec.start,
         }
@@ -372,10 +375,17 @@ impl Controller {
         }
     }
 
-    /// Clarabel, then (if that is not accepted) once more with iterative refinement.
-    fn solve(&self, qp: &QpProblem) -> (Option<QpSolution>, Option<(Vec<Input>, f64)>) {
+    /// `(reused, set up)`: solves that updated a kept Clarabel solver in place, and solves that
+    /// set one up ([`SolverCache`]).
+    pub fn solver_reuse(&self) -> (u64, u64) {
+        (self.solvers.reused, self.solvers.set_up)
+    }
+
+    /// Clarabel (a kept solver, updated in place, when the pattern allows), then (if that is not
+    /// accepted) once more from scratch with iterative refinement.
+    fn solve(&mut self, qp: &QpProblem) -> (Option<QpSolution>, Option<(Vec<Input>, f64)>) {
         let max_iter = self.settings.max_iter;
-        let mut solution = qp.solve_with(false, max_iter);
+        let mut solution = self.solvers.solve(qp, max_iter);
         let mut accepted = solution.as_ref().and_then(|sol| self.accept(qp, sol));
         if accepted.is_none() {
             solution = qp.solve_with(true, max_iter);

@@ -215,19 +215,35 @@ pub fn add_input_bounds(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
 }
 
 /// The arena shrunk by the robot's radius (and `d_margin`, for the linearisation error), never
-/// tighter than the nominal at that step. A wall the robot cannot reach by step `t` needs no row.
+/// tighter than the nominal at that step. A wall the robot cannot reach within the horizon needs
+/// no row; a wall it can reach gets a row at *every* step — at a step where it is out of reach the
+/// row cannot bind (every plan stays within `v·dt·t` of the current pose), and a fixed set of rows
+/// per wall keeps the QP's sparsity pattern, which [`crate::qp::SolverCache`] reuses, from
+/// changing as the wall comes into reach step by step.
 pub fn add_arena_rows(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     let s = p.settings;
     let r = p.robot_radius + s.d_margin;
-    for t in 1..=s.horizon {
-        let reach = s.v_max.max(-s.v_min) * p.dt * t as f64 + 1e-9;
-        for k in 0..2 {
-            let lo = (p.arena.min[k] + r).min(p.nominal[t][k]);
-            let hi = (p.arena.max[k] - r).max(p.nominal[t][k]);
-            if p.pose[k] - reach < lo {
+    let reach_at = |t: usize| s.v_max.max(-s.v_min) * p.dt * t as f64 + 1e-9;
+    let bound = |t: usize, k: usize| {
+        (
+            (p.arena.min[k] + r).min(p.nominal[t][k]),
+            (p.arena.max[k] - r).max(p.nominal[t][k]),
+        )
+    };
+    for k in 0..2 {
+        let steps = 1..=s.horizon;
+        let near_low = steps
+            .clone()
+            .any(|t| p.pose[k] - reach_at(t) < bound(t, k).0);
+        let near_high = steps
+            .clone()
+            .any(|t| p.pose[k] + reach_at(t) > bound(t, k).1);
+        for t in steps {
+            let (lo, hi) = bound(t, k);
+            if near_low {
                 b.at_most(&[(xi(l, t, k), -1.0)], -lo);
             }
-            if p.pose[k] + reach > hi {
+            if near_high {
                 b.at_most(&[(xi(l, t, k), 1.0)], hi);
             }
         }

@@ -4,8 +4,13 @@
 //! minimise  ½ zᵀ P z + qᵀ z   subject to   A z + s = b,   s ∈ K = {0}^e × R_+^m
 //! ```
 //!
-//! built row by row through [`QpBuilder`], solved by [`QpProblem::solve`], checked by
+//! built row by row through [`QpBuilder`], solved by [`QpProblem::solve`] or, across cycles, by a
+//! [`SolverCache`] that updates a kept Clarabel solver in place, checked by
 //! [`QpProblem::max_violation`], and exported (docs/design.md's JSON) by [`QpProblem::export_json`].
+//!
+//! The builder keeps explicit zeros (a coefficient or cost term that happens to be 0 this cycle):
+//! the sparsity pattern then depends only on which rows exist, not on the data, which is what lets
+//! the cache reuse a solver's symbolic factorisation from one cycle to the next.
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -86,20 +91,16 @@ impl QpBuilder {
         }
     }
 
-    /// Adds `w * z_i^2` to the objective (diagonal `P` entry `2w`).
+    /// Adds `w * z_i^2` to the objective (diagonal `P` entry `2w`, kept when 0).
     pub fn quadratic(&mut self, i: usize, w: f64) {
-        if w != 0.0 {
-            *self.p.entry((i, i)).or_insert(0.0) += 2.0 * w;
-        }
+        *self.p.entry((i, i)).or_insert(0.0) += 2.0 * w;
     }
 
     /// Adds `w * (sum c_k z_k - reference)^2` to the objective (dropping the constant): `P`
     /// gains `2w c cᵀ` (upper triangle), `q` gains `-2 w reference c`. The indices in `terms`
-    /// must be distinct.
+    /// must be distinct. Entries are kept when they are 0 (a weight that fades to 0 keeps the
+    /// pattern).
     pub fn square(&mut self, terms: &[(usize, f64)], reference: f64, w: f64) {
-        if w == 0.0 {
-            return;
-        }
         debug_assert!(terms
             .iter()
             .enumerate()
@@ -107,9 +108,7 @@ impl QpBuilder {
         for (a, &(i, ci)) in terms.iter().enumerate() {
             for &(j, cj) in &terms[a..] {
                 let v = 2.0 * w * ci * cj;
-                if v != 0.0 {
-                    *self.p.entry((i.min(j), i.max(j))).or_insert(0.0) += v;
-                }
+                *self.p.entry((i.min(j), i.max(j))).or_insert(0.0) += v;
             }
             self.qp.q[i] -= 2.0 * w * reference * ci;
         }
@@ -142,11 +141,10 @@ impl QpBuilder {
         self.at_most(&[(i, 1.0)], hi);
     }
 
+    /// One row; a coefficient that is 0 this cycle is kept as an explicit zero.
     fn row(&mut self, terms: &[(usize, f64)], rhs: f64) {
         for &(col, v) in terms {
-            if v != 0.0 {
-                self.qp.a.push((self.rows, col, v));
-            }
+            self.qp.a.push((self.rows, col, v));
         }
         self.qp.b.push(rhs);
         self.rows += 1;
@@ -208,29 +206,25 @@ impl QpProblem {
 
     /// Solves with or without iterative refinement, at most `max_iter` interior-point iterations.
     pub fn solve_with(&self, refine: bool, max_iter: u32) -> Option<QpSolution> {
+        let mut solver = self.new_solver(&self.p_csc(), &self.a_csc(), refine, max_iter)?;
+        solver.solve();
+        Some(solution_of(&solver))
+    }
+
+    fn new_solver(
+        &self,
+        p: &CscMatrix<f64>,
+        a: &CscMatrix<f64>,
+        refine: bool,
+        max_iter: u32,
+    ) -> Option<DefaultSolver<f64>> {
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
             .max_iter(max_iter)
             .iterative_refinement_enable(refine)
             .build()
             .ok()?;
-        let mut solver = DefaultSolver::new(
-            &self.p_csc(),
-            &self.q,
-            &self.a_csc(),
-            &self.b,
-            &self.cones(),
-            settings,
-        )
-        .ok()?;
-        solver.solve();
-        let sol = &solver.solution;
-        Some(QpSolution {
-            z: sol.x.clone(),
-            status: sol.status,
-            objective: sol.obj_val,
-            iterations: sol.iterations,
-        })
+        DefaultSolver::new(p, &self.q, a, &self.b, &self.cones(), settings).ok()
     }
 
     /// The largest violation of any constraint by `z` (equalities in absolute value,
@@ -304,6 +298,104 @@ impl QpProblem {
     }
 }
 
+fn solution_of(solver: &DefaultSolver<f64>) -> QpSolution {
+    let sol = &solver.solution;
+    QpSolution {
+        z: sol.x.clone(),
+        status: sol.status,
+        objective: sol.obj_val,
+        iterations: sol.iterations,
+    }
+}
+
+/// What a kept solver can be reused for: the same dimensions, cones and sparsity of `P` and `A`,
+/// and the same iteration cap.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Pattern {
+    n: usize,
+    m: usize,
+    n_eq: usize,
+    max_iter: u32,
+    p: (Vec<usize>, Vec<usize>),
+    a: (Vec<usize>, Vec<usize>),
+}
+
+impl Pattern {
+    fn of(qp: &QpProblem, p: &CscMatrix<f64>, a: &CscMatrix<f64>, max_iter: u32) -> Self {
+        Pattern {
+            n: qp.n,
+            m: qp.m(),
+            n_eq: qp.n_eq,
+            max_iter,
+            p: (p.colptr.clone(), p.rowval.clone()),
+            a: (a.colptr.clone(), a.rowval.clone()),
+        }
+    }
+}
+
+/// Clarabel solvers kept from one cycle to the next, one per sparsity pattern (the most recent
+/// [`SolverCache::KEPT`]). A QP whose pattern matches a kept solver's is solved by updating that
+/// solver's data in place (`update_data`), which skips Clarabel's setup: the ordering, the symbolic
+/// factorisation and the equilibration, about 40 % of a cold solve here (`cargo bench -p agent
+/// --bench qp_solve`). The equilibration is the one computed for the first problem of that
+/// pattern; the answers are the same within Clarabel's tolerances, and the controller's own
+/// acceptance check, with a cold refined solve behind it, decides as for a cold solve.
+///
+/// The cache is part of the controller's state, so the same sequence of solves gives the same
+/// bits in the reference loop and in every agent; a clone starts empty (cold).
+#[derive(Default)]
+pub struct SolverCache {
+    kept: Vec<(Pattern, DefaultSolver<f64>)>,
+    /// Solves that reused a kept solver, and solves that had to set one up.
+    pub reused: u64,
+    pub set_up: u64,
+}
+
+impl SolverCache {
+    pub const KEPT: usize = 4;
+
+    /// Solves `qp` without iterative refinement, at most `max_iter` iterations, reusing a kept
+    /// solver when the pattern allows. `None` if Clarabel refused the data.
+    pub fn solve(&mut self, qp: &QpProblem, max_iter: u32) -> Option<QpSolution> {
+        let (p, a) = (qp.p_csc(), qp.a_csc());
+        let pattern = Pattern::of(qp, &p, &a, max_iter);
+        if let Some(i) = self.kept.iter().position(|(k, _)| *k == pattern) {
+            let (k, mut solver) = self.kept.remove(i);
+            if solver.update_data(&p.nzval, &qp.q, &a.nzval, &qp.b).is_ok() {
+                solver.solve();
+                let out = solution_of(&solver);
+                self.kept.insert(0, (k, solver));
+                self.reused += 1;
+                return Some(out);
+            }
+        }
+        let mut solver = qp.new_solver(&p, &a, false, max_iter)?;
+        solver.solve();
+        let out = solution_of(&solver);
+        self.kept.insert(0, (pattern, solver));
+        self.kept.truncate(Self::KEPT);
+        self.set_up += 1;
+        Some(out)
+    }
+}
+
+impl Clone for SolverCache {
+    /// A cold cache: Clarabel's solvers cannot be cloned, and a new one gives the same answers.
+    fn clone(&self) -> Self {
+        SolverCache::default()
+    }
+}
+
+impl std::fmt::Debug for SolverCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SolverCache")
+            .field("kept", &self.kept.len())
+            .field("reused", &self.reused)
+            .field("set_up", &self.set_up)
+            .finish()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -333,5 +425,55 @@ mod tests {
         assert!(qp.max_violation(&sol.z) < 1e-7);
         assert!((qp.objective(&sol.z) - sol.objective).abs() < 1e-6);
         assert!(qp.max_violation(&[0.0, 0.0]) > 0.9);
+    }
+
+    /// The kept solver, updated in place, gives the cold solver's answer (within tolerance) on a stream of QPs of one
+    /// pattern (data changing, explicit zeros included), and a new pattern gets its own solver.
+    #[test]
+    fn a_kept_solver_updated_in_place_answers_as_a_cold_one() {
+        let qp_of = |k: f64, extra_row: bool| {
+            let layout = VarLayout {
+                n: 3,
+                ..Default::default()
+            };
+            let mut b = QpBuilder::new(layout);
+            b.square(&[(0, 1.0), (1, 0.5 * (k - 2.0))], 1.0 + k, 1.0);
+            b.quadratic(1, 1.0 + 0.1 * k);
+            b.quadratic(2, 0.0);
+            b.linear(2, 1.0);
+            b.equal(&[(0, 1.0), (1, 1.0), (2, 0.0)], 1.0 - 0.1 * k);
+            b.bounds(1, -0.5, 0.2 + 0.05 * k);
+            b.bounds(2, 0.0, 1.0);
+            if extra_row {
+                b.at_most(&[(0, 1.0)], 0.6);
+            }
+            b.finish()
+        };
+        let mut cache = SolverCache::default();
+        for (k, extra) in [
+            (0.0, false),
+            (1.0, false),
+            (2.0, false),
+            (3.0, true),
+            (4.0, false),
+        ] {
+            let qp = qp_of(k, extra);
+            let warm = cache.solve(&qp, 100).unwrap();
+            let cold = qp.solve().unwrap();
+            assert_eq!(warm.status, SolverStatus::Solved, "k = {k}");
+            let gap = warm
+                .z
+                .iter()
+                .zip(&cold.z)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            // Both stop within Clarabel's tolerances (1e-8 on the gap), from different scalings:
+            // measured 4.4e-7 apart here.
+            assert!(gap < 1e-5, "k = {k}: {:?} vs {:?}", warm.z, cold.z);
+            assert!(qp.max_violation(&warm.z) < 1e-8);
+        }
+        // k = 2 makes a coefficient 0 (kept): still one pattern; the extra row is a second one.
+        assert_eq!((cache.set_up, cache.reused), (2, 3));
+        assert_eq!(cache.clone().set_up, 0, "a clone starts cold");
     }
 }

@@ -180,10 +180,14 @@ pub fn init_logging() {
             // start of a fleet — and twice per query that times out ("Didn't receive final
             // reply", "ResponseFinal for unknown Request"): a barrier wait or plan fetch that
             // gave up, which the agents count and report themselves (1 million such lines in
-            // a minute of an overloaded real-time fleet). Hidden unless RUST_LOG asks.
+            // a minute of an overloaded real-time fleet). Likewise its ERROR "sending on a
+            // closed channel" when a reply comes after its query timed out (24 lines in a
+            // 4-minute real-time 64-robot run with 2622 barrier timeouts). Hidden unless
+            // RUST_LOG asks.
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
                 "warn,zenoh::net::runtime::orchestrator=error,\
-                 zenoh::net::routing::dispatcher::queries=error,zenoh::api::session=error"
+                 zenoh::net::routing::dispatcher::queries=error,zenoh::api::session=error,\
+                 zenoh::api::handlers::fifo=off"
                     .into()
             }),
         )
