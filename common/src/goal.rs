@@ -223,4 +223,72 @@ mod tests {
             Err(GoalError::TooLarge(MAX_GOAL_BYTES + 1))
         );
     }
+
+    mod hostile {
+        use super::*;
+        use proptest::prelude::*;
+
+        /// Every accepted route is finite, inside the arena shrunk by the margin, and bounded.
+        fn assert_sane(r: &Result<GoalRequest, GoalError>) {
+            if let Ok(GoalRequest::Route { waypoints, heading }) = r {
+                assert!(!waypoints.is_empty() && waypoints.len() <= MAX_WAYPOINTS);
+                for w in waypoints {
+                    assert!(w.iter().all(|v| v.is_finite()), "{w:?}");
+                    assert!(w[0] >= A.min[0] + 0.1 - 1e-12 && w[0] <= A.max[0] - 0.1 + 1e-12);
+                    assert!(w[1] >= A.min[1] + 0.1 - 1e-12 && w[1] <= A.max[1] - 0.1 + 1e-12);
+                }
+                if let Some(h) = heading {
+                    assert!(h.is_finite() && h.abs() <= std::f64::consts::PI + 1e-12);
+                }
+            }
+        }
+
+        /// Any number, including the ones JSON cannot carry as numbers (written as strings or
+        /// Python's `NaN`/`Infinity`, or huge).
+        fn number() -> impl Strategy<Value = String> {
+            prop_oneof![
+                any::<f64>().prop_map(|v| format!("{v:?}")),
+                (-3.0f64..3.0).prop_map(|v| v.to_string()),
+                Just("NaN".to_string()),
+                Just("-Infinity".to_string()),
+                Just("1e999".to_string()),
+                Just("\"1\"".to_string()),
+                Just("null".to_string()),
+                Just("[1]".to_string()),
+            ]
+        }
+
+        proptest! {
+            #[test]
+            fn arbitrary_bytes_never_panic_and_what_passes_is_sane(
+                bytes in proptest::collection::vec(any::<u8>(), 0..512),
+            ) {
+                assert_sane(&parse_goal(&bytes, &A, 0.1));
+            }
+
+            #[test]
+            fn hostile_well_formed_goals_never_panic_and_what_passes_is_sane(
+                x in number(),
+                y in number(),
+                theta in proptest::option::of(number()),
+                route in proptest::collection::vec((number(), number()), 0..8),
+                shape in 0..4u8,
+            ) {
+                let text = match shape {
+                    0 => format!("{{\"x\": {x}, \"y\": {y}}}"),
+                    1 => format!(
+                        "{{\"x\": {x}, \"y\": {y}, \"theta\": {}}}",
+                        theta.unwrap_or_else(|| "0".into())
+                    ),
+                    2 => {
+                        let pts: Vec<String> =
+                            route.iter().map(|(a, b)| format!("[{a}, {b}]")).collect();
+                        format!("{{\"waypoints\": [{}]}}", pts.join(", "))
+                    }
+                    _ => format!("{{\"cancel\": {x}, \"x\": {y}}}"),
+                };
+                assert_sane(&parse_goal(text.as_bytes(), &A, 0.1));
+            }
+        }
+    }
 }

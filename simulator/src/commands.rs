@@ -261,4 +261,69 @@ mod tests {
         assert_eq!(g.offer(Some(0), &cmd(0, 5, -0.2), 6), Err(Rejected::Stale));
         assert_eq!(g.take(6, &[0].into()), vec![(0, [0.2, 0.0])]);
     }
+
+    mod hostile {
+        use super::*;
+        use proptest::prelude::*;
+
+        proptest! {
+            /// Arbitrary bytes on any robot's key: never a panic, every one counted, none applied.
+            #[test]
+            fn arbitrary_bytes_are_refused_and_counted(
+                payloads in proptest::collection::vec(
+                    (proptest::option::of(0u32..6), proptest::collection::vec(any::<u8>(), 0..64)),
+                    0..40,
+                ),
+                realtime in any::<bool>(),
+            ) {
+                let mut g = CommandGate::new([0, 1, 2], realtime, 3);
+                let mut refused = 0;
+                for (key, bytes) in &payloads {
+                    if g.offer(*key, bytes, 7).is_err() {
+                        refused += 1;
+                    }
+                }
+                prop_assert_eq!(g.rejected_total(), refused);
+            }
+
+            /// Well-typed commands with hostile values: only a command of its own key, of a robot
+            /// of the scenario, for this tick, is applied; whatever the numbers, the gate does not
+            /// panic (the world clamps and replaces non-finite inputs).
+            #[test]
+            fn only_own_key_current_tick_commands_are_applied(
+                cmds in proptest::collection::vec(
+                    (
+                        proptest::option::of(0u32..5),
+                        0u32..5,
+                        prop_oneof![Just(u64::MAX), Just(0u64), 0u64..20],
+                        any::<f64>(),
+                        any::<f64>(),
+                    ),
+                    0..40,
+                ),
+                realtime in any::<bool>(),
+            ) {
+                let now = 10;
+                let ids = [0u32, 1, 2];
+                let mut g = CommandGate::new(ids, realtime, 3);
+                let mut expected = BTreeMap::new();
+                for (key, id, tick, v, omega) in &cmds {
+                    let json = serde_json::json!({"id": id, "tick": tick, "v": v, "omega": omega});
+                    let bytes = serde_json::to_vec(&json).unwrap();
+                    let taken = g.offer(*key, &bytes, now).is_ok();
+                    let ok = *key == Some(*id) && ids.contains(id) && *tick == now;
+                    // JSON has no NaN or infinity: serde_json writes them as null, which does not
+                    // decode as a number.
+                    let representable = v.is_finite() && omega.is_finite();
+                    prop_assert_eq!(taken, ok && representable);
+                    if taken {
+                        expected.insert(*id, [*v, *omega]);
+                    }
+                }
+                let applied: BTreeMap<u32, [f64; 2]> =
+                    g.take(now, &ids.into_iter().collect()).into_iter().collect();
+                prop_assert_eq!(applied, expected);
+            }
+        }
+    }
 }
