@@ -1,6 +1,7 @@
 //! Who an agent treats as a neighbour. The sequence order is the alive agents sorted by id.
 
-use common::NeighbourMode;
+use common::{NeighbourMode, Schedule};
+use std::collections::BTreeMap;
 
 /// Neighbours of `id` given the sequence `order` (sorted ids) and everyone's current position.
 /// Ring: predecessor and successor (wrapping). Proximity: everyone within `radius`.
@@ -38,13 +39,101 @@ pub fn select(
     }
 }
 
-/// The cycle of neighbour `j`'s plan that agent `me` uses at tick `k`, given the sequence
-/// `order` (the alive agents, sorted): a neighbour before us in the order has solved this cycle
-/// already (`Some(k)`), one after us (or not in the order) is known by its previous cycle's plan
-/// (`k − 1`, none at tick 0). The one rule of sequential DMPC that the reference loop and the
-/// Zenoh node both apply, which keeps distributed runs equal to the reference bit for bit.
-pub fn wanted_cycle(me: u32, j: u32, order: &[u32], k: u64) -> Option<u64> {
-    if j < me && order.contains(&j) {
+/// Who solves before whom in one cycle: each alive agent's `(round, id)`, solved in that order.
+///
+/// * [`Schedule::Sequential`] (the paper's): round 0 for everyone, so the order is the ids'.
+/// * [`Schedule::Coloured`]: the neighbourhood graph of this tick's positions ([`select`]),
+///   coloured greedily in id order: an agent takes the smallest round that none of its
+///   lower-id neighbours took. No two neighbours share a round, so the agents of a round need
+///   nothing from each other and solve at the same time; the rounds go in turn, each seeing the
+///   plans of the rounds before it. Every agent computes it from the same tick (states and the
+///   `alive` order), so all of them, and the reference loop, get the same rounds.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SolveOrder {
+    schedule: Schedule,
+    /// Each alive agent's round.
+    round: BTreeMap<u32, u32>,
+}
+
+impl SolveOrder {
+    pub fn new(
+        schedule: Schedule,
+        mode: NeighbourMode,
+        order: &[u32],
+        positions: &[(u32, [f64; 2])],
+        radius: f64,
+    ) -> Self {
+        let mut round = BTreeMap::new();
+        let mut ids = order.to_vec();
+        ids.sort_unstable();
+        ids.dedup();
+        for &i in &ids {
+            let r = match schedule {
+                Schedule::Sequential => 0,
+                Schedule::Coloured => {
+                    let taken: Vec<u32> = select(mode, i, &ids, positions, radius)
+                        .iter()
+                        .filter_map(|j| round.get(j).copied())
+                        .collect();
+                    (0..).find(|r| !taken.contains(r)).unwrap()
+                }
+            };
+            round.insert(i, r);
+        }
+        SolveOrder { schedule, round }
+    }
+
+    /// Whether `j` solves before `me` in this cycle: a lower id (sequential) or an earlier round
+    /// (coloured); an agent not alive never does.
+    pub fn before(&self, j: u32, me: u32) -> bool {
+        match (self.round.get(&j), self.round.get(&me), self.schedule) {
+            (Some(_), Some(_), Schedule::Sequential) => j < me,
+            (Some(a), Some(b), Schedule::Coloured) => a < b,
+            _ => false,
+        }
+    }
+
+    /// The round of `id` (0 for everyone in the sequential schedule).
+    pub fn round(&self, id: u32) -> Option<u32> {
+        self.round.get(&id).copied()
+    }
+
+    /// How many rounds the cycle has (sequential: one agent after the other, as many as agents).
+    pub fn rounds(&self) -> usize {
+        match self.schedule {
+            Schedule::Sequential => self.round.len(),
+            Schedule::Coloured => self
+                .round
+                .values()
+                .map(|r| *r as usize + 1)
+                .max()
+                .unwrap_or(0),
+        }
+    }
+
+    /// The agents in solving order: groups that solve one after the other, the agents of a group
+    /// at the same time (sequential: groups of one, in id order).
+    pub fn groups(&self) -> Vec<Vec<u32>> {
+        match self.schedule {
+            Schedule::Sequential => self.round.keys().map(|&i| vec![i]).collect(),
+            Schedule::Coloured => {
+                let mut out = vec![Vec::new(); self.rounds()];
+                for (&id, &r) in &self.round {
+                    out[r as usize].push(id);
+                }
+                out
+            }
+        }
+    }
+}
+
+/// The cycle of neighbour `j`'s plan that agent `me` uses at tick `k`: a neighbour that solves
+/// before us in this cycle ([`SolveOrder::before`]) has solved it already (`Some(k)`); one after
+/// us (or not alive) is known by its previous cycle's plan (`k − 1`, none at tick 0). The one rule
+/// of sequential DMPC that the reference loop and the Zenoh node both apply, which keeps
+/// distributed runs equal to the reference bit for bit.
+pub fn wanted_cycle(me: u32, j: u32, order: &SolveOrder, k: u64) -> Option<u64> {
+    if order.before(j, me) {
         Some(k)
     } else {
         k.checked_sub(1)
@@ -213,6 +302,90 @@ mod tests {
         state.vel = [0.0, 0.0];
         let held = predict(Some(&plan), &state, 13, 4, 0.1);
         assert!(held.iter().all(|p| *p == poses[0]), "{held:?}");
+    }
+
+    fn circle(n: usize, spacing: f64) -> Vec<(u32, [f64; 2])> {
+        let r = spacing * n as f64 / std::f64::consts::TAU;
+        (0..n)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / n as f64;
+                (i as u32, [r * a.cos(), r * a.sin()])
+            })
+            .collect()
+    }
+
+    /// Sequential: the paper's rule, lower ids first; a robot that is not alive never first.
+    #[test]
+    fn the_sequential_order_is_the_ids() {
+        let pos = circle(5, 0.55);
+        let order = [0, 1, 3, 4];
+        let s = SolveOrder::new(
+            Schedule::Sequential,
+            NeighbourMode::Proximity,
+            &order,
+            &pos,
+            2.5,
+        );
+        assert!(s.before(1, 3) && !s.before(3, 1) && !s.before(2, 3) && !s.before(3, 3));
+        assert_eq!(wanted_cycle(3, 1, &s, 9), Some(9));
+        assert_eq!(wanted_cycle(3, 4, &s, 9), Some(8));
+        assert_eq!(wanted_cycle(3, 2, &s, 9), Some(8));
+        assert_eq!(wanted_cycle(3, 4, &s, 0), None);
+        assert_eq!(s.rounds(), 4);
+        assert_eq!(s.groups(), vec![vec![0], vec![1], vec![3], vec![4]]);
+    }
+
+    /// Coloured: a 64-robot circle (0.55 m spacing, radius 2.5 m) needs far fewer rounds than
+    /// robots, and neighbours never share one.
+    #[test]
+    fn coloured_rounds_of_a_circle() {
+        let pos = circle(64, 0.55);
+        let order: Vec<u32> = (0..64).collect();
+        let s = SolveOrder::new(
+            Schedule::Coloured,
+            NeighbourMode::Proximity,
+            &order,
+            &pos,
+            2.5,
+        );
+        assert!(s.rounds() <= 12, "{} rounds", s.rounds());
+        for &i in &order {
+            for j in select(NeighbourMode::Proximity, i, &order, &pos, 2.5) {
+                assert_ne!(s.round(i), s.round(j), "{i} and {j}");
+                assert!(!s.before(i, i));
+                assert!(s.before(i, j) != s.before(j, i));
+            }
+        }
+    }
+
+    proptest::proptest! {
+        /// Whatever the positions and who is alive: no two neighbours share a round, the order is
+        /// total and strict, and a robot's round is the smallest its lower-id neighbours left.
+        #[test]
+        fn neighbours_never_share_a_round(
+            pts in proptest::collection::vec((-4.0f64..4.0, -4.0f64..4.0, proptest::bool::weighted(0.9)), 1..40),
+            radius in 0.3f64..3.0,
+        ) {
+            let pos: Vec<(u32, [f64; 2])> =
+                pts.iter().enumerate().map(|(i, p)| (i as u32, [p.0, p.1])).collect();
+            let order: Vec<u32> =
+                pts.iter().enumerate().filter(|(_, p)| p.2).map(|(i, _)| i as u32).collect();
+            let s = SolveOrder::new(Schedule::Coloured, NeighbourMode::Proximity, &order, &pos, radius);
+            for &i in &order {
+                let nbrs = select(NeighbourMode::Proximity, i, &order, &pos, radius);
+                for &j in &nbrs {
+                    if order.contains(&j) {
+                        proptest::prop_assert_ne!(s.round(i), s.round(j));
+                    }
+                }
+                let r = s.round(i).unwrap();
+                for lower in 0..r {
+                    proptest::prop_assert!(nbrs.iter().any(|&j| j < i && s.round(j) == Some(lower)));
+                }
+            }
+            let flat: Vec<u32> = s.groups().concat();
+            proptest::prop_assert_eq!(flat.len(), order.len());
+        }
     }
 
     #[test]

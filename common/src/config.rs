@@ -54,6 +54,29 @@ impl fmt::Display for NeighbourMode {
     }
 }
 
+/// In which order the agents of one cycle solve (see `agent::neighbours::SolveOrder`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "net", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    /// The paper's: one agent after the other, in id order (the sequence barrier's ring).
+    #[default]
+    Sequential,
+    /// Rounds: the neighbourhood graph of the tick's positions coloured greedily in id order;
+    /// the robots of one colour solve at the same time (no two of them are neighbours), the
+    /// colours one after the other, each seeing the plans of the colours before it.
+    Coloured,
+}
+
+impl fmt::Display for Schedule {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Schedule::Sequential => "sequential",
+            Schedule::Coloured => "coloured",
+        })
+    }
+}
+
 /// When a run ends. Every run also ends, with a summary, when it is stopped (SIGINT/SIGTERM to
 /// the simulator or `fleet run`, or a get on `sim/stop`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -178,6 +201,8 @@ pub struct MpcSettings {
     pub lambda_a: f64,
     pub collision: CollisionMode,
     pub neighbours: NeighbourMode,
+    /// Who solves before whom in a cycle: the paper's sequence, or coloured rounds.
+    pub schedule: Schedule,
     /// Proximity neighbourhood radius.
     pub neighbour_radius: f64,
     /// Symmetry breaking: constraint normals are turned counter-clockwise by up to this angle
@@ -226,6 +251,7 @@ impl Default for MpcSettings {
             lambda_a: 1.0,
             collision: CollisionMode::Hyperplane,
             neighbours: NeighbourMode::Proximity,
+            schedule: Schedule::Sequential,
             neighbour_radius: 2.5,
             yield_angle_deg: 45.0,
             stall_window: 30,

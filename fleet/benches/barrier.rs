@@ -1,8 +1,14 @@
 //! The sequence barrier on a real Zenoh mesh (embedded fleet: one process, one session per role,
-//! loopback TCP). `cargo bench -p fleet --bench barrier` prints, for N = 4 and N = 16 robots on an
-//! antipodal circle in lockstep:
-//! * hop: from a plan's publication to its successor's solve start (p50 / p99), the time the
-//!   barrier adds per agent in the sequence;
+//! loopback TCP). `cargo bench -p fleet --bench barrier --profile dev [-- SIM_SECONDS]` prints,
+//! for N = 4, 16, 32, 64 robots on an antipodal circle (0.55 m spacing) in lockstep, with the
+//! paper's sequential ring and with coloured rounds side by side:
+//! * rounds per cycle at tick 0 (sequential: N);
+//! * hop (sequential): from a plan's publication to its successor's solve start (p50 / p99), the
+//!   time the barrier adds per agent in the sequence;
+//! * wait: what an agent waited before it could solve (the predecessor's plan, or the earlier
+//!   rounds' plans), p50;
+//! * plans received per agent per tick (every agent subscribes to every plan today) and plan
+//!   bytes published per tick;
 //! * wall time per simulated second and the real-time factor.
 //!
 //! An observer session subscribes to the plans and is waited for before the first tick.
@@ -15,17 +21,48 @@ use fleet::launcher::{free_port, run_embedded, RunOptions};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
-/// `(tick, id) -> (solve_started_us, published_us, barrier_wait_us)`.
-type PlanTimes = BTreeMap<(u64, u32), (u64, u64, u64)>;
+/// `(tick, id) -> (solve_started_us, published_us, barrier_wait_us, payload bytes)`.
+type PlanTimes = BTreeMap<(u64, u32), (u64, u64, u64, usize)>;
 
-fn circle(n: usize, radius: f64, max_time: f64) -> Scenario {
-    let text = format!("name = 'circle{n}'\nmax_time = {max_time}\narena = {{ min = [-4, -4], max = [4, 4] }}\n[circle]\nn = {n}\nradius = {radius}\n");
-    Scenario::parse(&text, "bench", "bench").unwrap()
+/// One run's figures.
+struct Measured {
+    hops: Vec<u64>,
+    waits: Vec<u64>,
+    wall_per_sim_s: f64,
+    sim_s: f64,
+    bytes_per_tick: f64,
+    success: bool,
 }
 
-async fn measure(s: &Scenario) -> (Vec<u64>, Vec<u64>, f64, f64) {
+fn circle(n: usize, max_time: f64, schedule: common::Schedule) -> Scenario {
+    let radius = (0.55 * n as f64 / std::f64::consts::TAU).max(1.2);
+    let half = radius + 0.8;
+    let text = format!("name = 'circle{n}'\nmax_time = {max_time}\narena = {{ min = [-{half}, -{half}], max = [{half}, {half}] }}\n[circle]\nn = {n}\nradius = {radius}\n");
+    let mut s = Scenario::parse(&text, "bench", "bench").unwrap();
+    s.controller.schedule = schedule;
+    s
+}
+
+/// Rounds of the solve order at tick 0.
+fn rounds(s: &Scenario) -> usize {
+    let positions: Vec<(u32, [f64; 2])> = s
+        .agents
+        .iter()
+        .map(|a| (a.id, [a.start[0], a.start[1]]))
+        .collect();
+    agent::neighbours::SolveOrder::new(
+        s.controller.schedule,
+        s.controller.neighbours,
+        &s.ids(),
+        &positions,
+        s.controller.neighbour_radius,
+    )
+    .rounds()
+}
+
+async fn measure(s: &Scenario) -> Measured {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
-    let fleet = format!("bench-{}", s.agents.len());
+    let fleet = format!("bench-{}-{}", s.agents.len(), s.controller.schedule);
     let mut opts = RunOptions::new(&fleet, ZenohArgs::loopback(vec![endpoint.clone()], vec![]));
     opts.wait_observers = 1;
     let plans: Arc<Mutex<PlanTimes>> = Arc::default();
@@ -36,13 +73,15 @@ async fn measure(s: &Scenario) -> (Vec<u64>, Vec<u64>, f64, f64) {
         let _sub = z
             .declare_subscriber(format!("dmpc/{fleet2}/agent/*/plan"))
             .callback(move |s| {
-                if let Ok(p) = serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
+                let bytes = s.payload().to_bytes();
+                if let Ok(p) = serde_json::from_slice::<PlanMsg>(&bytes) {
                     p2.lock().unwrap().insert(
                         (p.tick, p.id),
                         (
                             p.solve_started_unix_us,
                             p.published_unix_us,
                             p.barrier_wait_us,
+                            bytes.len(),
                         ),
                     );
                 }
@@ -61,41 +100,90 @@ async fn measure(s: &Scenario) -> (Vec<u64>, Vec<u64>, f64, f64) {
     observer.abort();
     let plans = plans.lock().unwrap();
     let ids = s.ids();
-    let (mut hops, mut waits) = (Vec::new(), Vec::new());
-    for tick in 0..sum.ticks {
-        for w in ids.windows(2) {
-            if let (Some(pred), Some(succ)) = (plans.get(&(tick, w[0])), plans.get(&(tick, w[1]))) {
-                hops.push(succ.0.saturating_sub(pred.1));
-                waits.push(succ.2);
+    let mut hops = Vec::new();
+    if s.controller.schedule == common::Schedule::Sequential {
+        for tick in 0..sum.ticks {
+            for w in ids.windows(2) {
+                if let (Some(pred), Some(succ)) =
+                    (plans.get(&(tick, w[0])), plans.get(&(tick, w[1])))
+                {
+                    hops.push(succ.0.saturating_sub(pred.1));
+                }
             }
         }
     }
+    let waits: Vec<u64> = plans.values().map(|p| p.2).collect();
+    let bytes: usize = plans.values().map(|p| p.3).sum();
     let sim_s = sum.ticks as f64 * s.dt;
-    (hops, waits, sum.wall_s / sim_s, sim_s)
+    Measured {
+        hops,
+        waits,
+        wall_per_sim_s: sum.wall_s / sim_s,
+        sim_s,
+        bytes_per_tick: bytes as f64 / sum.ticks.max(1) as f64,
+        success: sum.collisions == 0,
+    }
 }
 
 fn main() {
+    let sim_s: f64 = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(20.0);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .unwrap();
-    println!("sequence barrier, embedded fleet on loopback TCP, lockstep (cargo bench -p fleet --bench barrier)");
     println!(
-        "{:>3} {:>8} {:>9} {:>9} {:>13} {:>14} {:>11}",
-        "N", "sim_s", "hop p50", "hop p99", "barrier p50", "wall/sim s", "x realtime"
+        "barrier and rounds, embedded fleet on loopback TCP, lockstep, {sim_s} s simulated \
+         (cargo bench -p fleet --bench barrier --profile dev)"
     );
-    for (n, radius) in [(4usize, 1.6), (16, 3.2)] {
-        let s = circle(n, radius, 20.0);
-        let (hops, waits, per_sim_s, sim_s) = rt.block_on(measure(&s));
-        println!(
-            "{:>3} {:>8.1} {:>6} us {:>6} us {:>10} us {:>12.3} s {:>11.1}",
-            n,
-            sim_s,
-            percentile(&hops, 50.0),
-            percentile(&hops, 99.0),
-            percentile(&waits, 50.0),
-            per_sim_s,
-            1.0 / per_sim_s
-        );
+    println!(
+        "{:>3} {:>10} {:>6} {:>9} {:>9} {:>10} {:>10} {:>11} {:>11} {:>9} {:>6}",
+        "N",
+        "schedule",
+        "rounds",
+        "hop p50",
+        "hop p99",
+        "wait p50",
+        "plans/agt",
+        "kB/tick",
+        "wall/sim s",
+        "x real",
+        "safe"
+    );
+    for n in [4usize, 16, 32, 64] {
+        let mut base = None;
+        for schedule in [common::Schedule::Sequential, common::Schedule::Coloured] {
+            let s = circle(n, sim_s, schedule);
+            let m = rt.block_on(measure(&s));
+            let speedup = base.map_or(String::new(), |b: f64| {
+                format!(" ({:.2}x)", b / m.wall_per_sim_s)
+            });
+            base.get_or_insert(m.wall_per_sim_s);
+            let hop = |q| {
+                if m.hops.is_empty() {
+                    "-".to_string()
+                } else {
+                    format!("{} us", percentile(&m.hops, q))
+                }
+            };
+            println!(
+                "{:>3} {:>10} {:>6} {:>9} {:>9} {:>7} us {:>10} {:>11.1} {:>9.3} s {:>9.2}{} {:>6}",
+                n,
+                schedule.to_string(),
+                rounds(&s),
+                hop(50.0),
+                hop(99.0),
+                percentile(&m.waits, 50.0),
+                n,
+                m.bytes_per_tick / 1000.0,
+                m.wall_per_sim_s,
+                1.0 / m.wall_per_sim_s,
+                speedup,
+                m.success,
+            );
+            let _ = m.sim_s;
+        }
     }
 }

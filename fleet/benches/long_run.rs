@@ -61,7 +61,12 @@ async fn main() {
     };
     // The operator: a new random goal for every robot every 20 s.
     let operator = {
-        let (ep, keys, ids, arena) = (ep.clone(), Keys::new(&fleet), scenario.ids(), scenario.arena);
+        let (ep, keys, ids, arena) = (
+            ep.clone(),
+            Keys::new(&fleet),
+            scenario.ids(),
+            scenario.arena,
+        );
         let sent = goals_sent.clone();
         tokio::spawn(async move {
             tokio::time::sleep(Duration::from_secs(3)).await;

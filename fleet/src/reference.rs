@@ -1,8 +1,10 @@
-//! The reference loop: every agent's controller run in the paper's sequential order inside one
-//! process, no network. It is the ground truth that a distributed run must reproduce exactly: an
-//! agent sees, for every neighbour, the cycle-k plan of agents before it in the order and the
-//! cycle-(k−1) plan of agents after it, shifted to the current tick.
+//! The reference loop: every agent's controller run in the cycle's solve order (the paper's
+//! sequence, or coloured rounds: [`agent::neighbours::SolveOrder`]) inside one process, no
+//! network. It is the ground truth that a distributed run must reproduce exactly: an agent sees,
+//! for every neighbour, the cycle-k plan of agents that solve before it and the cycle-(k−1) plan
+//! of the others, shifted to the current tick. The agents of one round solve on two threads.
 
+use agent::neighbours::SolveOrder;
 use agent::{neighbours, Controller, Neighbour, Observation, StepOutput};
 use common::messages::{PlanMsg, StateMsg, Summary};
 use common::metrics::LogHistogram;
@@ -50,15 +52,30 @@ impl ReferenceLoop {
         }
     }
 
+    /// The solve order of the current tick (every agent is alive here).
+    pub fn solve_order(&self, states: &[StateMsg]) -> SolveOrder {
+        let s = self.world.scenario().controller.clone();
+        let order: Vec<u32> = self.controllers.iter().map(|c| c.id()).collect();
+        SolveOrder::new(
+            s.schedule,
+            s.neighbours,
+            &order,
+            &positions(states),
+            s.neighbour_radius,
+        )
+    }
+
     /// What agent `index` (in id order) observes at the current tick, given the plans so far.
-    pub fn observation_neighbours(&self, index: usize, states: &[StateMsg]) -> Vec<Neighbour> {
+    pub fn observation_neighbours(
+        &self,
+        index: usize,
+        states: &[StateMsg],
+        solve_order: &SolveOrder,
+    ) -> Vec<Neighbour> {
         let ctrl = &self.controllers[index];
         let s = ctrl.settings();
         let order: Vec<u32> = self.controllers.iter().map(|c| c.id()).collect();
-        let positions: Vec<(u32, [f64; 2])> = states
-            .iter()
-            .map(|st| (st.id, [st.pose[0], st.pose[1]]))
-            .collect();
+        let positions = positions(states);
         let tick = self.world.tick();
         neighbours::select(
             s.neighbours,
@@ -70,7 +87,7 @@ impl ReferenceLoop {
         .into_iter()
         .filter_map(|id| {
             let st = states.iter().find(|st| st.id == id)?;
-            let cycle = neighbours::wanted_cycle(ctrl.id(), id, &order, tick);
+            let cycle = neighbours::wanted_cycle(ctrl.id(), id, solve_order, tick);
             Some(neighbours::observe(
                 id,
                 cycle.and_then(|c| self.plans.get(&(id, c))),
@@ -83,24 +100,35 @@ impl ReferenceLoop {
         .collect()
     }
 
-    /// One tick: every agent solves in id order, then the world integrates.
+    /// One tick: the agents solve group by group in the solve order (a coloured round's agents
+    /// on two threads: they need nothing from each other), then the world integrates. Returns
+    /// the outputs in id order.
     pub fn step(&mut self) -> Vec<StepOutput> {
         let states = self.world.states();
         let tick = self.world.tick();
-        let mut outputs = Vec::with_capacity(self.controllers.len());
-        for i in 0..self.controllers.len() {
-            let nbrs = self.observation_neighbours(i, &states);
-            let pose = states[i].pose;
-            let out = self.controllers[i].step(&Observation {
-                tick,
-                pose,
-                neighbours: &nbrs,
-            });
-            self.solve_us.record(out.plan.solve_us);
-            self.plans
-                .insert((out.plan.id, out.plan.cycle), out.plan.clone());
-            outputs.push(out);
+        let solve_order = self.solve_order(&states);
+        let index: BTreeMap<u32, usize> = self
+            .controllers
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.id(), i))
+            .collect();
+        let mut outputs: Vec<Option<StepOutput>> = vec![None; self.controllers.len()];
+        for group in solve_order.groups() {
+            let members: Vec<usize> = group.iter().map(|id| index[id]).collect();
+            let observed: Vec<(usize, Vec<Neighbour>)> = members
+                .iter()
+                .map(|&i| (i, self.observation_neighbours(i, &states, &solve_order)))
+                .collect();
+            let solved = solve_group(&mut self.controllers, observed, &states, tick);
+            for (i, out) in solved {
+                self.solve_us.record(out.plan.solve_us);
+                self.plans
+                    .insert((out.plan.id, out.plan.cycle), out.plan.clone());
+                outputs[i] = Some(out);
+            }
         }
+        let outputs: Vec<StepOutput> = outputs.into_iter().flatten().collect();
         // Cycle k − 1's plans are not needed after this tick.
         self.plans.retain(|&(_, c), _| c >= tick);
         let cmds: Vec<(u32, [f64; 2])> = outputs
@@ -132,4 +160,58 @@ impl ReferenceLoop {
             detours,
         )
     }
+}
+
+fn positions(states: &[StateMsg]) -> Vec<(u32, [f64; 2])> {
+    states
+        .iter()
+        .map(|st| (st.id, [st.pose[0], st.pose[1]]))
+        .collect()
+}
+
+/// Steps the controllers `observed` names (by index, with what each observes): alone on this
+/// thread for a group of one, split over two threads otherwise. Each controller's step depends on
+/// its own state and observation only, so the split changes no bit.
+fn solve_group(
+    controllers: &mut [Controller],
+    observed: Vec<(usize, Vec<Neighbour>)>,
+    states: &[StateMsg],
+    tick: u64,
+) -> Vec<(usize, StepOutput)> {
+    let step = |c: &mut Controller, i: usize, nbrs: &[Neighbour]| {
+        c.step(&Observation {
+            tick,
+            pose: states[i].pose,
+            neighbours: nbrs,
+        })
+    };
+    let mut work: Vec<(usize, &mut Controller, Vec<Neighbour>)> = Vec::new();
+    let mut wanted: BTreeMap<usize, Vec<Neighbour>> = observed.into_iter().collect();
+    for (i, c) in controllers.iter_mut().enumerate() {
+        if let Some(nbrs) = wanted.remove(&i) {
+            work.push((i, c, nbrs));
+        }
+    }
+    if work.len() < 2 {
+        return work
+            .into_iter()
+            .map(|(i, c, nbrs)| (i, step(c, i, &nbrs)))
+            .collect();
+    }
+    let half = work.len() / 2;
+    let second = work.split_off(half);
+    std::thread::scope(|scope| {
+        let other = scope.spawn(|| {
+            second
+                .into_iter()
+                .map(|(i, c, nbrs)| (i, step(c, i, &nbrs)))
+                .collect::<Vec<_>>()
+        });
+        let mut out: Vec<(usize, StepOutput)> = work
+            .into_iter()
+            .map(|(i, c, nbrs)| (i, step(c, i, &nbrs)))
+            .collect();
+        out.extend(other.join().expect("a solver thread panicked"));
+        out
+    })
 }

@@ -52,6 +52,46 @@ async fn embedded_run_equals_reference_loop_bit_for_bit() {
     assert_eq!(sum.barrier_timeouts, 0);
 }
 
+/// Coloured rounds on Zenoh: agents of one round solve at the same time, each waiting only for
+/// its neighbours of earlier rounds; the run equals the reference loop's rounds bit for bit. On
+/// circle8 the rounds are fewer than the robots (opposite robots are not neighbours), so this is
+/// not the sequence under another name.
+#[tokio::test(flavor = "multi_thread")]
+async fn coloured_rounds_run_equals_the_coloured_reference() {
+    let (_, mut s) = scenario("circle8.toml");
+    s.controller.schedule = common::Schedule::Coloured;
+    let states: Vec<common::StateMsg> = simulator::World::new(&s).states();
+    let positions: Vec<(u32, [f64; 2])> = states
+        .iter()
+        .map(|st| (st.id, [st.pose[0], st.pose[1]]))
+        .collect();
+    let rounds = agent::neighbours::SolveOrder::new(
+        s.controller.schedule,
+        s.controller.neighbours,
+        &s.ids(),
+        &positions,
+        s.controller.neighbour_radius,
+    )
+    .rounds();
+    assert!(
+        rounds < s.agents.len(),
+        "{rounds} rounds for {} robots",
+        s.agents.len()
+    );
+    let (ref_sum, ref_trace) = reference(&s);
+    let mut opts = RunOptions::new("it-coloured", ZenohArgs::default());
+    opts.keep_trajectory = true;
+    let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
+    assert!(sum.success, "{}", sum.table());
+    same_result(&sum, &ref_sum);
+    assert_eq!(
+        fleet::trace_csv(&s.ids(), &traj),
+        ref_trace,
+        "trajectories differ"
+    );
+    assert_eq!((sum.barrier_timeouts, sum.missing_plans), (0, 0));
+}
+
 /// Real time whose cycle does not fit in dt (2 ms here; four solves in sequence need more on any
 /// machine): the clock stretches instead of stepping a robot on a command made for an earlier
 /// tick, so the run computes exactly what the reference computes. Before, a late command landed

@@ -29,7 +29,7 @@ use common::keys::Keys;
 use common::messages::{EventKind, Pose, TickMsg};
 use common::tasks::Tasks;
 use common::zenoh_args::{fetch_scenario, AliveSet};
-use common::ControlStatus;
+use common::{ControlStatus, Schedule};
 use events::Events;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -138,6 +138,9 @@ struct AgentNode {
     /// The predecessor whose barrier wait timed out, and the cycle it did: waited for briefly
     /// until it publishes again.
     silent_predecessor: Option<(u32, u64)>,
+    /// Coloured rounds: neighbours whose plan of an earlier round did not come, and the cycle it
+    /// did not: waited for briefly until they publish again.
+    silent: std::collections::BTreeMap<u32, u64>,
 }
 
 /// Runs one agent until the simulator says the run is over (or disappears).
@@ -237,6 +240,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         reached: 0,
         blocked_by: None,
         silent_predecessor: None,
+        silent: Default::default(),
     };
     let mut tick_gate = ticks::TickGate::new(scenario.ids(), scenario.dt);
     loop {
@@ -307,8 +311,20 @@ impl AgentNode {
         };
         self.apply_goals(k).await;
         let order = self.order(tick.alive.as_deref());
-        let barrier_wait_us = self.wait_for_predecessor(&order, k).await;
-        let (neighbours, late) = self.observe_neighbours(tick, &order).await;
+        let solve_order = self.solve_order(tick, &order);
+        // Sequential: the ring's barrier, on the predecessor. Coloured rounds: no predecessor;
+        // the fetch of the earlier rounds' plans below is the barrier.
+        let sequential = self.controller.settings().schedule == Schedule::Sequential;
+        let mut barrier_wait_us = if sequential {
+            self.wait_for_predecessor(&order, k).await
+        } else {
+            0
+        };
+        let fetching = Instant::now();
+        let (neighbours, late) = self.observe_neighbours(tick, &order, &solve_order).await;
+        if !sequential {
+            barrier_wait_us = fetching.elapsed().as_micros() as u64;
+        }
         let solve_started = common::messages::unix_us();
         let obs = Observation {
             tick: k,
@@ -371,6 +387,23 @@ impl AgentNode {
         order.sort_unstable();
         order.dedup();
         order
+    }
+
+    /// This cycle's solve order, from the tick's states and order (the same at every agent).
+    fn solve_order(&self, tick: &TickMsg, order: &[u32]) -> neighbours::SolveOrder {
+        let s = self.controller.settings();
+        let positions: Vec<(u32, [f64; 2])> = tick
+            .states
+            .iter()
+            .map(|s| (s.id, [s.pose[0], s.pose[1]]))
+            .collect();
+        neighbours::SolveOrder::new(
+            s.schedule,
+            s.neighbours,
+            order,
+            &positions,
+            s.neighbour_radius,
+        )
     }
 
     /// The sequence barrier: waits (at most `barrier_timeout`) for the predecessor's plan of
@@ -439,6 +472,7 @@ impl AgentNode {
         &mut self,
         tick: &TickMsg,
         order: &[u32],
+        solve_order: &neighbours::SolveOrder,
     ) -> (Vec<Neighbour>, Vec<u32>) {
         let (k, s) = (tick.tick, self.controller.settings());
         let positions: Vec<(u32, [f64; 2])> = tick
@@ -461,7 +495,7 @@ impl AgentNode {
         );
         let wanted: Vec<(u32, Option<u64>)> = ids
             .iter()
-            .map(|&j| (j, neighbours::wanted_cycle(self.id, j, order, k)))
+            .map(|&j| (j, neighbours::wanted_cycle(self.id, j, solve_order, k)))
             .collect();
         let missing: Vec<(u32, u64)> = {
             let c = self.cache.lock();
@@ -471,10 +505,31 @@ impl AgentNode {
                 .filter(|(j, cy)| order.contains(j) && !c.contains_key(&(*j, *cy)))
                 .collect()
         };
-        let timeout = self.opts.barrier_timeout.min(Duration::from_millis(500));
+        let sequential = s.schedule == Schedule::Sequential;
+        let timeout = if sequential {
+            // The barrier already waited for the ring; this only fetches what the
+            // subscription has not brought yet.
+            self.opts.barrier_timeout.min(Duration::from_millis(500))
+        } else {
+            self.rounds_timeout(&missing, k)
+        };
         let fetched = barrier::get_plans(&self.session, &self.keys, &missing, timeout).await;
-        for p in fetched.into_iter().flatten() {
-            self.admit(p);
+        let mut timed_out = false;
+        for (p, &(j, cy)) in fetched.into_iter().zip(&missing) {
+            match p {
+                Some(p) => {
+                    self.silent.remove(&j);
+                    self.admit(p)
+                }
+                None if cy == k => {
+                    timed_out = true;
+                    self.silent.entry(j).or_insert(k);
+                }
+                None => {}
+            }
+        }
+        if timed_out && !sequential {
+            self.report.barrier_timeouts += 1;
         }
         let mut c = self.cache.lock();
         let observed = wanted
@@ -506,6 +561,28 @@ impl AgentNode {
         // at the next cycle).
         c.retain(|&(_, cy), _| cy.saturating_add(2) >= k);
         (observed, late)
+    }
+
+    /// Coloured rounds: how long to wait for the earlier rounds' plans of cycle `k` that are
+    /// `missing`: the barrier timeout, or a tenth of it when every one of them is from a
+    /// neighbour that timed out before and has published nothing since (a frozen agent must not
+    /// cost its later rounds a whole timeout every cycle).
+    fn rounds_timeout(&mut self, missing: &[(u32, u64)], k: u64) -> Duration {
+        let cache = self.cache.lock();
+        self.silent.retain(|&j, since| {
+            !cache
+                .keys()
+                .any(|&(i, cy)| i == j && cy >= *since && cy < k)
+        });
+        let all_silent = missing
+            .iter()
+            .filter(|(_, cy)| *cy == k)
+            .all(|(j, _)| self.silent.contains_key(j));
+        if all_silent && !missing.is_empty() {
+            (self.opts.barrier_timeout / 10).max(Duration::from_millis(10))
+        } else {
+            self.opts.barrier_timeout
+        }
     }
 
     /// A fallback, a goal that became blocked or free, waypoints reached.
