@@ -504,6 +504,7 @@ impl Controller {
             detours: self.supervisor.detours(),
             rejected_inbound: 0,
             missing_plans: 0,
+            plans_received: 0,
             en_route: self
                 .supervisor
                 .en_route(&obs.pose, self.settings.goal_tolerance),

@@ -278,6 +278,7 @@ mod tests {
             detours: 0,
             rejected_inbound: 0,
             missing_plans: 0,
+            plans_received: 0,
             en_route: true,
             solve_started_unix_us: 0,
             published_unix_us: 0,

@@ -78,6 +78,10 @@ pub struct PlanMsg {
     /// not there in time. Zero in a lockstep run that equals the reference.
     #[serde(default)]
     pub missing_plans: u64,
+    /// This agent's running total of neighbours' plans its subscriptions delivered (they follow
+    /// its neighbourhood: this grows with its neighbours, not with the fleet).
+    #[serde(default)]
+    pub plans_received: u64,
     /// The robot has a goal it has not reached yet (parked robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
@@ -293,6 +297,9 @@ pub struct Summary {
     /// (summed over agents): in lockstep, each one is a place where a run may leave the reference.
     #[serde(default)]
     pub missing_plans: u64,
+    /// Neighbours' plans the agents' subscriptions delivered, summed over agents.
+    #[serde(default)]
+    pub plans_received: u64,
     /// Why the run ended (`all_arrived`, `max_time` or `stopped` on the wire).
     #[serde(default)]
     pub ended: Ended,
@@ -313,6 +320,7 @@ impl Summary {
             rejected_commands: 0,
             rejected_by_agents: 0,
             missing_plans: 0,
+            plans_received: 0,
             ..self.clone()
         }
     }
@@ -458,6 +466,7 @@ mod tests {
             detours: 0,
             rejected_inbound: 0,
             missing_plans: 0,
+            plans_received: 0,
             en_route: false,
             solve_started_unix_us: 0,
             published_unix_us: 0,

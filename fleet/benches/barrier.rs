@@ -7,8 +7,8 @@
 //!   time the barrier adds per agent in the sequence;
 //! * wait: what an agent waited before it could solve (the predecessor's plan, or the earlier
 //!   rounds' plans), p50;
-//! * plans received per agent per tick (every agent subscribes to every plan today) and plan
-//!   bytes published per tick;
+//! * plans received per agent per tick (an agent subscribes to its neighbours' plan keys only)
+//!   and plan bytes published per tick;
 //! * wall time per simulated second and the real-time factor.
 //!
 //! An observer session subscribes to the plans and is waited for before the first tick.
@@ -31,6 +31,8 @@ struct Measured {
     wall_per_sim_s: f64,
     sim_s: f64,
     bytes_per_tick: f64,
+    /// Plans the agents' subscriptions delivered, per agent per tick.
+    received_per_agent_tick: f64,
     success: bool,
 }
 
@@ -121,6 +123,8 @@ async fn measure(s: &Scenario) -> Measured {
         wall_per_sim_s: sum.wall_s / sim_s,
         sim_s,
         bytes_per_tick: bytes as f64 / sum.ticks.max(1) as f64,
+        received_per_agent_tick: sum.plans_received as f64
+            / (sum.ticks.max(1) * s.agents.len() as u64) as f64,
         success: sum.collisions == 0,
     }
 }
@@ -169,14 +173,14 @@ fn main() {
                 }
             };
             println!(
-                "{:>3} {:>10} {:>6} {:>9} {:>9} {:>7} us {:>10} {:>11.1} {:>9.3} s {:>9.2}{} {:>6}",
+                "{:>3} {:>10} {:>6} {:>9} {:>9} {:>7} us {:>10.1} {:>11.1} {:>9.3} s {:>9.2}{} {:>6}",
                 n,
                 schedule.to_string(),
                 rounds(&s),
                 hop(50.0),
                 hop(99.0),
                 percentile(&m.waits, 50.0),
-                n,
+                m.received_per_agent_tick,
                 m.bytes_per_tick / 1000.0,
                 m.wall_per_sim_s,
                 1.0 / m.wall_per_sim_s,

@@ -308,6 +308,7 @@ impl World {
             rejected_commands: self.rejected_commands,
             rejected_by_agents: 0,
             missing_plans: 0,
+            plans_received: 0,
             ended: if self.all_arrived() {
                 Ended::AllArrived
             } else if self.tick >= self.scenario.max_ticks() {

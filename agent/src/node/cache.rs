@@ -1,6 +1,12 @@
 //! Neighbours' plans as they are published, kept by (robot, cycle) for the cycles that can still
 //! be used. A plan from the cache is used only when its cycle is exactly the one the reference
 //! loop would use ([`crate::neighbours::wanted_cycle`]).
+//!
+//! **The neighbourhood is in the key expressions** ([`PlanSubscriptions`]): an agent subscribes to
+//! `agent/{j}/plan` of exactly the robots it has as neighbours (kept a few cycles after one
+//! leaves), declared and undeclared as the neighbourhood changes, so the plans it receives grow
+//! with its neighbours, not with the fleet. A plan the subscription has not brought (a new
+//! neighbour, the first cycle) is fetched by cycle from its robot's queryable, as before.
 
 use common::keys::Keys;
 use common::messages::PlanMsg;
@@ -23,43 +29,56 @@ pub fn admissible(p: &PlanMsg, key_id: Option<u32>, horizon: usize, ids: &[u32],
         && p.cycle <= now.saturating_add(1)
 }
 
-/// The cache, filled by a subscription on every robot's plan key.
-#[derive(Clone, Default)]
+/// The cache, filled by the plan subscriptions ([`PlanSubscriptions`]) and by fetched plans.
+#[derive(Clone)]
 pub struct PlanCache {
     plans: Arc<Mutex<BTreeMap<(u32, u64), PlanMsg>>>,
     /// Plans on the key that decode badly or are not [`admissible`].
     rejected: Arc<AtomicU64>,
+    /// Plans the subscriptions delivered (admitted or not).
+    received: Arc<AtomicU64>,
+    horizon: usize,
+    ids: Arc<Vec<u32>>,
+    /// The current cycle (read when a plan arrives).
+    tick: Arc<AtomicU64>,
 }
 
 impl PlanCache {
-    /// Subscribes to `agent/*/plan`; `tick` is the current cycle (read when a plan arrives).
-    /// Keep the returned subscriber alive.
-    pub async fn subscribe(
-        session: &Session,
-        keys: &Keys,
-        horizon: usize,
-        ids: Vec<u32>,
-        tick: Arc<AtomicU64>,
-    ) -> anyhow::Result<(Self, zenoh::pubsub::Subscriber<()>)> {
-        let cache = PlanCache::default();
-        let (plans, keys_cb) = (cache.plans.clone(), keys.clone());
-        let rejected = cache.rejected.clone();
-        let sub = session
-            .declare_subscriber(keys.plans())
-            .callback(move |s| {
-                let key_id = keys_cb.agent_id_of(s.key_expr().as_str());
-                match serde_json::from_slice::<PlanMsg>(&s.payload().to_bytes()) {
-                    Ok(p) if admissible(&p, key_id, horizon, &ids, tick.load(Ordering::SeqCst)) => {
-                        plans.lock().unwrap().insert((p.id, p.cycle), p);
-                    }
-                    _ => {
-                        rejected.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
-            })
-            .await
-            .map_err(|e| anyhow::anyhow!("plan subscriber: {e}"))?;
-        Ok((cache, sub))
+    pub fn new(horizon: usize, ids: Vec<u32>, tick: Arc<AtomicU64>) -> Self {
+        PlanCache {
+            plans: Arc::default(),
+            rejected: Arc::default(),
+            received: Arc::default(),
+            horizon,
+            ids: Arc::new(ids),
+            tick,
+        }
+    }
+
+    /// Admits one delivered sample (on `key`, with `bytes`) if it is [`admissible`].
+    fn offer(&self, key_id: Option<u32>, bytes: &[u8]) {
+        self.received.fetch_add(1, Ordering::Relaxed);
+        match serde_json::from_slice::<PlanMsg>(bytes) {
+            Ok(p)
+                if admissible(
+                    &p,
+                    key_id,
+                    self.horizon,
+                    &self.ids,
+                    self.tick.load(Ordering::SeqCst),
+                ) =>
+            {
+                self.lock().insert((p.id, p.cycle), p);
+            }
+            _ => {
+                self.rejected.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Plans the subscriptions delivered so far.
+    pub fn received(&self) -> u64 {
+        self.received.load(Ordering::Relaxed)
     }
 
     pub fn lock(&self) -> MutexGuard<'_, BTreeMap<(u32, u64), PlanMsg>> {
@@ -73,6 +92,46 @@ impl PlanCache {
 
     pub fn insert(&self, p: PlanMsg) {
         self.lock().insert((p.id, p.cycle), p);
+    }
+}
+
+/// How many cycles a subscription outlives the neighbourhood it was declared for (a robot at the
+/// edge of the radius must not cost a declaration every other cycle).
+pub const KEEP_CYCLES: u64 = 10;
+
+/// One subscriber per neighbour's plan key, following the neighbourhood.
+#[derive(Default)]
+pub struct PlanSubscriptions {
+    subs: BTreeMap<u32, (zenoh::pubsub::Subscriber<()>, u64)>,
+}
+
+impl PlanSubscriptions {
+    /// Makes the subscriptions those of `neighbours` at cycle `k`: declares `agent/{j}/plan` for
+    /// a new one, keeps the others, undeclares one not a neighbour for [`KEEP_CYCLES`] cycles.
+    pub async fn follow(
+        &mut self,
+        session: &Session,
+        keys: &Keys,
+        cache: &PlanCache,
+        neighbours: &[u32],
+        k: u64,
+    ) -> anyhow::Result<()> {
+        for &j in neighbours {
+            if let Some(entry) = self.subs.get_mut(&j) {
+                entry.1 = k;
+                continue;
+            }
+            let (cache, key_id) = (cache.clone(), Some(j));
+            let sub = session
+                .declare_subscriber(keys.plan(j))
+                .callback(move |s| cache.offer(key_id, &s.payload().to_bytes()))
+                .await
+                .map_err(|e| anyhow::anyhow!("plan subscriber: {e}"))?;
+            self.subs.insert(j, (sub, k));
+        }
+        self.subs
+            .retain(|_, (_, last)| last.saturating_add(KEEP_CYCLES) >= k);
+        Ok(())
     }
 }
 

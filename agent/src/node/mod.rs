@@ -23,7 +23,7 @@ mod ticks;
 use crate::{neighbours, Controller, Neighbour, Observation, StepOutput};
 use anyhow::anyhow;
 use barrier::Barrier;
-use cache::PlanCache;
+use cache::{PlanCache, PlanSubscriptions};
 use common::goal::GoalRequest;
 use common::keys::Keys;
 use common::messages::{EventKind, Pose, TickMsg};
@@ -122,6 +122,8 @@ struct AgentNode {
     dt: f64,
     barrier: Barrier,
     cache: PlanCache,
+    /// Subscriptions on the plan keys of this agent's neighbours.
+    plan_subs: PlanSubscriptions,
     events: Events,
     goals: mpsc::Receiver<GoalRequest>,
     alive: AliveSet,
@@ -174,14 +176,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     let simulator = SimulatorWatch::new(&session, &keys).await?;
     let current_tick = Arc::new(AtomicU64::new(0));
     let horizon = scenario.controller.horizon;
-    let (cache, _plan_sub) = PlanCache::subscribe(
-        &session,
-        &keys,
-        horizon,
-        scenario.ids(),
-        current_tick.clone(),
-    )
-    .await?;
+    let cache = PlanCache::new(horizon, scenario.ids(), current_tick.clone());
     let events = Events::new(&session, &keys, id);
     let (goal_rx, goal_tasks) = goals::serve(
         &session,
@@ -229,6 +224,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         dt: scenario.dt,
         barrier,
         cache,
+        plan_subs: PlanSubscriptions::default(),
         events,
         goals: goal_rx,
         alive,
@@ -348,6 +344,7 @@ impl AgentNode {
         out.plan.barrier_timeouts = self.report.barrier_timeouts;
         out.plan.rejected_inbound = self.report.rejected_inbound;
         out.plan.missing_plans = self.report.missing_plans;
+        out.plan.plans_received = self.cache.received();
         self.report.cycles += 1;
         self.report.fallbacks = self.controller.fallbacks();
         self.cycle_events(k, &out, &me.pose).await;
@@ -493,6 +490,13 @@ impl AgentNode {
             &positions,
             s.neighbour_radius,
         );
+        if let Err(e) = self
+            .plan_subs
+            .follow(&self.session, &self.keys, &self.cache, &ids, k)
+            .await
+        {
+            tracing::warn!(id = self.id, "{e:#}");
+        }
         let wanted: Vec<(u32, Option<u64>)> = ids
             .iter()
             .map(|&j| (j, neighbours::wanted_cycle(self.id, j, solve_order, k)))

@@ -93,6 +93,7 @@ struct AgentTotals {
     detours: u64,
     rejected_inbound: u64,
     missing_plans: u64,
+    plans_received: u64,
 }
 
 fn z(e: zenoh::Error) -> anyhow::Error {
@@ -158,6 +159,7 @@ async fn watch_plans(
                         detours: p.detours,
                         rejected_inbound: p.rejected_inbound,
                         missing_plans: p.missing_plans,
+                        plans_received: p.plans_received,
                     },
                 );
             }
@@ -349,6 +351,7 @@ fn summarize(
     );
     s.rejected_by_agents = sum(|t| t.rejected_inbound);
     s.missing_plans = sum(|t| t.missing_plans);
+    s.plans_received = sum(|t| t.plans_received);
     if opts.until != RunEnd::Arrived {
         // A run without an end of its own succeeds when nobody came too close.
         s.success = s.collisions == 0;
