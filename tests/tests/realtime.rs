@@ -511,3 +511,95 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
         "the restarted agent ended too"
     );
 }
+
+/// The pid of the `simulator` of `fleet` (Linux /proc).
+fn simulator_pid(fleet: &str) -> Option<i32> {
+    std::fs::read_dir("/proc")
+        .ok()?
+        .flatten()
+        .find_map(|entry| {
+            let cmd = std::fs::read(entry.path().join("cmdline")).ok()?;
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            let argv0 = cmd.split(' ').next()?;
+            (argv0.ends_with("/simulator") && cmd.contains(&format!("--fleet {fleet} ")))
+                .then(|| entry.file_name().to_str()?.parse().ok())
+                .flatten()
+        })
+}
+
+/// Real time, processes: SIGSTOP one agent for 3 s, then SIGCONT. Its robot is held while the
+/// agent is frozen, the other robots keep clear, and when it thaws it acts on the newest tick and
+/// its robot arrives.
+#[test]
+fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
+    let fleet = "it-rt-freeze";
+    let summary = tmp("rt-freeze.json");
+    let RunningFleet { child: mut run, .. } = spawn_fleet(
+        "intersection4.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--processes", "--until", "arrived"],
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let pid = loop {
+        if let Some(pid) = agent_pid(fleet, 2) {
+            break pid;
+        }
+        assert!(Instant::now() < deadline, "agent 2 never started");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    std::thread::sleep(Duration::from_secs(5));
+    // SAFETY: kill(2) on a process this test's fleet started.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(3));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let status = run
+        .wait_for(Duration::from_secs(90))
+        .expect("the run did not end after the agent thawed");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    eprintln!("{}", sum.table());
+    assert_eq!((sum.arrived, sum.collisions), (4, 0), "{}", sum.table());
+    assert!(sum.min_distance >= 0.2, "{}", sum.table());
+    // Held while frozen. Measured: 12–13 held ticks and ~2.0 s of stretch over the 3 s — the
+    // other agents' `Block` puts wait on the frozen agent's full link (docs/design.md,
+    // "Delivery"), so the clock ran slower instead of ticking 30 times without it.
+    assert!(sum.watchdog_holds >= 5, "{}", sum.table());
+}
+
+/// Kill the simulator of a running real-time fleet: every agent sees its token go, stops and
+/// exits 0 (no agent left waiting on a clock that will not come).
+#[test]
+fn killing_the_simulator_ends_every_agent_cleanly() {
+    let fleet = "it-rt-simkill";
+    let summary = tmp("rt-simkill.json");
+    let RunningFleet { child: _run, .. } = spawn_fleet(
+        "intersection4.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--processes", "--until", "arrived"],
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while (0..4).any(|id| agent_pid(fleet, id).is_none()) || simulator_pid(fleet).is_none() {
+        assert!(Instant::now() < deadline, "the fleet never came up");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    let sim = simulator_pid(fleet).unwrap();
+    // SAFETY: kill(2) on a process this test's fleet started.
+    unsafe { libc::kill(sim, libc::SIGKILL) };
+    let killed = Instant::now();
+    while (0..4).any(|id| agent_pid(fleet, id).is_some()) {
+        assert!(
+            killed.elapsed() < Duration::from_secs(15),
+            "agents still running {:?} s after the simulator died",
+            killed.elapsed()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    eprintln!(
+        "all agents ended {:.2} s after the simulator was killed",
+        killed.elapsed().as_secs_f64()
+    );
+}

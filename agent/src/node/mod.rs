@@ -140,8 +140,8 @@ struct AgentNode {
     /// The predecessor whose barrier wait timed out, and the cycle it did: waited for briefly
     /// until it publishes again.
     silent_predecessor: Option<(u32, u64)>,
-    /// Coloured rounds: neighbours whose plan of an earlier round did not come, and the cycle it
-    /// did not: waited for briefly until they publish again.
+    /// Neighbours whose wanted plan of a cycle did not come, and that cycle: waited for briefly
+    /// until they publish again.
     silent: std::collections::BTreeMap<u32, u64>,
 }
 
@@ -510,13 +510,14 @@ impl AgentNode {
                 .collect()
         };
         let sequential = s.schedule == Schedule::Sequential;
-        let timeout = if sequential {
-            // The barrier already waited for the ring; this only fetches what the
-            // subscription has not brought yet.
+        // Sequential: the barrier already waited for the ring; this only fetches what the
+        // subscription has not brought yet. Coloured: this is the barrier.
+        let full = if sequential {
             self.opts.barrier_timeout.min(Duration::from_millis(500))
         } else {
-            self.rounds_timeout(&missing, k)
+            self.opts.barrier_timeout
         };
+        let timeout = self.fetch_timeout(&missing, full);
         let fetched = barrier::get_plans(&self.session, &self.keys, &missing, timeout).await;
         let mut timed_out = false;
         for (p, &(j, cy)) in fetched.into_iter().zip(&missing) {
@@ -525,11 +526,10 @@ impl AgentNode {
                     self.silent.remove(&j);
                     self.admit(p)
                 }
-                None if cy == k => {
-                    timed_out = true;
-                    self.silent.entry(j).or_insert(k);
+                None => {
+                    timed_out |= cy == k;
+                    self.silent.entry(j).or_insert(cy);
                 }
-                None => {}
             }
         }
         if timed_out && !sequential {
@@ -567,25 +567,18 @@ impl AgentNode {
         (observed, late)
     }
 
-    /// Coloured rounds: how long to wait for the earlier rounds' plans of cycle `k` that are
-    /// `missing`: the barrier timeout, or a tenth of it when every one of them is from a
-    /// neighbour that timed out before and has published nothing since (a frozen agent must not
-    /// cost its later rounds a whole timeout every cycle).
-    fn rounds_timeout(&mut self, missing: &[(u32, u64)], k: u64) -> Duration {
+    /// How long to wait for the plans that are `missing` (`full` normally): a tenth
+    /// of it when every one of them is from a neighbour whose plan of an earlier cycle did not
+    /// come and which has published nothing since — a frozen or cut-off agent must not cost the
+    /// others a whole wait every cycle (in real time that stretched the clock by ~0.2 s a tick).
+    fn fetch_timeout(&mut self, missing: &[(u32, u64)], full: Duration) -> Duration {
         let cache = self.cache.lock();
-        self.silent.retain(|&j, since| {
-            !cache
-                .keys()
-                .any(|&(i, cy)| i == j && cy >= *since && cy < k)
-        });
-        let all_silent = missing
-            .iter()
-            .filter(|(_, cy)| *cy == k)
-            .all(|(j, _)| self.silent.contains_key(j));
-        if all_silent && !missing.is_empty() {
-            (self.opts.barrier_timeout / 10).max(Duration::from_millis(10))
+        self.silent
+            .retain(|&j, since| !cache.keys().any(|&(i, cy)| i == j && cy >= *since));
+        if !missing.is_empty() && missing.iter().all(|(j, _)| self.silent.contains_key(j)) {
+            (full / 10).max(Duration::from_millis(10))
         } else {
-            self.opts.barrier_timeout
+            full
         }
     }
 
