@@ -603,3 +603,43 @@ fn killing_the_simulator_ends_every_agent_cleanly() {
         killed.elapsed().as_secs_f64()
     );
 }
+
+/// Real time, every role a client of one zenohd: kill the router, start it again 2 s later on the
+/// same port. The clients reconnect, the robots are held while the mesh is gone, and the run ends
+/// with both robots arrived and no pair closer than d_safe.
+#[test]
+fn a_router_killed_and_restarted_costs_time_not_safety() {
+    let port = fleet::launcher::free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let args: [&std::ffi::OsStr; 3] = [
+        "-l".as_ref(),
+        endpoint.as_ref(),
+        "--no-multicast-scouting".as_ref(),
+    ];
+    let router = fleet_tests::start_zenohd(&args, port);
+    let summary = tmp("rt-router-restart.json");
+    let mut run = fleet_tests::ChildGuard(
+        std::process::Command::new(fleet_tests::binary("fleet"))
+            .arg("run")
+            .arg(fleet_tests::repo().join("scenarios/crossing2.toml"))
+            .args(["--processes", "--realtime", "--until", "arrived"])
+            .args(["--fleet", "it-rt-router", "-m", "client", "-e", &endpoint])
+            .args(["--no-multicast-scouting", "--summary"])
+            .arg(&summary)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_secs(6));
+    drop(router);
+    std::thread::sleep(Duration::from_secs(2));
+    let _router = fleet_tests::start_zenohd(&args, port);
+    let status = run
+        .wait_for(Duration::from_secs(120))
+        .expect("the run did not end after the router came back");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    eprintln!("{}", sum.table());
+    assert_eq!((sum.arrived, sum.collisions), (2, 0), "{}", sum.table());
+    assert!(sum.min_distance >= 0.2, "{}", sum.table());
+}
