@@ -89,15 +89,16 @@ impl Clock {
     /// whole `dt` again) and the stretch is counted.
     pub fn stepped(&mut self, at: Instant) {
         if let Clock::RealTime {
+            dt,
             beat,
             stretched_ticks,
             stretch,
             ..
         } = self
         {
-            // A step within a millisecond of its beat is on time (the gather loop wakes a little
-            // after the instant it waits for).
-            if at > *beat + Duration::from_millis(1) {
+            // A step within a tenth of dt (at most a millisecond) of its beat is on time: the
+            // gather loop wakes a little after the instant it waits for.
+            if at > *beat + (*dt / 10).min(Duration::from_millis(1)) {
                 *stretched_ticks += 1;
                 *stretch += at - *beat;
                 *beat = at;
