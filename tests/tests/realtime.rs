@@ -418,8 +418,9 @@ async fn sim_stop_ends_a_run_with_a_summary() {
     );
 }
 
-/// The pid of `agent --id {id} --fleet {fleet}` (Linux /proc).
-fn agent_pid(fleet: &str, id: u32) -> Option<i32> {
+/// The pid of the process whose program name ends with `/{program}` and whose command line
+/// contains `needle` (Linux /proc).
+fn pid_of(program: &str, needle: &str) -> Option<i32> {
     std::fs::read_dir("/proc")
         .ok()?
         .flatten()
@@ -427,10 +428,20 @@ fn agent_pid(fleet: &str, id: u32) -> Option<i32> {
             let cmd = std::fs::read(entry.path().join("cmdline")).ok()?;
             let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
             let argv0 = cmd.split(' ').next()?;
-            (argv0.ends_with("/agent") && cmd.contains(&format!("--id {id} --fleet {fleet} ")))
+            (argv0.ends_with(&format!("/{program}")) && cmd.contains(needle))
                 .then(|| entry.file_name().to_str()?.parse().ok())
                 .flatten()
         })
+}
+
+/// The pid of `agent --id {id} --fleet {fleet}`.
+fn agent_pid(fleet: &str, id: u32) -> Option<i32> {
+    pid_of("agent", &format!("--id {id} --fleet {fleet} "))
+}
+
+/// The pid of the `simulator` of `fleet`.
+fn simulator_pid(fleet: &str) -> Option<i32> {
+    pid_of("simulator", &format!("--fleet {fleet} "))
 }
 
 /// Real time, processes: SIGKILL one agent while its robot drives. The simulator holds the robot
@@ -510,21 +521,6 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
         exit_of(again, Duration::from_secs(10)).await.is_some(),
         "the restarted agent ended too"
     );
-}
-
-/// The pid of the `simulator` of `fleet` (Linux /proc).
-fn simulator_pid(fleet: &str) -> Option<i32> {
-    std::fs::read_dir("/proc")
-        .ok()?
-        .flatten()
-        .find_map(|entry| {
-            let cmd = std::fs::read(entry.path().join("cmdline")).ok()?;
-            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-            let argv0 = cmd.split(' ').next()?;
-            (argv0.ends_with("/simulator") && cmd.contains(&format!("--fleet {fleet} ")))
-                .then(|| entry.file_name().to_str()?.parse().ok())
-                .flatten()
-        })
 }
 
 /// Real time, processes: SIGSTOP one agent for 3 s, then SIGCONT. Its robot is held while the
