@@ -270,12 +270,13 @@ pub struct Summary {
     #[serde(default)]
     pub detours: u64,
     pub solve_us: SolveStats,
-    /// Real time: alive agents' commands that had not come when their tick was stepped (the
-    /// clock's stretch included; the robot was held for that tick), summed over robots and ticks.
+    /// Alive agents' commands that had not come when their tick was stepped (lockstep: after
+    /// `cmd_timeout` — the run has left the reference; real time: after the clock's stretch),
+    /// summed over robots and ticks; the robot was held for that tick.
     #[serde(default)]
     pub late_commands: u64,
-    /// Real time: robot-ticks in which the simulator held a robot (zero input) because its command
-    /// for the tick did not come (a late, dead, hung or cut-off agent).
+    /// Robot-ticks in which the simulator held a robot (zero input) because its command for the
+    /// tick did not come (a late, dead, hung or cut-off agent).
     #[serde(default)]
     pub watchdog_holds: u64,
     /// Real time: ticks the clock stepped after their wall-clock beat because a command was

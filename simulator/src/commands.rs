@@ -50,10 +50,12 @@ pub struct CommandGate {
     commanded: BTreeSet<u32>,
     /// Commands dropped, by reason.
     pub rejected: BTreeMap<&'static str, u64>,
-    /// Real time: alive robots whose command for a tick did not come in time (robot-ticks).
+    /// Alive robots whose command for a tick did not come in time (robot-ticks): in lockstep
+    /// after `cmd_timeout`, in real time after the clock's stretch. In lockstep each one is a
+    /// place where the run left the reference.
     pub late: u64,
-    /// Real time: robot-ticks in which a robot that had been commanded got no command for the tick
-    /// and was held.
+    /// Robot-ticks in which a robot that had been commanded got no command for the tick and was
+    /// held.
     pub held: u64,
     /// Consecutive ticks each alive agent missed, and how many make it no longer waited for.
     missed: BTreeMap<u32, u32>,
@@ -124,15 +126,13 @@ impl CommandGate {
                 self.commanded.insert(i);
                 continue;
             }
-            if self.realtime && self.commanded.contains(&i) {
+            if self.commanded.contains(&i) {
                 self.held += 1;
             }
             if !alive.contains(&i) {
                 continue;
             }
-            if self.realtime {
-                self.late += 1;
-            }
+            self.late += 1;
             let m = self.missed.entry(i).or_insert(0);
             *m = m.saturating_add(1);
             if *m == self.max_missed {
@@ -236,6 +236,9 @@ mod tests {
             "agent 1 missed 2 ticks: no longer waited for"
         );
         g.take(2, &alive);
+        // Two of its ticks were stepped without it: counted, so the run says it left the
+        // reference (it never had a command, so it was not "held").
+        assert_eq!((g.late, g.held), (3, 0));
         // It sends again: waited for again.
         g.offer(Some(1), &cmd(1, 3, 0.1), 3).unwrap();
         g.take(3, &alive);
