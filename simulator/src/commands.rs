@@ -43,7 +43,6 @@ pub enum Rejected {
 #[derive(Debug, Clone)]
 pub struct CommandGate {
     ids: BTreeSet<u32>,
-    realtime: bool,
     /// The commands for the current tick.
     current: BTreeMap<u32, [f64; 2]>,
     /// Robots that have had a command (a robot whose agent never started is not "held").
@@ -68,7 +67,6 @@ impl CommandGate {
     pub fn new(ids: impl IntoIterator<Item = u32>, realtime: bool, max_missed: u32) -> Self {
         CommandGate {
             ids: ids.into_iter().collect(),
-            realtime,
             current: BTreeMap::new(),
             commanded: BTreeSet::new(),
             rejected: BTreeMap::new(),
