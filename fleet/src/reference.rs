@@ -54,7 +54,7 @@ impl ReferenceLoop {
 
     /// The solve order of the current tick (every agent is alive here).
     pub fn solve_order(&self, states: &[StateMsg]) -> SolveOrder {
-        let s = self.world.scenario().controller.clone();
+        let s = &self.world.scenario().controller;
         let order: Vec<u32> = self.controllers.iter().map(|c| c.id()).collect();
         SolveOrder::new(
             s.schedule,

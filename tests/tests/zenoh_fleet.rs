@@ -35,13 +35,13 @@ fn same_result(a: &Summary, b: &Summary) {
     );
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn embedded_run_equals_reference_loop_bit_for_bit() {
-    let (_, s) = scenario("intersection4.toml");
-    let (ref_sum, ref_trace) = reference(&s);
-    let mut opts = RunOptions::new("it-embedded", ZenohArgs::default());
+/// Runs `s` embedded as fleet `fleet` (lockstep) and asserts it succeeds with the reference loop's
+/// summary and trajectories, bit for bit; returns the run's summary.
+async fn embedded_equals_reference(s: &Scenario, fleet: &str) -> Summary {
+    let (ref_sum, ref_trace) = reference(s);
+    let mut opts = RunOptions::new(fleet, ZenohArgs::default());
     opts.keep_trajectory = true;
-    let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
+    let (sum, traj) = run_embedded(s, &opts).await.unwrap();
     assert!(sum.success, "{}", sum.table());
     same_result(&sum, &ref_sum);
     assert_eq!(
@@ -49,6 +49,13 @@ async fn embedded_run_equals_reference_loop_bit_for_bit() {
         ref_trace,
         "trajectories differ"
     );
+    sum
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn embedded_run_equals_reference_loop_bit_for_bit() {
+    let (_, s) = scenario("intersection4.toml");
+    let sum = embedded_equals_reference(&s, "it-embedded").await;
     assert_eq!(sum.barrier_timeouts, 0);
 }
 
@@ -78,17 +85,7 @@ async fn coloured_rounds_run_equals_the_coloured_reference() {
         "{rounds} rounds for {} robots",
         s.agents.len()
     );
-    let (ref_sum, ref_trace) = reference(&s);
-    let mut opts = RunOptions::new("it-coloured", ZenohArgs::default());
-    opts.keep_trajectory = true;
-    let (sum, traj) = run_embedded(&s, &opts).await.unwrap();
-    assert!(sum.success, "{}", sum.table());
-    same_result(&sum, &ref_sum);
-    assert_eq!(
-        fleet::trace_csv(&s.ids(), &traj),
-        ref_trace,
-        "trajectories differ"
-    );
+    let sum = embedded_equals_reference(&s, "it-coloured").await;
     assert_eq!((sum.barrier_timeouts, sum.missing_plans), (0, 0));
 }
 
