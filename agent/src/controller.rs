@@ -14,13 +14,14 @@
 
 use crate::formulation::{self, LocalQp, Problem};
 use crate::qp::{QpProblem, QpSolution, SolverCache};
+use crate::riccati::StagedQp;
 use crate::safety::{certify, Certified, ClearanceBounds};
 use crate::supervisor::Supervisor;
 use clarabel::solver::SolverStatus;
 use common::messages::{CmdMsg, ControlStatus, PlanMsg, Pose};
 use common::model::{rollout_exact, Input};
 use common::scenario::{AgentSpec, Arena};
-use common::{CollisionMode, MpcSettings};
+use common::{CollisionMode, MpcSettings, QpSolver};
 use std::time::Instant;
 
 /// A neighbour's predicted poses, already aligned with our horizon: `poses[t]` is its predicted
@@ -82,6 +83,8 @@ pub struct Controller {
     last_qp: Option<(LocalQp, Option<QpSolution>)>,
     /// Clarabel solvers kept across cycles (updated in place when the pattern allows).
     solvers: SolverCache,
+    /// Riccati answers the acceptance check refused (Clarabel solved those QPs instead).
+    riccati_declined: u64,
     /// The spec's start pose.
     start: Pose,
     /// The last finite measured pose: where a broken (non-finite) measurement's stop plan is
@@ -112,6 +115,7 @@ impl Controller {
             keep_last_qp: false,
             last_qp: None,
             solvers: SolverCache::default(),
+            riccati_declined: 0,
             last_pose: None,
             start: spec.start,
         }
@@ -377,14 +381,31 @@ impl Controller {
 
     /// `(reused, set up)`: solves that updated a kept Clarabel solver in place, and solves that
     /// set one up ([`SolverCache`]).
+    /// Riccati answers that were not accepted, so that Clarabel solved the QP instead.
+    pub fn riccati_declined(&self) -> u64 {
+        self.riccati_declined
+    }
+
     pub fn solver_reuse(&self) -> (u64, u64) {
         (self.solvers.reused, self.solvers.set_up)
     }
 
-    /// Clarabel (a kept solver, updated in place, when the pattern allows), then (if that is not
-    /// accepted) once more from scratch with iterative refinement.
+    /// The structured Riccati method (setting `solver = riccati`, when the QP is in stage form),
+    /// then, if its answer is not accepted, Clarabel (a kept solver, updated in place, when the
+    /// pattern allows), then once more from scratch with iterative refinement. Each answer goes
+    /// through the same acceptance check; the safety filter after it does not depend on which
+    /// solver answered.
     fn solve(&mut self, qp: &QpProblem) -> (Option<QpSolution>, Option<(Vec<Input>, f64)>) {
         let max_iter = self.settings.max_iter;
+        if self.settings.solver == QpSolver::Riccati {
+            if let Some(staged) = StagedQp::from_qp(qp) {
+                let solution = staged.solve(max_iter);
+                if let Some(accepted) = self.accept(qp, &solution) {
+                    return (Some(solution), Some(accepted));
+                }
+                self.riccati_declined += 1;
+            }
+        }
         let mut solution = self.solvers.solve(qp, max_iter);
         let mut accepted = solution.as_ref().and_then(|sol| self.accept(qp, sol));
         if accepted.is_none() {

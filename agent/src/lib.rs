@@ -7,6 +7,7 @@
 //! * [`collision`]: the on-demand collision rows in the modes `paper`, `manhattan`, `hyperplane`;
 //! * [`safety`]: the filter every plan passes, and the argument why the fleet keeps `d_min`;
 //! * [`qp`]: the QP as plain data in Clarabel's conic form, solve, residual check, export;
+//! * [`riccati`]: the same QP solved as an LQ problem, a Riccati recursion per Newton step;
 //! * [`neighbours`]: who counts as a neighbour (ring or proximity);
 //!
 //! * [`node`]: the Zenoh glue (sequence barrier, plans by cycle), apart from the maths.
@@ -22,6 +23,7 @@ pub mod neighbours;
 pub mod node;
 pub mod planner;
 pub mod qp;
+pub mod riccati;
 pub mod safety;
 pub mod supervisor;
 

@@ -32,6 +32,30 @@ impl fmt::Display for CollisionMode {
     }
 }
 
+/// Which interior-point method solves the local QP (both see the same [`MpcSettings`] and the
+/// same QP; see `agent::riccati`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "net", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum QpSolver {
+    /// The structured method: the QP read as the LQ problem it is, one Riccati recursion per
+    /// Newton step (4–5× faster here). A QP it cannot read as stages (mode `paper`), or a solve it
+    /// does not finish, goes to Clarabel.
+    #[default]
+    Riccati,
+    /// Clarabel alone (a kept solver updated in place, then a refined cold solve).
+    Clarabel,
+}
+
+impl fmt::Display for QpSolver {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            QpSolver::Riccati => "riccati",
+            QpSolver::Clarabel => "clarabel",
+        })
+    }
+}
+
 /// Which robots an agent treats as neighbours.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[cfg_attr(feature = "net", derive(clap::ValueEnum))]
@@ -203,6 +227,8 @@ pub struct MpcSettings {
     pub neighbours: NeighbourMode,
     /// Who solves before whom in a cycle: the paper's sequence, or coloured rounds.
     pub schedule: Schedule,
+    /// Which interior-point method solves the local QP.
+    pub solver: QpSolver,
     /// Proximity neighbourhood radius.
     pub neighbour_radius: f64,
     /// Symmetry breaking: constraint normals are turned counter-clockwise by up to this angle
@@ -252,6 +278,7 @@ impl Default for MpcSettings {
             collision: CollisionMode::Hyperplane,
             neighbours: NeighbourMode::Proximity,
             schedule: Schedule::Sequential,
+            solver: QpSolver::Riccati,
             neighbour_radius: 2.5,
             yield_angle_deg: 45.0,
             stall_window: 30,
