@@ -1,20 +1,22 @@
-//! One local QP (T = 20), built and solved with Clarabel, with 0, 2 and 4 active neighbours.
+//! One local QP (T = 20), built and solved, with 0, 2 and 4 active neighbours.
 //!
 //! `cargo bench -p agent --bench qp_solve` runs criterion, then prints two tables: a whole cycle
-//! (p50 / p99 / max over 2000 timed cycles per case, ratio to the 0-neighbour case), and the QP
-//! alone over 20 consecutive cycles, solved cold (a new Clarabel solver each time) and warm (one
-//! kept and updated in place), with the iteration counts, all in the same process.
+//! with each solver setting (p50 / p99 over 2000 timed cycles per case, Riccati against
+//! Clarabel), and the QP alone over 20 consecutive cycles, solved by Clarabel cold (a new solver
+//! each time) and warm (one kept and updated in place) and by the structured Riccati method
+//! (`agent::riccati`, reading the QP as stages included), with the iteration counts, all in the
+//! same process.
 
 use agent::{Controller, Neighbour, Observation};
 use common::model::rollout_midpoint;
 use common::scenario::{AgentSpec, Arena};
-use common::MpcSettings;
+use common::{MpcSettings, QpSolver};
 use criterion::{criterion_group, Criterion};
 use std::time::Instant;
 
 /// A robot heading for a goal 2 m away, with `n` neighbours on crossing courses within
 /// `d_activate`, after 10 warm-up cycles (so the nominal is a real previous plan).
-fn case(n: usize) -> (Controller, [f64; 3], Vec<Neighbour>) {
+fn case(n: usize, solver: QpSolver) -> (Controller, [f64; 3], Vec<Neighbour>) {
     let arena = Arena {
         min: [-3.0, -3.0],
         max: [3.0, 3.0],
@@ -24,7 +26,11 @@ fn case(n: usize) -> (Controller, [f64; 3], Vec<Neighbour>) {
         start: [-1.0, 0.0, 0.0],
         route: vec![[1.0, 0.0]],
     };
-    let mut c = Controller::new(&spec, MpcSettings::default(), 0.1, arena, 0.105);
+    let settings = MpcSettings {
+        solver,
+        ..Default::default()
+    };
+    let mut c = Controller::new(&spec, settings, 0.1, arena, 0.105);
     let nbrs: Vec<Neighbour> = (0..n)
         .map(|k| {
             let a = std::f64::consts::PI * (0.5 + k as f64) / n.max(1) as f64
@@ -66,7 +72,7 @@ fn solve_once(c: &Controller, pose: [f64; 3], nbrs: &[Neighbour]) -> usize {
 fn bench(cr: &mut Criterion) {
     let mut g = cr.benchmark_group("qp_solve_T20");
     for n in [0, 2, 4] {
-        let (c, pose, nbrs) = case(n);
+        let (c, pose, nbrs) = case(n, QpSolver::Riccati);
         g.bench_function(format!("{n}_neighbours"), |b| {
             b.iter(|| solve_once(&c, pose, &nbrs))
         });
@@ -78,7 +84,7 @@ criterion_group!(benches, bench);
 
 /// The QPs of 20 consecutive cycles of case `n` (the robot stepping, the neighbours moving on).
 fn cycle_sequence(n: usize) -> Vec<agent::formulation::LocalQp> {
-    let (mut c, mut pose, nbrs) = case(n);
+    let (mut c, mut pose, nbrs) = case(n, QpSolver::Clarabel);
     let mut qps = Vec::new();
     for i in 0..20u64 {
         let moved: Vec<Neighbour> = nbrs
@@ -118,44 +124,60 @@ fn timed<T>(f: impl FnOnce() -> T) -> (T, f64) {
 }
 
 fn percentile_table() {
-    println!("\none controller cycle (build + solve + filter), T = 20, cold solver (2000 per row)");
     println!(
-        "{:>11} {:>7} {:>5} {:>9} {:>9} {:>9} {:>10}",
-        "neighbours", "active", "rows", "p50 us", "p99 us", "max us", "p50 ratio"
+        "\none controller cycle (build + solve + filter), T = 20, per solver setting (2000 per row; \
+         Clarabel cold: the cycle runs on a clone, whose solver cache starts empty)"
     );
-    let mut base = None;
+    println!(
+        "{:>11} {:>7} {:>5} {:>13} {:>13} {:>14} {:>14} {:>15}",
+        "neighbours",
+        "active",
+        "rows",
+        "riccati p50",
+        "riccati p99",
+        "clarabel p50",
+        "clarabel p99",
+        "riccati/clarabel"
+    );
     for n in [0, 2, 4] {
-        let (c, pose, nbrs) = case(n);
-        let active = solve_once(&c, pose, &nbrs);
-        let rows = c
-            .build_qp(&Observation {
-                tick: 10,
-                pose,
-                neighbours: &nbrs,
-            })
-            .map_or(0, |q| q.qp.m());
-        let t: Vec<f64> = (0..2000)
-            .map(|_| timed(|| solve_once(&c, pose, &nbrs)).1)
-            .collect();
-        let (p50, p99, max) = percentiles(t);
-        let b = *base.get_or_insert(p50);
+        let mut cells = vec![];
+        let mut active = 0;
+        let mut rows = 0;
+        for solver in [QpSolver::Riccati, QpSolver::Clarabel] {
+            let (c, pose, nbrs) = case(n, solver);
+            active = solve_once(&c, pose, &nbrs);
+            rows = c
+                .build_qp(&Observation {
+                    tick: 10,
+                    pose,
+                    neighbours: &nbrs,
+                })
+                .map_or(0, |q| q.qp.m());
+            let t: Vec<f64> = (0..2000)
+                .map(|_| timed(|| solve_once(&c, pose, &nbrs)).1)
+                .collect();
+            let (p50, p99, _) = percentiles(t);
+            cells.push((p50, p99));
+        }
         println!(
-            "{:>11} {:>7} {:>5} {:>9.0} {:>9.0} {:>9.0} {:>10.2}",
+            "{:>11} {:>7} {:>5} {:>13.0} {:>13.0} {:>14.0} {:>14.0} {:>15.2}",
             n,
             active,
             rows,
-            p50,
-            p99,
-            max,
-            p50 / b
+            cells[0].0,
+            cells[0].1,
+            cells[1].0,
+            cells[1].1,
+            cells[0].0 / cells[1].0
         );
     }
     println!(
         "\nthe QP alone, 20 consecutive cycles x 100 (2000 solves per row): a new Clarabel solver \
-         each time (cold) or one kept and updated in place (warm, qp::SolverCache)"
+         each time (cold), one kept and updated in place (warm, qp::SolverCache), and the \
+         structured Riccati method (agent::riccati, stage form read from the QP included)"
     );
     println!(
-        "{:>11} {:>5} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>11}",
+        "{:>11} {:>5} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>11} {:>8} {:>9} {:>9} {:>12}",
         "neighbours",
         "rows",
         "iters",
@@ -165,13 +187,18 @@ fn percentile_table() {
         "warm p50",
         "warm p99",
         "reused",
-        "warm/cold"
+        "warm/cold",
+        "r iters",
+        "ricc p50",
+        "ricc p99",
+        "ricc/warm"
     );
     for n in [0, 2, 4] {
         let qps = cycle_sequence(n);
         let mut cache = agent::qp::SolverCache::default();
         let (mut build, mut cold, mut warm, mut iters) = (vec![], vec![], vec![], vec![]);
-        let (c, pose, nbrs) = case(n);
+        let (mut ricc, mut ricc_iters) = (vec![], vec![]);
+        let (c, pose, nbrs) = case(n, QpSolver::Clarabel);
         let obs = Observation {
             tick: 10,
             pose,
@@ -184,20 +211,28 @@ fn percentile_table() {
                 cold.push(us);
                 let (w, us) = timed(|| cache.solve(&l.qp, 100));
                 warm.push(us);
+                let (r, us) =
+                    timed(|| agent::riccati::StagedQp::from_qp(&l.qp).map(|s| s.solve(100)));
+                ricc.push(us);
                 if round == 0 {
                     iters.push(sol.map_or(0, |s| s.iterations));
                     assert!(w.is_some());
+                    let r = r.expect("stage form");
+                    assert_eq!(r.status, clarabel::solver::SolverStatus::Solved);
+                    ricc_iters.push(r.iterations);
                 }
             }
         }
         iters.sort_unstable();
+        ricc_iters.sort_unstable();
+        let (r50, r99, _) = percentiles(ricc);
         let rows = qps.iter().map(|l| l.qp.m()).max().unwrap_or(0);
         let (b50, _, _) = percentiles(build);
         let (c50, c99, _) = percentiles(cold);
         let (w50, w99, _) = percentiles(warm);
         let reused = cache.reused as f64 / (cache.reused + cache.set_up).max(1) as f64;
         println!(
-            "{:>11} {:>5} {:>6} {:>9.0} {:>9.0} {:>9.0} {:>9.0} {:>9.0} {:>8.0}% {:>11.2}",
+            "{:>11} {:>5} {:>6} {:>9.0} {:>9.0} {:>9.0} {:>9.0} {:>9.0} {:>8.0}% {:>11.2} {:>8} {:>9.0} {:>9.0} {:>12.2}",
             n,
             rows,
             format!("{}-{}", iters[0], iters[iters.len() - 1]),
@@ -207,7 +242,11 @@ fn percentile_table() {
             w50,
             w99,
             100.0 * reused,
-            w50 / c50
+            w50 / c50,
+            format!("{}-{}", ricc_iters[0], ricc_iters[ricc_iters.len() - 1]),
+            r50,
+            r99,
+            r50 / w50
         );
     }
 }

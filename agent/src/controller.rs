@@ -399,7 +399,7 @@ impl Controller {
         let max_iter = self.settings.max_iter;
         if self.settings.solver == QpSolver::Riccati {
             if let Some(staged) = StagedQp::from_qp(qp) {
-                let solution = staged.solve(max_iter);
+                let solution = staged.solve(max_iter.min(StagedQp::ITERATION_CAP));
                 if let Some(accepted) = self.accept(qp, &solution) {
                     return (Some(solution), Some(accepted));
                 }

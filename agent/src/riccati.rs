@@ -78,6 +78,12 @@ fn locate(qp: &QpProblem, i: usize) -> Option<(usize, usize)> {
 }
 
 impl StagedQp {
+    /// The controller's cap on Newton steps: the controllers' QPs that finish take 8–31
+    /// (`fleet/tests/riccati.rs`, 2344 QPs); the few that do not (about 0.4 %, QPs whose
+    /// feasible set is a sliver and whose multipliers grow without bound) go to Clarabel, and
+    /// should not cost 100 steps first.
+    pub const ITERATION_CAP: u32 = 50;
+
     /// Reads `qp` as stages, or `None` if it is not of that shape (a variable outside `x`, `u`
     /// and the terminal slack, a cost term or row across stages, equalities that are not the
     /// initial condition and the dynamics).
