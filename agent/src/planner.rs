@@ -80,15 +80,13 @@ impl PartialOrd for Open {
     }
 }
 
-/// How far ahead an oncoming robot is passed on the right (m): about the reach of a horizon.
-const PASS_RANGE: f64 = 1.2;
 /// Clearance beyond `d_min` of the tangent an oncoming robot is passed along (m).
 const PASS_CLEARANCE: f64 = 0.05;
 /// The most the way to the target is turned to pass (radians).
 const MAX_PASS_TURN: f64 = std::f64::consts::FRAC_PI_3;
 
 /// Keep right: the direction to `steer` turned clockwise, just enough to pass every *oncoming*
-/// robot ahead (one that is not moving our way) along the right tangent of its disc of
+/// robot ahead within `range` (one that is not moving our way) along the right tangent of its disc of
 /// `d_min + PASS_CLEARANCE`, at most a quarter turn. Two robots that meet head on both turn right
 /// and pass; four that meet at a crossing circulate counter-clockwise, like a roundabout. Without
 /// it, each cost pulls its robot straight into the other's half-plane, the rows' turn fades to
@@ -103,6 +101,7 @@ pub fn pass_on_the_right(
     steer: [f64; 2],
     neighbours: &[Neighbour],
     d_min: f64,
+    range: f64,
 ) -> [f64; 2] {
     let p = [pose[0], pose[1]];
     let to = [steer[0] - p[0], steer[1] - p[1]];
@@ -122,7 +121,7 @@ pub fn pass_on_the_right(
             let dc = c[0].hypot(c[1]);
             let ahead = c[0] * e[0] + c[1] * e[1];
             let lateral = e[0] * c[1] - e[1] * c[0];
-            if dc > PASS_RANGE || dc > len + rho || ahead <= 0.0 || lateral.abs() >= rho {
+            if dc > range || dc > len + rho || ahead <= 0.0 || lateral.abs() >= rho {
                 continue;
             }
             let half_width = if dc > rho {
@@ -436,8 +435,15 @@ mod tests {
             a_goal,
             &[driving(1, b, [0.4, 0.02])],
             0.3,
+            1.2,
         );
-        let sb = pass_on_the_right(&[b[0], b[1], PI], b_goal, &[driving(0, a, [0.4, 0.0])], 0.3);
+        let sb = pass_on_the_right(
+            &[b[0], b[1], PI],
+            b_goal,
+            &[driving(0, a, [0.4, 0.0])],
+            0.3,
+            1.2,
+        );
         let (ta, tb) = (turn(a, a_goal, sa), turn(b, b_goal, sb));
         assert!(ta < -0.3 && tb < -0.3, "both right: {ta} {tb}");
         assert!(ta >= -MAX_PASS_TURN - 1e-9 && tb >= -MAX_PASS_TURN - 1e-9);
@@ -457,7 +463,7 @@ mod tests {
         let beside_its_way = driving(4, [1.0, 0.5], [0.4, 0.5]);
         for n in [ahead_same_way, crossing, parked, beside_its_way] {
             assert_eq!(
-                pass_on_the_right(&p, goal, std::slice::from_ref(&n), 0.3),
+                pass_on_the_right(&p, goal, std::slice::from_ref(&n), 0.3, 1.2),
                 goal,
                 "{n:?}"
             );
@@ -468,10 +474,13 @@ mod tests {
     fn an_oncoming_robot_beyond_the_target_or_out_of_range_is_not_passed() {
         let p = [0.0, 0.0, 0.0];
         let far = driving(1, [1.6, 0.0], [1.2, 0.0]);
-        assert_eq!(pass_on_the_right(&p, [2.0, 0.0], &[far], 0.3), [2.0, 0.0]);
+        assert_eq!(
+            pass_on_the_right(&p, [2.0, 0.0], &[far], 0.3, 1.2),
+            [2.0, 0.0]
+        );
         let behind_target = driving(1, [0.9, 0.0], [0.5, 0.0]);
         assert_eq!(
-            pass_on_the_right(&p, [0.4, 0.0], &[behind_target], 0.3),
+            pass_on_the_right(&p, [0.4, 0.0], &[behind_target], 0.3, 1.2),
             [0.4, 0.0]
         );
     }

@@ -203,7 +203,7 @@ impl Supervisor {
             return self.start_detour(point, tick, s);
         }
         let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
-        let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min);
+        let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
         if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
         }

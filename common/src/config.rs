@@ -235,6 +235,16 @@ pub struct MpcSettings {
     /// (degrees), so that robots pass each other on their right; the turn fades to zero as the
     /// nominal distance approaches `d_min` (see `agent::collision::yield_angle`).
     pub yield_angle_deg: f64,
+    /// Keep right: an oncoming robot closer than this (m) is passed on the right, the way to the
+    /// target turned onto the right tangent of its disc (see `agent::planner::pass_on_the_right`).
+    /// It must start before the collision rows do, which is when two horizons meet (`d_min +
+    /// 2 v_max T dt` = 1.18 m head on): from there both robots brake, and at 1.2 m the paper's
+    /// four-way intersection met as a braking cluster in the centre, whose way out depended on
+    /// 1e-8 differences between solvers (19.5–29.9 s). At 1.6 m (about a second of steering
+    /// before the rows engage) it runs as a roundabout in 19.6 s with either solver; at 2.0 m the
+    /// dense random scenes detour too often (tuning seeds 1000–1009, README "How jams are
+    /// resolved").
+    pub pass_range: f64,
     /// Deadlock resolution: a robot that gained less than `stall_progress` metres towards its goal
     /// over its stall window while constrained by a robot of higher priority detours to its right
     /// for `detour_ticks` (see `agent::supervisor`). The window is `stall_window` ticks plus a
@@ -281,6 +291,7 @@ impl Default for MpcSettings {
             solver: QpSolver::Riccati,
             neighbour_radius: 2.5,
             yield_angle_deg: 45.0,
+            pass_range: 1.6,
             stall_window: 30,
             stall_progress: 0.05,
             detour_ticks: 30,
@@ -305,7 +316,7 @@ impl MpcSettings {
     /// Long, on purpose: one range check per setting, each with its own message.
     pub fn validate(&self) -> Result<(), SettingsError> {
         let err = |field: &'static str, problem: String| Err(SettingsError { field, problem });
-        let finite: [(&'static str, f64); 24] = [
+        let finite: [(&'static str, f64); 25] = [
             ("v_min", self.v_min),
             ("v_max", self.v_max),
             ("omega_max", self.omega_max),
@@ -328,6 +339,7 @@ impl MpcSettings {
             ("lambda_a", self.lambda_a),
             ("neighbour_radius", self.neighbour_radius),
             ("yield_angle_deg", self.yield_angle_deg),
+            ("pass_range", self.pass_range),
             ("stall_progress", self.stall_progress),
             ("detour_offset", self.detour_offset),
         ];
@@ -396,6 +408,12 @@ impl MpcSettings {
         }
         if self.stall_window == 0 {
             return err("stall_window", "must be >= 1".into());
+        }
+        if self.pass_range < 0.0 {
+            return err(
+                "pass_range",
+                "must be >= 0 (0: never pass on the right)".into(),
+            );
         }
         Ok(())
     }
