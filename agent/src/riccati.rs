@@ -700,6 +700,118 @@ mod tests {
         agree(&toy(20, 0.05));
     }
 
+    /// A random LQ problem in the local QP's layout: random PSD stage costs, dynamics near the
+    /// identity, random rows that a random rollout satisfies with a margin drawn from [0, 0.1)
+    /// (so some are tight there).
+    fn random_qp(seed: u64, t_len: usize) -> QpProblem {
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let mut rnd = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let n_x = 3 * (t_len + 1);
+        let n_u = 2 * t_len;
+        let layout = VarLayout {
+            x: 0..n_x,
+            u: n_x..n_x + n_u,
+            s_terminal: n_x + n_u,
+            s_collision: 0..0,
+            aux: 0..0,
+            n: n_x + n_u + 1,
+        };
+        let x = |t: usize, k: usize| 3 * t + k;
+        let u = |t: usize, k: usize| n_x + 2 * t + k;
+        let mut b = QpBuilder::new(layout.clone());
+        // A feasible point: a rollout of random inputs.
+        let mut a_dyn = vec![];
+        let mut point = vec![0.0; layout.n];
+        let x0 = [rnd(), rnd(), rnd()];
+        point[..3].copy_from_slice(&x0);
+        for t in 0..t_len {
+            let a: [[f64; 3]; 3] = std::array::from_fn(|r| {
+                std::array::from_fn(|c| if r == c { 1.0 } else { 0.1 * rnd() })
+            });
+            let bm: [[f64; 2]; 3] = std::array::from_fn(|_| [0.1 * rnd(), 0.1 * rnd()]);
+            let c: [f64; 3] = std::array::from_fn(|_| 0.01 * rnd());
+            point[u(t, 0)] = 0.5 * rnd();
+            point[u(t, 1)] = 0.5 * rnd();
+            for r in 0..3 {
+                point[x(t + 1, r)] = c[r]
+                    + (0..3).map(|j| a[r][j] * point[x(t, j)]).sum::<f64>()
+                    + (0..2).map(|j| bm[r][j] * point[u(t, j)]).sum::<f64>();
+            }
+            a_dyn.push((a, bm, c));
+        }
+        point[layout.s_terminal] = 0.1;
+        for t in 0..=t_len {
+            for k in 0..3 {
+                let terms = [(x(t, k), 1.0), (x(t, (k + 1) % 3), 0.5 * rnd())];
+                b.square(&terms, rnd(), 1.0 + rnd());
+            }
+            if t < t_len {
+                b.quadratic(u(t, 0), 0.6 + 0.5 * rnd());
+                b.quadratic(u(t, 1), 0.6 + 0.5 * rnd());
+            }
+        }
+        b.linear(layout.s_terminal, 5.0);
+        for k in 0..3 {
+            b.equal(&[(x(0, k), 1.0)], x0[k]);
+        }
+        for (t, (a, bm, c)) in a_dyn.iter().enumerate() {
+            for r in 0..3 {
+                let mut terms = vec![(x(t + 1, r), 1.0)];
+                terms.extend((0..3).map(|j| (x(t, j), -a[r][j])));
+                terms.extend((0..2).map(|j| (u(t, j), -bm[r][j])));
+                b.equal(&terms, c[r]);
+            }
+        }
+        let row = |b: &mut QpBuilder, terms: &[(usize, f64)], margin: f64| {
+            let at: f64 = terms.iter().map(|(i, c)| c * point[*i]).sum();
+            b.at_most(terms, at + margin);
+        };
+        for t in 0..t_len {
+            for k in 0..2 {
+                let m = 0.05 * (rnd() + 1.0);
+                row(&mut b, &[(u(t, k), 1.0)], m);
+                row(&mut b, &[(u(t, k), -1.0)], m);
+            }
+        }
+        for t in 1..=t_len {
+            for _ in 0..2 {
+                let m = 0.05 * (rnd() + 1.0);
+                row(&mut b, &[(x(t, 0), rnd()), (x(t, 1), rnd())], m);
+            }
+        }
+        let m = 0.05 * (rnd() + 1.0);
+        row(&mut b, &[(x(t_len, 0), 1.0), (layout.s_terminal, -1.0)], m);
+        row(&mut b, &[(layout.s_terminal, -1.0)], 0.1);
+        b.finish()
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// On random LQ problems of the local QP's shape, the structured method finds the optimum
+        /// Clarabel finds (refined), or says it did not: it never claims a wrong answer.
+        #[test]
+        fn agrees_with_clarabel_on_random_lq_problems(seed in 0u64..1_000_000, t_len in 2usize..25) {
+            let qp = random_qp(seed, t_len);
+            let ours = StagedQp::from_qp(&qp).expect("stage form").solve(100);
+            let theirs = qp.solve_refined().unwrap();
+            proptest::prop_assert_eq!(theirs.status, SolverStatus::Solved);
+            if matches!(ours.status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
+                let rel = (ours.objective - theirs.objective).abs() / (1.0 + theirs.objective.abs());
+                proptest::prop_assert!(rel < 1e-6, "objective {} vs {}", ours.objective, theirs.objective);
+                proptest::prop_assert!(qp.max_violation(&ours.z) < 1e-7);
+            } else {
+                proptest::prop_assert!(false, "not solved: {:?} after {}", ours.status, ours.iterations);
+            }
+        }
+    }
+
     #[test]
     fn refuses_a_row_across_stages() {
         let mut qp = toy(3, 1.0);
