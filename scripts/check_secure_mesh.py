@@ -74,6 +74,23 @@ def main() -> int:
         except Exception as e:
             check("a TLS client that does not trust the router's CA is refused", True, type(e).__name__)
 
+    with open(role("observer")) as f:
+        mtls = (json.load(f)["transport"].get("link", {}).get("tls", {}) or {}).get("connect_certificate")
+    if mtls:
+        # Mutual TLS: the right password without a client certificate is refused at the handshake.
+        with open(role("observer")) as f:
+            c = json.load(f)
+        for k in ("enable_mtls", "connect_certificate", "connect_private_key"):
+            c["transport"]["link"]["tls"].pop(k)
+        conf = zenoh.Config()
+        for k in ("mode", "connect", "scouting", "transport"):
+            conf.insert_json5(k, json.dumps(c[k]))
+        try:
+            zenoh.open(conf).close()
+            check("a client without a client certificate is refused (mTLS)", False, "it connected")
+        except Exception as e:
+            check("a client without a client certificate is refused (mTLS)", True, type(e).__name__)
+
     sessions = {r: zenoh.open(config(role(r))) for r in ["simulator", "agent-0", "agent-1", "agent-2", "operator", "observer"]}
     got = {}
     lock = threading.Lock()
@@ -126,6 +143,27 @@ def main() -> int:
     check("agent 2 gets agent 0's plan from agent 0 only (agent 1 may not serve it)", replies == ["from agent-0"], replies)
     replies = [r.ok.payload.to_bytes().decode() for r in sessions["operator"].get(f"{p}/agent/0/plan?cycle=1", timeout=2.0) if r.ok is not None]
     check("an operator cannot query the barrier", replies == [], replies)
+
+    if mtls:
+        # Agent 0's password with agent 1's certificate: no subject matches, nothing is allowed.
+        with open(role("agent-0")) as f:
+            c = json.load(f)
+        with open(role("agent-1")) as f:
+            other = json.load(f)["transport"]["link"]["tls"]
+        for k in ("connect_certificate", "connect_private_key"):
+            c["transport"]["link"]["tls"][k] = other[k]
+        conf = zenoh.Config()
+        for k in ("mode", "connect", "scouting", "transport"):
+            conf.insert_json5(k, json.dumps(c[k]))
+        mixed = zenoh.open(conf)
+        time.sleep(0.5)
+        mixed.put(f"{p}/agent/0/plan", "agent-0's password, agent-1's certificate")
+        time.sleep(1.0)
+        with lock:
+            sim = [v for _, v in got.get("simulator", [])]
+        check("agent 0's password with agent 1's certificate cannot put agent 0's plan (mTLS)",
+              "agent-0's password, agent-1's certificate" not in sim, sim)
+        mixed.close()
 
     tok = sessions["observer"].liveliness().declare_token(f"{p}/alive/agent/0")
     time.sleep(0.5)

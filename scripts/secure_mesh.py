@@ -20,12 +20,18 @@ What the ACL allows (everything else is denied; a denied put is dropped silently
 A client without credentials, or with a wrong password, is refused at the handshake.
 
 Passwords are drawn at random (`secrets`); keep the directory private. With `--tls CERT KEY CA`
-the router listens on TLS as well (give `tls/...` endpoints) and clients check its certificate.
+the router listens encrypted (give `quic/...` endpoints; `tls/...` works too, but zenoh 1.10.2's
+TLS-over-TCP link drops messages under load, README) and clients check its certificate. With
+`--mtls CA_KEY` as well (the key of that CA), every role also gets its own client certificate,
+common name = the role, signed by the CA (`<role>.pem`, `<role>.key`, with `openssl`); the router
+requires one (mutual TLS) and the ACL's subjects are then the password *and* the certificate: a
+stolen password is useless without the role's key, and a role's key without its password.
 """
 import argparse
 import json
 import os
 import secrets
+import subprocess
 
 
 def parse_ids(text: str) -> list:
@@ -43,7 +49,24 @@ def rule(rid: str, messages: list, keys: list, flows=("ingress",)) -> dict:
     return {"id": rid, "messages": messages, "flows": list(flows), "permission": "allow", "key_exprs": keys}
 
 
-def acl(fleet: str, ids: list) -> dict:
+def client_certificate(out: str, role: str, ca: str, ca_key: str) -> tuple:
+    """A key and a certificate with common name `role`, signed by the CA, in `out`."""
+    key, csr, cert, ext = (os.path.join(out, f"{role}.{x}") for x in ("key", "csr", "pem", "ext"))
+    run = lambda *a: subprocess.run(a, check=True, capture_output=True)  # noqa: E731
+    run("openssl", "req", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out", csr, "-subj", f"/CN={role}")
+    # An X.509 v3 end-entity certificate for client authentication (rustls refuses v1).
+    with open(ext, "w") as f:
+        f.write("basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
+                "extendedKeyUsage=clientAuth\n")
+    run("openssl", "x509", "-req", "-in", csr, "-CA", ca, "-CAkey", ca_key, "-CAcreateserial",
+        "-out", cert, "-days", "365", "-extfile", ext)
+    os.remove(csr)
+    os.remove(ext)
+    os.chmod(key, 0o600)
+    return cert, key
+
+
+def acl(fleet: str, ids: list, mtls: bool = False) -> dict:
     p = f"dmpc/{fleet}"
     rules = [
         # The router delivers whatever it accepted to whoever subscribed.
@@ -61,7 +84,13 @@ def acl(fleet: str, ids: list) -> dict:
         rule("observer-token", ["liveliness_token"], [f"{p}/alive/observer/*"]),
         rule("agent-get", ["query"], [f"{p}/agent/*/plan"]),
     ]
-    subjects = [{"id": r, "usernames": [r]} for r in ["simulator", "operator", "observer"]]
+    def subject(r):
+        s = {"id": r, "usernames": [r]}
+        if mtls:
+            s["cert_common_names"] = [r]
+        return s
+
+    subjects = [subject(r) for r in ["simulator", "operator", "observer"]]
     policies = [
         {"rules": ["deliver", "read", "scenario"],
          "subjects": ["simulator", "operator", "observer"] + [f"agent-{i}" for i in ids]},
@@ -74,7 +103,7 @@ def acl(fleet: str, ids: list) -> dict:
         rules.append(rule(f"{a}-put", ["put"], [f"{p}/agent/{i}/cmd", f"{p}/agent/{i}/plan", f"{p}/agent/{i}/event"]))
         rules.append(rule(f"{a}-serve", ["declare_queryable", "reply"], [f"{p}/agent/{i}/plan", f"{p}/agent/{i}/goal"]))
         rules.append(rule(f"{a}-token", ["liveliness_token"], [f"{p}/alive/agent/{i}"]))
-        subjects.append({"id": a, "usernames": [a]})
+        subjects.append(subject(a))
         policies.append({"rules": [f"{a}-put", f"{a}-serve", f"{a}-token", "agent-get"], "subjects": [a]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
@@ -88,8 +117,12 @@ def main() -> int:
     ap.add_argument("--connect", action="append", default=[], help="the router as clients reach it")
     ap.add_argument("--tls", nargs=3, metavar=("CERT", "KEY", "CA"),
                     help="router certificate and key, and the CA clients check it against")
+    ap.add_argument("--mtls", metavar="CA_KEY",
+                    help="with --tls: the CA's key; every role gets a client certificate and needs it")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.mtls and not args.tls:
+        ap.error("--mtls needs --tls (the CA that signs the client certificates)")
     ids = parse_ids(args.ids)
     users = ["simulator", "operator", "observer"] + [f"agent-{i}" for i in ids]
     passwords = {u: secrets.token_urlsafe(18) for u in users}
@@ -103,13 +136,15 @@ def main() -> int:
         "listen": {"endpoints": args.listen or ["tcp/0.0.0.0:7447"]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary}}},
-        "access_control": acl(args.fleet, ids),
+        "access_control": acl(args.fleet, ids, mtls=bool(args.mtls)),
     }
     client_tls = {}
     if args.tls:
         cert, key, ca = (os.path.abspath(x) for x in args.tls)
         router["transport"]["link"] = {"tls": {"listen_certificate": cert, "listen_private_key": key}}
         client_tls = {"link": {"tls": {"root_ca_certificate": ca}}}
+        if args.mtls:
+            router["transport"]["link"]["tls"].update({"enable_mtls": True, "root_ca_certificate": ca})
     with open(os.path.join(args.out, "router.json5"), "w") as f:
         json.dump(router, f, indent=2)
     for u in users:
@@ -117,8 +152,14 @@ def main() -> int:
             "mode": "client",
             "connect": {"endpoints": args.connect or ["tcp/127.0.0.1:7447"]},
             "scouting": {"multicast": {"enabled": False}},
-            "transport": {"auth": {"usrpwd": {"user": u, "password": passwords[u]}}, **client_tls},
+            "transport": {"auth": {"usrpwd": {"user": u, "password": passwords[u]}},
+                          **json.loads(json.dumps(client_tls))},
         }
+        if args.mtls:
+            cert, key = client_certificate(os.path.abspath(args.out), u, os.path.abspath(args.tls[2]),
+                                           os.path.abspath(args.mtls))
+            client["transport"]["link"]["tls"].update(
+                {"enable_mtls": True, "connect_certificate": cert, "connect_private_key": key})
         path = os.path.join(args.out, f"{u}.json5")
         with open(path, "w") as f:
             json.dump(client, f, indent=2)

@@ -197,6 +197,14 @@ impl Drop for ChildGuard {
 
 /// Starts a real `zenohd` (`$ZENOHD`, else `zenohd` on the PATH) with `args` and waits until it
 /// listens on 127.0.0.1:`port`; killed when the guard drops (a failing test must not leave it).
+/// Whether some socket on this machine is bound to UDP `port` (`/proc/net/udp{,6}`).
+fn udp_port_bound(port: u16) -> bool {
+    let hex = format!(":{port:04X} ");
+    ["/proc/net/udp", "/proc/net/udp6"].iter().any(|f| {
+        std::fs::read_to_string(f).is_ok_and(|t| t.lines().skip(1).any(|l| l.contains(&hex)))
+    })
+}
+
 pub fn start_zenohd(args: &[&std::ffi::OsStr], port: u16) -> ChildGuard {
     let zenohd = std::env::var("ZENOHD").unwrap_or_else(|_| "zenohd".into());
     let child = Command::new(&zenohd)
@@ -209,7 +217,8 @@ pub fn start_zenohd(args: &[&std::ffi::OsStr], port: u16) -> ChildGuard {
         });
     let guard = ChildGuard(child);
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+    // A TCP or TLS listener accepts a connection; a QUIC one (UDP) shows as a bound UDP port.
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() && !udp_port_bound(port) {
         assert!(
             std::time::Instant::now() < deadline,
             "zenohd did not listen on port {port}"

@@ -12,8 +12,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-/// Writes the mesh's configuration for `fleet` (robots 0..=3) into a fresh directory.
-fn secure_mesh(name: &str, fleet: &str, endpoint: &str, tls: Option<&Path>) -> PathBuf {
+/// Writes the mesh's configuration for `fleet` (robots 0..=3) into a fresh directory: encrypted
+/// with the certificates in `tls`, and with a client certificate per role if `mtls`.
+fn secure_mesh(name: &str, fleet: &str, endpoint: &str, tls: Option<&Path>, mtls: bool) -> PathBuf {
     let dir = tmp(name);
     let _ = std::fs::remove_dir_all(&dir);
     let mut cmd = Command::new("python3");
@@ -35,6 +36,9 @@ fn secure_mesh(name: &str, fleet: &str, endpoint: &str, tls: Option<&Path>) -> P
             .arg(certs.join("router.pem"))
             .arg(certs.join("router.key"))
             .arg(certs.join("ca.pem"));
+        if mtls {
+            cmd.arg("--mtls").arg(certs.join("ca.key"));
+        }
     }
     run_ok(&mut cmd);
     dir
@@ -106,8 +110,9 @@ fn router(dir: &Path, port: u16) -> ChildGuard {
     start_zenohd(&["-c".as_ref(), config.as_os_str()], port)
 }
 
-/// The outside checks (refused clients, forged puts, the barrier, liveliness) all pass.
-fn check_from_outside(dir: &Path, fleet: &str) {
+/// The outside checks (refused clients, forged puts, the barrier, liveliness) all pass; returns
+/// their report.
+fn check_from_outside(dir: &Path, fleet: &str) -> String {
     let out = Command::new("python3")
         .arg(repo().join("scripts/check_secure_mesh.py"))
         .arg(dir)
@@ -124,6 +129,7 @@ fn check_from_outside(dir: &Path, fleet: &str) {
         text.lines().count() >= 12,
         "fewer checks than expected:\n{text}"
     );
+    text.into_owned()
 }
 
 /// intersection4 through the secured router: simulator, four agents and the logger, each with its
@@ -179,7 +185,7 @@ fn fleet_through(dir: &Path, fleet: &str, exact: bool) {
 fn only_the_right_identities_drive_plan_and_route_over_tcp() {
     let port = free_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let dir = secure_mesh("secure-tcp", "it-secure", &endpoint, None);
+    let dir = secure_mesh("secure-tcp", "it-secure", &endpoint, None, false);
     let _router = router(&dir, port);
     check_from_outside(&dir, "it-secure");
     fleet_through(&dir, "it-secure", true);
@@ -194,11 +200,50 @@ fn the_same_identities_work_over_tls() {
     let certs = certificates("secure-certs");
     let port = free_port().unwrap();
     let endpoint = format!("tls/localhost:{port}");
-    let dir = secure_mesh("secure-tls", "it-secure-tls", &endpoint, Some(&certs));
+    let dir = secure_mesh(
+        "secure-tls",
+        "it-secure-tls",
+        &endpoint,
+        Some(&certs),
+        false,
+    );
     let _router = router(&dir, port);
     check_from_outside(&dir, "it-secure-tls");
     // Not `exact`: through the router over TLS, lockstep runs here saw 2 and 7 barrier timeouts
     // (zenohd: "Didn't receive final reply for query"), so they are not the reference's run; one
     // of two did not get every robot home within max_time. An open finding, not a pass.
-    fleet_through(&dir, "it-secure-tls", false);
+    fleet_through(
+        &dir,
+        "it-secure-tls",
+        std::env::var_os("TLS_EXACT").is_some(),
+    );
+}
+
+/// The same identities over QUIC (TLS 1.3 inside, the same certificates and config section),
+/// with mutual TLS: every role also holds a client certificate (common name = the role), and the
+/// ACL's subjects are password *and* certificate. Exact, where TLS over TCP is not (see above):
+/// the outside checks, two more for mTLS (no client certificate: refused; agent 0's password with
+/// agent 1's certificate: cannot put agent 0's plan), and a run equal to the reference.
+#[test]
+fn the_same_identities_work_over_quic_with_client_certificates() {
+    let certs = certificates("secure-certs-quic");
+    let port = free_port().unwrap();
+    let endpoint = format!("quic/localhost:{port}");
+    let dir = secure_mesh(
+        "secure-quic",
+        "it-secure-quic",
+        &endpoint,
+        Some(&certs),
+        true,
+    );
+    assert!(dir.join("agent-0.pem").exists() && dir.join("agent-0.key").exists());
+    let _router = router(&dir, port);
+    let text = check_from_outside(&dir, "it-secure-quic");
+    for check in [
+        "a client without a client certificate is refused (mTLS)",
+        "agent 0's password with agent 1's certificate cannot put agent 0's plan (mTLS)",
+    ] {
+        assert!(text.contains(&format!("ok   {check}")), "{check}:\n{text}");
+    }
+    fleet_through(&dir, "it-secure-quic", true);
 }

@@ -126,9 +126,43 @@ impl Barrier {
     }
 }
 
-/// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` on
-/// timeout or when no such agent answers.
+/// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` when
+/// none came within `timeout`.
+///
+/// A get that ends *early* without the plan is asked again until the deadline (after 1 ms,
+/// doubling to at most 20 ms between tries): zenoh ends a query with an empty final reply at once
+/// when its route has no queryable yet, and it does so in cases where the queryable does exist —
+/// through zenohd over TLS (barrier timeouts in lockstep, README "With identities"), and right
+/// after a reconnection (eclipse-zenoh/zenoh#2767: "Query immediately returns zero replies after
+/// queryable reconnect", 1.10.0). An asked agent that is really gone costs the whole `timeout`,
+/// which is what the timeout is for; the callers shorten it for agents already found silent.
 pub async fn get_plan(
+    session: &Session,
+    keys: &Keys,
+    id: u32,
+    cycle: u64,
+    timeout: Duration,
+) -> Option<PlanMsg> {
+    let deadline = tokio::time::Instant::now() + timeout;
+    let mut pause = Duration::from_millis(1);
+    loop {
+        let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+        if left.is_zero() {
+            return None;
+        }
+        if let Some(plan) = get_plan_once(session, keys, id, cycle, left).await {
+            return Some(plan);
+        }
+        tokio::time::sleep(
+            pause.min(deadline.saturating_duration_since(tokio::time::Instant::now())),
+        )
+        .await;
+        pause = (pause * 2).min(Duration::from_millis(20));
+    }
+}
+
+/// One get of `agent/{id}/plan?cycle={cycle}`.
+async fn get_plan_once(
     session: &Session,
     keys: &Keys,
     id: u32,
