@@ -78,10 +78,10 @@ fn locate(qp: &QpProblem, i: usize) -> Option<(usize, usize)> {
 }
 
 impl StagedQp {
-    /// The controller's cap on Newton steps: the controllers' QPs that finish take 8–31
-    /// (`fleet/tests/riccati.rs`, 2344 QPs); the few that do not (about 0.4 %, QPs whose
-    /// feasible set is a sliver and whose multipliers grow without bound) go to Clarabel, and
-    /// should not cost 100 steps first.
+    /// The controller's cap on Newton steps: of the controllers' QPs (`fleet/tests/riccati.rs`,
+    /// 2344 QPs) the median takes 11, 2 take more than 50 (at most 62), and about 0.4 % do not
+    /// finish (QPs whose feasible set is a sliver and whose multipliers grow without bound); those
+    /// go to Clarabel, and should not cost 100 steps first.
     pub const ITERATION_CAP: u32 = 50;
 
     /// Reads `qp` as stages, or `None` if it is not of that shape (a variable outside `x`, `u`
@@ -276,10 +276,31 @@ struct Residuals {
 impl Residuals {
     /// Within `eps` (relative to the data and the objective) on all three.
     fn within(&self, eps: f64, qp: &StagedQp) -> bool {
-        self.primal <= eps * (1.0 + qp.norm_b)
-            && self.dual <= eps * (1.0 + qp.norm_q)
-            && self.gap <= eps * (1.0 + self.objective.abs())
+        self.score(qp) <= eps
     }
+
+    /// The largest of the three, each relative to its scale.
+    fn score(&self, qp: &StagedQp) -> f64 {
+        (self.primal / (1.0 + qp.norm_b))
+            .max(self.dual / (1.0 + qp.norm_q))
+            .max(self.gap / (1.0 + self.objective.abs()))
+    }
+}
+
+/// The Cholesky factor `[[l11, 0], [l21, l22]]` of a symmetric 2 × 2 matrix, if it is positive
+/// definite to working precision.
+fn cholesky2(m: &Matrix2<f64>) -> Option<(f64, f64, f64)> {
+    let a = m[(0, 0)];
+    if !(a > 0.0) || !a.is_finite() {
+        return None;
+    }
+    let l11 = a.sqrt();
+    let l21 = m[(1, 0)] / l11;
+    let d = m[(1, 1)] - l21 * l21;
+    if !(d > 1e-14 * m[(1, 1)].abs()) || !d.is_finite() {
+        return None;
+    }
+    Some((l11, l21, d.sqrt()))
 }
 
 /// What one Riccati factorisation keeps per stage for its solves.
@@ -362,13 +383,29 @@ impl<'a> Ipm<'a> {
                 qux += st.b.transpose() * pa;
                 quu += st.b.transpose() * next_p * st.b;
             }
-            let det = quu[(0, 0)] * quu[(1, 1)] - quu[(0, 1)] * quu[(1, 0)];
-            if !(quu[(0, 0)] > 0.0 && det > 1e-14 * quu[(0, 0)] * quu[(1, 1)]) {
+            // Q_uu = L Lᵀ (Cholesky), Y = L⁻¹ Q_ux; then P = Q_xx − Yᵀ Y and K = −L⁻ᵀ Y. The
+            // Schur complement as a difference of Gram terms keeps P symmetric positive
+            // semidefinite to rounding where `Q_xx − Q_xuQ_uu⁻¹Q_ux` with an explicit inverse lost
+            // it (an indefinite P, then a Q_uu with a negative diagonal, on random LQ problems).
+            // Q_uu is positive definite in exact arithmetic (`R` > 0 plus PSD terms); when rounding
+            // makes its second pivot vanish, the diagonal is shifted by a relative 1e-10 (static
+            // regularisation, as Clarabel's) rather than give up.
+            let Some((l11, l21, l22)) = cholesky2(&quu).or_else(|| {
+                let shift = 1e-10 * (quu[(0, 0)].abs() + quu[(1, 1)].abs());
+                cholesky2(&(quu + Matrix2::identity() * shift))
+            }) else {
                 return false;
-            }
-            let quu_inv = Matrix2::new(quu[(1, 1)], -quu[(0, 1)], -quu[(1, 0)], quu[(0, 0)]) / det;
-            let k = -(quu_inv * qux);
-            let p = qxx + qux.transpose() * k;
+            };
+            let y0 = qux.row(0) / l11;
+            let y1 = (qux.row(1) - y0 * l21) / l22;
+            let p = qxx - y0.transpose() * y0 - y1.transpose() * y1;
+            // K = −L⁻ᵀ Y: back substitution through Lᵀ = [[l11, l21], [0, l22]].
+            let k1 = -(y1 / l22);
+            let k0 = -(y0 + k1 * l21) / l11;
+            let k = Matrix2x3::from_rows(&[k0, k1]);
+            let (i11, i21, i22) = (1.0 / l11, -l21 / (l11 * l22), 1.0 / l22);
+            // Q_uu⁻¹ = L⁻ᵀ L⁻¹ with L⁻¹ = [[i11, 0], [i21, i22]].
+            let quu_inv = Matrix2::new(i11 * i11 + i21 * i21, i21 * i22, i21 * i22, i22 * i22);
             next_p = 0.5 * (p + p.transpose());
             self.factors[t] = Factor {
                 p: next_p,
@@ -539,10 +576,21 @@ impl<'a> Ipm<'a> {
         shift(&mut self.s, 1.0);
         shift(&mut self.lambda, -1.0);
 
+        // The best iterate so far: near the end, with multipliers of 1e10 and more, the Newton
+        // system loses digits and an iterate can be worse than the one before it (measured: the
+        // dual residual went 2e-7 → 1e-4 in the last step before the factorisation failed); a
+        // solve that stops early answers with the best one it saw.
+        let mut best: Option<(Residuals, Vec<Vector5<f64>>)> = None;
         for iter in 0..max_iter {
             let res = self.residuals();
             if res.within(1e-8, qp) {
                 return self.solution(SolverStatus::Solved, iter);
+            }
+            if best
+                .as_ref()
+                .is_none_or(|(b, _): &(Residuals, _)| res.score(qp) < b.score(qp))
+            {
+                best = Some((res, self.y.clone()));
             }
             let gap: f64 = self.s.iter().zip(&self.lambda).map(|(s, l)| s * l).sum();
             let mu = gap / m.max(1) as f64;
@@ -550,7 +598,7 @@ impl<'a> Ipm<'a> {
                 w[i] = self.lambda[i] / self.s[i];
             }
             if !self.factor(&w) {
-                return self.finish_early(res, iter);
+                return self.finish_early(best, iter);
             }
             // Predictor (affine scaling).
             for i in 0..m {
@@ -570,7 +618,7 @@ impl<'a> Ipm<'a> {
             self.direction(&r_c, &mut dy, &mut ds, &mut dl, &mut g, &mut c);
             let alpha = (0.99 * max_step(&self.s, &ds).min(max_step(&self.lambda, &dl))).min(1.0);
             if !alpha.is_finite() || alpha < 1e-10 {
-                return self.finish_early(res, iter + 1);
+                return self.finish_early(best, iter + 1);
             }
             for t in 0..n_st {
                 self.y[t] += alpha * dy[t];
@@ -581,12 +629,26 @@ impl<'a> Ipm<'a> {
             }
         }
         let res = self.residuals();
-        self.finish_early(res, max_iter)
+        if best
+            .as_ref()
+            .is_none_or(|(b, _)| res.score(qp) < b.score(qp))
+        {
+            best = Some((res, self.y.clone()));
+        }
+        self.finish_early(best, max_iter)
     }
 
-    /// Stopped before the full tolerance: `AlmostSolved` within 100 times it (`1e-6`), else
-    /// `MaxIterations` (the controller then asks Clarabel).
-    fn finish_early(self, res: Residuals, iter: u32) -> QpSolution {
+    /// Stopped before the full tolerance: the best iterate, `AlmostSolved` if it is within 100
+    /// times the tolerance (`1e-6`), else `MaxIterations` (the controller then asks Clarabel).
+    fn finish_early(
+        mut self,
+        best: Option<(Residuals, Vec<Vector5<f64>>)>,
+        iter: u32,
+    ) -> QpSolution {
+        let Some((res, y)) = best else {
+            return self.solution(SolverStatus::MaxIterations, iter);
+        };
+        self.y = y;
         let status = if res.within(1e-6, self.qp) {
             SolverStatus::AlmostSolved
         } else {

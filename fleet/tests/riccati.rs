@@ -107,13 +107,15 @@ fn riccati_answers_as_clarabel_on_the_controllers_qps() {
     let mut it = t.iterations.clone();
     it.sort();
     println!(
-        "{} QPs: {} not finished, {} ill-posed; iterations median {} max {}; well-posed: worst \
-         objective (relative) {:.1e}, worst input {:.1e}; worst violation {:.1e}",
+        "{} QPs: {} not finished, {} ill-posed; iterations median {} max {}, over {} in {}; \
+         well-posed: worst objective (relative) {:.1e}, worst input {:.1e}; worst violation {:.1e}",
         t.qps,
         t.not_finished,
         t.ill_posed,
         it[it.len() / 2],
         it[it.len() - 1],
+        StagedQp::ITERATION_CAP,
+        it.iter().filter(|&&i| i > StagedQp::ITERATION_CAP).count(),
         t.worst_objective,
         t.worst_input,
         t.worst_violation
@@ -126,7 +128,7 @@ fn riccati_answers_as_clarabel_on_the_controllers_qps() {
     );
     assert!(t.ill_posed * 50 < t.qps, "{} ill-posed", t.ill_posed);
     // Where the optimum is flat (the heading's weight fades out at the goal) equal objectives
-    // allow inputs a little apart: measured 1.5e-3 (m/s or rad/s) at an objective 3e-8 apart.
+    // allow inputs a little apart: measured 1.5e-3 and 3.1e-3 (m/s or rad/s) at objectives within 3e-7.
     assert!(t.worst_objective <= 1e-6);
     assert!(t.worst_input < 1e-2, "inputs {} apart", t.worst_input);
 }
