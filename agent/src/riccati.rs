@@ -291,13 +291,13 @@ impl Residuals {
 /// definite to working precision.
 fn cholesky2(m: &Matrix2<f64>) -> Option<(f64, f64, f64)> {
     let a = m[(0, 0)];
-    if !(a > 0.0) || !a.is_finite() {
+    if a.is_nan() || a <= 0.0 || !a.is_finite() {
         return None;
     }
     let l11 = a.sqrt();
     let l21 = m[(1, 0)] / l11;
     let d = m[(1, 1)] - l21 * l21;
-    if !(d > 1e-14 * m[(1, 1)].abs()) || !d.is_finite() {
+    if d.is_nan() || d <= 1e-14 * m[(1, 1)].abs() || !d.is_finite() {
         return None;
     }
     Some((l11, l21, d.sqrt()))

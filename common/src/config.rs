@@ -241,7 +241,7 @@ pub struct MpcSettings {
     /// 2 v_max T dt` = 1.18 m head on): from there both robots brake, and at 1.2 m the paper's
     /// four-way intersection met as a braking cluster in the centre, whose way out depended on
     /// 1e-8 differences between solvers (19.5–29.9 s). At 1.6 m (about a second of steering
-    /// before the rows engage) it runs as a roundabout in 19.6 s with either solver; at 2.0 m the
+    /// before the rows engage) it runs as a roundabout in 19.6–19.7 s with either solver; at 2.0 m the
     /// dense random scenes detour too often (tuning seeds 1000–1009, README "How jams are
     /// resolved").
     pub pass_range: f64,
