@@ -129,20 +129,26 @@ impl Barrier {
 /// Fetches `agent/{id}/plan?cycle={cycle}`: the first plan of that cycle or later, or `None` when
 /// none came within `timeout`.
 ///
-/// A get that ends *early* without the plan is asked again until the deadline (after 1 ms,
-/// doubling to at most 20 ms between tries): zenoh ends a query with an empty final reply at once
-/// when its route has no queryable yet, and it does so in cases where the queryable does exist —
-/// through zenohd over TLS (barrier timeouts in lockstep, README "With identities"), and right
-/// after a reconnection (eclipse-zenoh/zenoh#2767: "Query immediately returns zero replies after
-/// queryable reconnect", 1.10.0). An asked agent that is really gone costs the whole `timeout`,
-/// which is what the timeout is for; the callers shorten it for agents already found silent.
+/// With `again`, a get that ends *early* without the plan is asked again until the deadline
+/// (after 1 ms, doubling to at most 20 ms between tries): zenoh ends a query with an empty final
+/// reply at once when its route has no queryable yet, and it does so in cases where the queryable
+/// does exist — through zenohd over TLS (barrier timeouts in lockstep, README "With identities"),
+/// and right after a reconnection (eclipse-zenoh/zenoh#2767: "Query immediately returns zero
+/// replies after queryable reconnect", 1.10.0). An asked agent that really has no queryable then
+/// costs the whole `timeout` once; the callers ask without `again` (one get, an empty answer is
+/// final) for agents already found silent, so that such an agent — alive by its liveliness token,
+/// never answering — does not cost every cycle a wait.
 pub async fn get_plan(
     session: &Session,
     keys: &Keys,
     id: u32,
     cycle: u64,
     timeout: Duration,
+    again: bool,
 ) -> Option<PlanMsg> {
+    if !again {
+        return get_plan_once(session, keys, id, cycle, timeout).await;
+    }
     let deadline = tokio::time::Instant::now() + timeout;
     let mut pause = Duration::from_millis(1);
     loop {
@@ -187,17 +193,18 @@ async fn get_plan_once(
     None
 }
 
-/// Fetches several plans (neighbour, cycle) concurrently; `None` where none came in `timeout`.
+/// Fetches several plans (neighbour, cycle, ask again on an early empty answer) concurrently;
+/// `None` where none came in `timeout`.
 pub async fn get_plans(
     session: &Session,
     keys: &Keys,
-    wanted: &[(u32, u64)],
+    wanted: &[(u32, u64, bool)],
     timeout: Duration,
 ) -> Vec<Option<PlanMsg>> {
     let mut set = tokio::task::JoinSet::new();
-    for (i, &(j, cy)) in wanted.iter().enumerate() {
+    for (i, &(j, cy, again)) in wanted.iter().enumerate() {
         let (s, k) = (session.clone(), keys.clone());
-        set.spawn(async move { (i, get_plan(&s, &k, j, cy, timeout).await) });
+        set.spawn(async move { (i, get_plan(&s, &k, j, cy, timeout, again).await) });
     }
     let mut out = vec![None; wanted.len()];
     while let Some(Ok((i, p))) = set.join_next().await {

@@ -428,7 +428,8 @@ impl AgentNode {
         } else {
             self.opts.barrier_timeout
         };
-        match barrier::get_plan(&self.session, &self.keys, p, k, timeout).await {
+        let again = self.silent_predecessor.is_none();
+        match barrier::get_plan(&self.session, &self.keys, p, k, timeout, again).await {
             Some(plan) => {
                 self.silent_predecessor = None;
                 self.admit(plan)
@@ -518,7 +519,11 @@ impl AgentNode {
             self.opts.barrier_timeout
         };
         let timeout = self.fetch_timeout(&missing, full);
-        let fetched = barrier::get_plans(&self.session, &self.keys, &missing, timeout).await;
+        let asks: Vec<(u32, u64, bool)> = missing
+            .iter()
+            .map(|&(j, cy)| (j, cy, !self.silent.contains_key(&j)))
+            .collect();
+        let fetched = barrier::get_plans(&self.session, &self.keys, &asks, timeout).await;
         let mut timed_out = false;
         for (p, &(j, cy)) in fetched.into_iter().zip(&missing) {
             match p {
