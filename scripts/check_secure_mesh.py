@@ -28,6 +28,11 @@ def without_credentials(path: str, user=None, password=None) -> zenoh.Config:
         del c["transport"]["auth"]
     else:
         c["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
+    return config_of(c)
+
+
+def config_of(c: dict) -> zenoh.Config:
+    """A client config from a role config's JSON, as edited by a check."""
     conf = zenoh.Config()
     for k in ("mode", "connect", "scouting", "transport"):
         conf.insert_json5(k, json.dumps(c[k]))
@@ -65,9 +70,7 @@ def main() -> int:
         with open(role("observer")) as f:
             c = json.load(f)
         del c["transport"]["link"]
-        conf = zenoh.Config()
-        for k in ("mode", "connect", "scouting", "transport"):
-            conf.insert_json5(k, json.dumps(c[k]))
+        conf = config_of(c)
         try:
             zenoh.open(conf).close()
             check("a TLS client that does not trust the router's CA is refused", False, "it connected")
@@ -82,9 +85,7 @@ def main() -> int:
             c = json.load(f)
         for k in ("enable_mtls", "connect_certificate", "connect_private_key"):
             c["transport"]["link"]["tls"].pop(k)
-        conf = zenoh.Config()
-        for k in ("mode", "connect", "scouting", "transport"):
-            conf.insert_json5(k, json.dumps(c[k]))
+        conf = config_of(c)
         try:
             zenoh.open(conf).close()
             check("a client without a client certificate is refused (mTLS)", False, "it connected")
@@ -152,9 +153,7 @@ def main() -> int:
             other = json.load(f)["transport"]["link"]["tls"]
         for k in ("connect_certificate", "connect_private_key"):
             c["transport"]["link"]["tls"][k] = other[k]
-        conf = zenoh.Config()
-        for k in ("mode", "connect", "scouting", "transport"):
-            conf.insert_json5(k, json.dumps(c[k]))
+        conf = config_of(c)
         mixed = zenoh.open(conf)
         time.sleep(0.5)
         mixed.put(f"{p}/agent/0/plan", "agent-0's password, agent-1's certificate")

@@ -677,21 +677,13 @@ impl<'a> Ipm<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::qp::{QpBuilder, VarLayout};
+    use crate::qp::QpBuilder;
 
     /// A 3-step double integrator in the local QP's layout (x = 3 states, u = 2 inputs), with a
     /// terminal slack and a few stage rows: Riccati and Clarabel agree.
     fn toy(t_len: usize, cap: f64) -> QpProblem {
         let n_x = 3 * (t_len + 1);
-        let n_u = 2 * t_len;
-        let layout = VarLayout {
-            x: 0..n_x,
-            u: n_x..n_x + n_u,
-            s_terminal: n_x + n_u,
-            s_collision: 0..0,
-            aux: 0..0,
-            n: n_x + n_u + 1,
-        };
+        let layout = crate::formulation::layout(t_len, 0, common::CollisionMode::Hyperplane);
         let (x, u) = (
             |t: usize, k: usize| 3 * t + k,
             |t: usize, k: usize| n_x + 2 * t + k,
@@ -776,15 +768,7 @@ mod tests {
             ((state >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         };
         let n_x = 3 * (t_len + 1);
-        let n_u = 2 * t_len;
-        let layout = VarLayout {
-            x: 0..n_x,
-            u: n_x..n_x + n_u,
-            s_terminal: n_x + n_u,
-            s_collision: 0..0,
-            aux: 0..0,
-            n: n_x + n_u + 1,
-        };
+        let layout = crate::formulation::layout(t_len, 0, common::CollisionMode::Hyperplane);
         let x = |t: usize, k: usize| 3 * t + k;
         let u = |t: usize, k: usize| n_x + 2 * t + k;
         let mut b = QpBuilder::new(layout.clone());
