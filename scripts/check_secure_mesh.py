@@ -52,45 +52,37 @@ def main() -> int:
         results.append(ok)
         print(f"{'ok  ' if ok else 'FAIL'} {name}{': ' + str(detail) if detail else ''}")
 
+    def refused(name, conf):
+        """Checks that a client with `conf` cannot open a session through the router."""
+        try:
+            zenoh.open(conf).close()
+            check(name, False, "it connected")
+        except Exception as e:  # zenoh raises ZError when no router accepts it
+            check(name, True, type(e).__name__)
+
     for label, conf in [("no credentials", without_credentials(role("observer"))),
                         ("wrong password", without_credentials(role("observer"), "observer", "guess")),
                         ("unknown user", without_credentials(role("observer"), "mallory", "x"))]:
-        try:
-            s = zenoh.open(conf)
-            s.close()
-            check(f"a client with {label} is refused", False, "it connected")
-        except Exception as e:  # zenoh raises ZError when no router accepts it
-            check(f"a client with {label} is refused", True, type(e).__name__)
+        refused(f"a client with {label} is refused", conf)
 
-    with open(role("observer")) as f:
-        tls = json.load(f)["transport"].get("link", {}).get("tls")
+    def observer_json():
+        with open(role("observer")) as f:
+            return json.load(f)
+
+    tls = observer_json()["transport"].get("link", {}).get("tls") or {}
     if tls:
         # Right credentials, but a client that does not trust the router's CA: the TLS handshake
         # fails before any password is sent.
-        with open(role("observer")) as f:
-            c = json.load(f)
+        c = observer_json()
         del c["transport"]["link"]
-        conf = config_of(c)
-        try:
-            zenoh.open(conf).close()
-            check("a TLS client that does not trust the router's CA is refused", False, "it connected")
-        except Exception as e:
-            check("a TLS client that does not trust the router's CA is refused", True, type(e).__name__)
-
-    with open(role("observer")) as f:
-        mtls = (json.load(f)["transport"].get("link", {}).get("tls", {}) or {}).get("connect_certificate")
+        refused("a TLS client that does not trust the router's CA is refused", config_of(c))
+    mtls = tls.get("connect_certificate")
     if mtls:
         # Mutual TLS: the right password without a client certificate is refused at the handshake.
-        with open(role("observer")) as f:
-            c = json.load(f)
+        c = observer_json()
         for k in ("enable_mtls", "connect_certificate", "connect_private_key"):
             c["transport"]["link"]["tls"].pop(k)
-        conf = config_of(c)
-        try:
-            zenoh.open(conf).close()
-            check("a client without a client certificate is refused (mTLS)", False, "it connected")
-        except Exception as e:
-            check("a client without a client certificate is refused (mTLS)", True, type(e).__name__)
+        refused("a client without a client certificate is refused (mTLS)", config_of(c))
 
     sessions = {r: zenoh.open(config(role(r))) for r in ["simulator", "agent-0", "agent-1", "agent-2", "operator", "observer"]}
     got = {}

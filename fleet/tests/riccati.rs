@@ -25,6 +25,9 @@ struct Tally {
     worst_input: f64,
     worst_violation: f64,
     iterations: Vec<u32>,
+    /// Cycles in which the controllers themselves handed the QP to Clarabel, of all cycles.
+    declined: u64,
+    cycles: u64,
 }
 
 fn relative(a: f64, b: f64) -> f64 {
@@ -97,6 +100,10 @@ fn compare(scenario: &common::scenario::Scenario, ticks: usize, t: &mut Tally) {
             }
         }
     }
+    for c in &r.controllers {
+        t.declined += c.riccati_declined();
+        t.cycles += c.cycle();
+    }
 }
 
 #[test]
@@ -127,6 +134,12 @@ fn riccati_answers_as_clarabel_on_the_controllers_qps() {
         t.not_finished
     );
     assert!(t.ill_posed * 50 < t.qps, "{} ill-posed", t.ill_posed);
+    // What the controllers did with the same QPs: Riccati's answer refused, Clarabel asked.
+    println!(
+        "controllers: {} of {} cycles handed to Clarabel",
+        t.declined, t.cycles
+    );
+    assert!(t.cycles > 2000 && t.declined * 100 < t.cycles);
     // Where the optimum is flat (the heading's weight fades out at the goal) equal objectives
     // allow inputs a little apart: measured 1.5e-3 and 3.1e-3 (m/s or rad/s) at objectives within 3e-7.
     assert!(t.worst_objective <= 1e-6);

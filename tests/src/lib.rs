@@ -52,6 +52,28 @@ pub fn read_summary(path: &Path) -> common::messages::Summary {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
+/// Waits (at most `within`) for a run to exit 0, reads its summary, prints its table, and checks
+/// what every fault test must leave true: `arrived` robots home and no pair closer than d_safe.
+pub fn ended_safely(
+    run: &mut ChildGuard,
+    summary: &Path,
+    within: std::time::Duration,
+    arrived: usize,
+) -> common::messages::Summary {
+    let status = run.wait_for(within).expect("the run did not end");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(summary);
+    eprintln!("{}", sum.table());
+    assert_eq!(
+        (sum.arrived, sum.collisions),
+        (arrived, 0),
+        "{}",
+        sum.table()
+    );
+    assert!(sum.min_distance >= 0.2, "{}", sum.table());
+    sum
+}
+
 /// A recording read back by the real Python rerun-sdk (`scripts/read_rrd.py`), as its JSON.
 pub fn read_rrd(path: &Path) -> serde_json::Value {
     let out = Command::new("python3")

@@ -239,18 +239,10 @@ fn a_partitioned_agent_stops_its_robot_and_rejoins_when_the_link_heals() {
     lan.link(3, false);
     std::thread::sleep(Duration::from_secs(3));
     lan.link(3, true);
-    let status = f
-        .sim
-        .wait_for(Duration::from_secs(120))
-        .expect("the run ended after the link came back");
-    assert!(status.success());
-    let sum = read_summary(&summary);
-    eprintln!("{}", sum.table());
-    assert_eq!((sum.arrived, sum.collisions), (2, 0), "{}", sum.table());
+    let sum = fleet_tests::ended_safely(&mut f.sim, &summary, Duration::from_secs(120), 2);
     // Held while cut off. Measured: 12 held ticks and 126 stretched ticks (+2.0 s) — the
     // router's queue towards the dead link holds up the others' traffic too (zenoh's `Block`
     // congestion control; docs/design.md, "Delivery"), so the clock stretched rather than tick
     // 30 times without agent 1.
     assert!(sum.watchdog_holds >= 5, "{}", sum.table());
-    assert!(sum.min_distance >= 0.2, "{}", sum.table());
 }

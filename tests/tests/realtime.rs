@@ -550,14 +550,7 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
     std::thread::sleep(Duration::from_secs(3));
     // SAFETY: as above.
     unsafe { libc::kill(pid, libc::SIGCONT) };
-    let status = run
-        .wait_for(Duration::from_secs(90))
-        .expect("the run did not end after the agent thawed");
-    assert_eq!(status.code(), Some(0));
-    let sum = read_summary(&summary);
-    eprintln!("{}", sum.table());
-    assert_eq!((sum.arrived, sum.collisions), (4, 0), "{}", sum.table());
-    assert!(sum.min_distance >= 0.2, "{}", sum.table());
+    let sum = fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(90), 4);
     // Held while frozen. Measured: 12–13 held ticks and ~2.0 s of stretch over the 3 s — the
     // other agents' `Block` puts wait on the frozen agent's full link (docs/design.md,
     // "Delivery"), so the clock ran slower instead of ticking 30 times without it.
@@ -635,12 +628,5 @@ fn a_router_killed_and_restarted_costs_time_not_safety() {
     drop(router);
     std::thread::sleep(Duration::from_secs(2));
     let _router = fleet_tests::start_zenohd(&args, port);
-    let status = run
-        .wait_for(Duration::from_secs(120))
-        .expect("the run did not end after the router came back");
-    assert_eq!(status.code(), Some(0));
-    let sum = read_summary(&summary);
-    eprintln!("{}", sum.table());
-    assert_eq!((sum.arrived, sum.collisions), (2, 0), "{}", sum.table());
-    assert!(sum.min_distance >= 0.2, "{}", sum.table());
+    fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(120), 2);
 }

@@ -191,27 +191,26 @@ fn only_the_right_identities_drive_plan_and_route_over_tcp() {
     fleet_through(&dir, "it-secure", true);
 }
 
-/// Ignored in the test command: over TLS through zenohd, gets to a queryable are sometimes
-/// answered empty (plain TLS without auth or ACL too; see the README), which fails the barrier
-/// check here about one run in three and makes lockstep fleets drift. Run it with `--ignored`.
-#[test]
-#[ignore = "TLS through zenohd loses query replies (open finding, README)"]
-fn the_same_identities_work_over_tls() {
-    let certs = certificates("secure-certs");
+/// A fresh CA and router certificate, the mesh's configuration for endpoints `scheme/localhost`
+/// (`tls` or `quic`) with a client certificate per role if `mtls`, and a zenohd running it.
+fn encrypted_mesh(name: &str, fleet: &str, scheme: &str, mtls: bool) -> (PathBuf, ChildGuard) {
+    let certs = certificates(&format!("{name}-certs"));
     let port = free_port().unwrap();
-    let endpoint = format!("tls/localhost:{port}");
-    let dir = secure_mesh(
-        "secure-tls",
-        "it-secure-tls",
-        &endpoint,
-        Some(&certs),
-        false,
-    );
-    let _router = router(&dir, port);
+    let endpoint = format!("{scheme}/localhost:{port}");
+    let dir = secure_mesh(name, fleet, &endpoint, Some(&certs), mtls);
+    let router = router(&dir, port);
+    (dir, router)
+}
+
+/// Ignored in the test command: zenoh 1.10.2's TLS-over-TCP link drops under load (a read/write
+/// race on one rustls stream: "TX task failed: handshake not complete", README), so lockstep runs
+/// lose messages and replies and leave the reference. Run it with `--ignored`; `TLS_EXACT=1`
+/// also asserts equality with the reference (4 of 5 runs here failed it).
+#[test]
+#[ignore = "zenoh's TLS link drops under load (open finding, README)"]
+fn the_same_identities_work_over_tls() {
+    let (dir, _router) = encrypted_mesh("secure-tls", "it-secure-tls", "tls", false);
     check_from_outside(&dir, "it-secure-tls");
-    // Not `exact`: through the router over TLS, lockstep runs here saw 2 and 7 barrier timeouts
-    // (zenohd: "Didn't receive final reply for query"), so they are not the reference's run; one
-    // of two did not get every robot home within max_time. An open finding, not a pass.
     fleet_through(
         &dir,
         "it-secure-tls",
@@ -226,18 +225,8 @@ fn the_same_identities_work_over_tls() {
 /// agent 1's certificate: cannot put agent 0's plan), and a run equal to the reference.
 #[test]
 fn the_same_identities_work_over_quic_with_client_certificates() {
-    let certs = certificates("secure-certs-quic");
-    let port = free_port().unwrap();
-    let endpoint = format!("quic/localhost:{port}");
-    let dir = secure_mesh(
-        "secure-quic",
-        "it-secure-quic",
-        &endpoint,
-        Some(&certs),
-        true,
-    );
+    let (dir, _router) = encrypted_mesh("secure-quic", "it-secure-quic", "quic", true);
     assert!(dir.join("agent-0.pem").exists() && dir.join("agent-0.key").exists());
-    let _router = router(&dir, port);
     let text = check_from_outside(&dir, "it-secure-quic");
     for check in [
         "a client without a client certificate is refused (mTLS)",
