@@ -41,7 +41,7 @@ fn case(n: usize, solver: QpSolver) -> (Controller, [f64; 3], Vec<Neighbour>) {
                 a + std::f64::consts::PI,
             ];
             Neighbour {
-                en_route: false,
+                heading_for: None,
                 id: k as u32 + 1,
                 poses: rollout_midpoint(&start, &[[0.15, 0.0]; 20], 0.1),
             }

@@ -30,9 +30,17 @@ use std::time::Instant;
 pub struct Neighbour {
     pub id: u32,
     pub poses: Vec<Pose>,
-    /// It has a goal it has not reached (its plan says so): a robot parked at its own goal gives
-    /// way to such a neighbour when it is in its way (see `crate::supervisor`).
-    pub en_route: bool,
+    /// The waypoint it is on its way to, when it has one it has not reached (its plan says so):
+    /// a robot parked at its own goal gives way to such a neighbour when it is in its way, off
+    /// the line to that waypoint (see `crate::supervisor`). `None`: parked or idle.
+    pub heading_for: Option<[f64; 2]>,
+}
+
+impl Neighbour {
+    /// Whether it has somewhere to go that it has not reached.
+    pub fn en_route(&self) -> bool {
+        self.heading_for.is_some()
+    }
 }
 
 /// What the controller sees at the start of a cycle.
@@ -497,7 +505,7 @@ impl Controller {
         let travellers: Vec<u32> = obs
             .neighbours
             .iter()
-            .filter(|n| n.en_route && pressing.contains(&n.id))
+            .filter(|n| n.en_route() && pressing.contains(&n.id))
             .map(|n| n.id)
             .collect();
         self.supervisor
@@ -508,6 +516,9 @@ impl Controller {
             v: inputs[0][0],
             omega: inputs[0][1],
         };
+        let en_route = self
+            .supervisor
+            .en_route(&obs.pose, self.settings.goal_tolerance);
         let plan = PlanMsg {
             id: self.id,
             // Cycle k is the plan made at tick k: the key the sequence barrier is queried by.
@@ -526,9 +537,8 @@ impl Controller {
             rejected_inbound: 0,
             missing_plans: 0,
             plans_received: 0,
-            en_route: self
-                .supervisor
-                .en_route(&obs.pose, self.settings.goal_tolerance),
+            en_route,
+            heading_for: en_route.then(|| self.supervisor.current_goal()).flatten(),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -154,8 +154,16 @@ pub fn observe(
     crate::Neighbour {
         id,
         poses: predict(plan, state, tick, horizon, dt),
-        en_route: plan.is_some_and(|p| p.en_route),
+        heading_for: plan.filter(|p| p.en_route).map(heading_for),
     }
+}
+
+/// Where an en-route neighbour is going: its waypoint, or (a plan without one) the end of its plan.
+fn heading_for(plan: &common::PlanMsg) -> [f64; 2] {
+    plan.heading_for.unwrap_or_else(|| {
+        let end = plan.poses.last().copied().unwrap_or_default();
+        [end[0], end[1]]
+    })
 }
 
 /// The neighbours that are *late*: alive (in `order`), their wanted plan (`wanted`: neighbour,
@@ -280,6 +288,7 @@ mod tests {
             missing_plans: 0,
             plans_received: 0,
             en_route: true,
+            heading_for: Some([0.0, 0.0]),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

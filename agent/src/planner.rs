@@ -43,7 +43,8 @@ pub fn standing(neighbours: &[Neighbour]) -> Vec<[f64; 2]> {
         .collect()
 }
 
-fn segment_distance(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> f64 {
+/// The distance from `c` to the segment `a → b`.
+pub fn segment_distance(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> f64 {
     let ab = [b[0] - a[0], b[1] - a[1]];
     let len2 = ab[0] * ab[0] + ab[1] * ab[1];
     let t = if len2 < 1e-12 {
@@ -414,7 +415,7 @@ mod tests {
         Neighbour {
             id,
             poses,
-            en_route: true,
+            heading_for: Some(to),
         }
     }
 

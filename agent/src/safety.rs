@@ -193,7 +193,7 @@ mod tests {
         let nominal_inputs = vec![[0.0, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let other = Neighbour {
-            en_route: false,
+            heading_for: None,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
         };
@@ -214,7 +214,7 @@ mod tests {
         let nominal_inputs = vec![[0.0, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let nbrs = [Neighbour {
-            en_route: false,
+            heading_for: None,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
         }];
@@ -255,7 +255,7 @@ mod properties {
                 .iter()
                 .enumerate()
                 .map(|(i, (s, u))| Neighbour {
-                    en_route: true,
+                    heading_for: Some([0.0, 0.0]),
                     id: i as u32 + 1,
                     poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
                 })

@@ -26,7 +26,13 @@ use std::collections::VecDeque;
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Detour {
     point: [f64; 2],
+    started: u64,
     until_tick: u64,
+    /// A parked robot giving way: the robot it makes room for. Such a detour lasts until that
+    /// robot's way no longer passes the goal (or `until_tick`), not until the point is reached —
+    /// back at once, it stood in the same way again (measured: two robots traded places at a
+    /// goal three times, 15 s, tuning seed 1000).
+    giving_way_to: Option<u32>,
 }
 
 /// Route, progress and jam resolution for one robot.
@@ -189,7 +195,15 @@ impl Supervisor {
     ) -> [f64; 2] {
         let (tick, pose) = (obs.tick, &obs.pose);
         if let Some(d) = self.detour {
-            if tick >= d.until_tick || dist(pose, &d.point) < 0.1 {
+            let over = match d.giving_way_to {
+                None => dist(pose, &d.point) < 0.1,
+                Some(id) => {
+                    let settled = dist(pose, &d.point) < 0.1
+                        || tick >= d.started + (s.detour_ticks / 2) as u64;
+                    settled && way_is_clear_of(goal, id, obs.neighbours, s)
+                }
+            };
+            if tick >= d.until_tick || over {
                 self.detour = None;
                 self.progress.clear();
             } else {
@@ -198,9 +212,14 @@ impl Supervisor {
         }
         let window = self.window(s);
         let d_goal = dist(pose, &goal);
-        if let Some(point) = self.give_way_point(obs, d_goal, window, arena, radius, s) {
+        if let Some((point, id)) = self.give_way_point(obs, d_goal, window, arena, radius, s) {
             self.pressed_by_traveller = None;
-            return self.start_detour(point, tick, s);
+            let point = self.start_detour(point, tick, s);
+            if let Some(d) = self.detour.as_mut() {
+                d.giving_way_to = Some(id);
+                d.until_tick = tick + 2 * s.detour_ticks as u64;
+            }
+            return point;
         }
         let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
@@ -263,15 +282,17 @@ impl Supervisor {
         self.waypoint_around = None;
         self.detour = Some(Detour {
             point,
+            started: tick,
             until_tick: tick + s.detour_ticks as u64,
+            giving_way_to: None,
         });
         self.detours += 1;
         point
     }
 
     /// Parked at its goal in the way of a robot that is going somewhere, for half a window: the
-    /// point to give way to, away from that robot (a parked robot is the one member of a jam
-    /// that has nothing to lose by moving).
+    /// point to give way to ([`off_the_way`] of that robot), and the robot's id (a parked robot
+    /// is the one member of a jam that has nothing to lose by moving).
     fn give_way_point(
         &self,
         obs: &Observation,
@@ -280,23 +301,16 @@ impl Supervisor {
         arena: &Arena,
         radius: f64,
         s: &MpcSettings,
-    ) -> Option<[f64; 2]> {
+    ) -> Option<([f64; 2], u32)> {
         let (id, since) = self.pressed_by_traveller?;
         let parked = self.on_final_waypoint() && d_goal <= 2.0 * s.goal_tolerance;
         if !parked || obs.tick < since + (window / 2) as u64 {
             return None;
         }
-        let from = obs.neighbours.iter().find(|n| n.id == id)?.poses[0];
-        let pose = &obs.pose;
-        let away = (pose[1] - from[1]).atan2(pose[0] - from[0]);
-        Some(clear_point(
-            pose,
-            away,
-            &GIVE_WAY,
-            obs.neighbours,
-            arena,
-            radius,
-            s,
+        let traveller = obs.neighbours.iter().find(|n| n.id == id)?;
+        Some((
+            off_the_way(&obs.pose, traveller, obs.neighbours, arena, radius, s),
+            id,
         ))
     }
 
@@ -363,6 +377,85 @@ fn detour_point(
     clear_point(pose, heading, &DETOUR, neighbours, arena, radius, s)
 }
 
+/// How far beyond `d_min` a parked robot that gives way keeps from the traveller's way.
+const GIVE_WAY_CLEARANCE: f64 = 0.1;
+
+/// Whether the robot `id` (one we gave way to) no longer needs our goal's place: gone from the
+/// neighbourhood, arrived, or its way (the line from it to its waypoint, and its plan) keeps
+/// clear of `goal`.
+fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSettings) -> bool {
+    let Some(n) = neighbours.iter().find(|n| n.id == id) else {
+        return true;
+    };
+    let Some(to) = n.heading_for else {
+        return true;
+    };
+    let room = s.d_min + GIVE_WAY_CLEARANCE;
+    let from = [n.poses[0][0], n.poses[0][1]];
+    planner::segment_distance(from, to, goal) >= room
+        && n.poses.iter().all(|q| dist(q, &goal) >= room)
+}
+
+/// Where a parked robot gives way to `traveller`: sideways off the traveller's way (the line
+/// from it to its waypoint), on the side the robot is already on, as little as clears it by
+/// [`GIVE_WAY_CLEARANCE`] — not straight away from it, which, when the robot stands ahead of the
+/// traveller, is along its way and often onto its goal (measured: the robot that gave way parked
+/// on the traveller's goal and the two traded places for 15 s, tuning seed 1000). Candidates
+/// 0.3–0.6 m away, turned up to 60° backwards or forwards from square to the way, inside the
+/// arena and clear of every neighbour; none such: away from the traveller, as before.
+fn off_the_way(
+    pose: &Pose,
+    traveller: &Neighbour,
+    neighbours: &[Neighbour],
+    arena: &Arena,
+    radius: f64,
+    s: &MpcSettings,
+) -> [f64; 2] {
+    let from = [traveller.poses[0][0], traveller.poses[0][1]];
+    let away = (pose[1] - from[1]).atan2(pose[0] - from[0]);
+    let to = traveller.heading_for.unwrap_or(from);
+    let len = dist(&from, &to);
+    if len > 1e-6 {
+        let e = [(to[0] - from[0]) / len, (to[1] - from[1]) / len];
+        let rel = [pose[0] - from[0], pose[1] - from[1]];
+        // Left of the way (or on it: the traveller keeps right, so it passes us on our left).
+        let left = e[0] * rel[1] - e[1] * rel[0] >= 0.0;
+        // The normal to the way on our side: e turned a quarter left, or right.
+        let square = if left {
+            e[0].atan2(-e[1])
+        } else {
+            (-e[0]).atan2(e[1])
+        };
+        // Angles from square to the way: positive turns backwards (against the traveller's way).
+        let back = if left { 1.0 } else { -1.0 };
+        let lo = [arena.min[0] + radius, arena.min[1] + radius];
+        let hi = [arena.max[0] - radius, arena.max[1] - radius];
+        let room = s.d_min + GIVE_WAY_CLEARANCE;
+        let mut best: Option<([f64; 2], f64)> = None;
+        for (rank, deg) in [0.0, 30.0, -30.0, 60.0, -60.0].iter().enumerate() {
+            let a = square + back * f64::to_radians(*deg);
+            for offset in [0.3, 0.45, 0.6] {
+                let p = [pose[0] + offset * a.cos(), pose[1] + offset * a.sin()];
+                let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
+                let clear_of_others = neighbours
+                    .iter()
+                    .filter(|n| n.id != traveller.id)
+                    .all(|n| dist(&p, &n.poses[0]) >= room);
+                let off_its_way =
+                    planner::segment_distance(from, to, p) >= room && dist(&p, &from) >= room;
+                let cost = offset + 0.15 * rank as f64;
+                if inside && clear_of_others && off_its_way && best.is_none_or(|b| cost < b.1) {
+                    best = Some((p, cost));
+                }
+            }
+        }
+        if let Some((p, _)) = best {
+            return p;
+        }
+    }
+    clear_point(pose, away, &GIVE_WAY, neighbours, arena, radius, s)
+}
+
 /// Stall windows in a row after which a robot that nobody presses against detours anyway.
 const UNPRESSED_STALLS: u32 = 3;
 
@@ -408,4 +501,83 @@ fn clear_point(
         }
     }
     best.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn standing(id: u32, at: [f64; 2]) -> Neighbour {
+        Neighbour {
+            id,
+            poses: vec![[at[0], at[1], 0.0]; 21],
+            heading_for: None,
+        }
+    }
+
+    /// The scene that traded places for 15 s (tuning seed 1000, 8 robots, one per 0.5 m²): a
+    /// robot parked at its goal beside and ahead of a traveller whose goal lies beyond it, by the
+    /// arena's edge. Straight away from the traveller is out of the arena and, turned, along the
+    /// traveller's way; the point chosen must be off that way and off its goal.
+    #[test]
+    fn a_parked_robot_gives_way_off_the_travellers_way() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [0.0, 0.0],
+            max: [2.0, 2.0],
+        };
+        let pose = [1.14, 1.61, 1.6];
+        let goal_of_traveller = [1.70, 1.49];
+        let traveller = Neighbour {
+            id: 6,
+            poses: vec![[1.05, 1.31, 0.2]; 21],
+            heading_for: Some(goal_of_traveller),
+        };
+        let others = [traveller.clone(), standing(4, [0.49, 1.60])];
+        let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
+        let room = s.d_min + GIVE_WAY_CLEARANCE;
+        assert!(
+            planner::segment_distance([1.05, 1.31], goal_of_traveller, p) >= room - 1e-9,
+            "{p:?} is in the traveller's way"
+        );
+        assert!(
+            dist(&p, &others[1].poses[0]) >= room - 1e-9,
+            "{p:?} onto robot 4"
+        );
+        assert!((0.105..=1.895).contains(&p[0]) && (0.105..=1.895).contains(&p[1]));
+        assert!(dist(&pose, &p) <= 0.6 + 1e-9);
+    }
+
+    /// Once the traveller's way keeps clear of the goal, the robot that gave way may go back; not
+    /// before.
+    #[test]
+    fn giving_way_lasts_until_the_travellers_way_is_clear() {
+        let s = MpcSettings::default();
+        let goal = [1.0, 1.0];
+        let mut traveller = Neighbour {
+            id: 3,
+            poses: vec![[0.4, 1.0, 0.0]; 21],
+            heading_for: Some([1.8, 1.1]),
+        };
+        assert!(!way_is_clear_of(
+            goal,
+            3,
+            std::slice::from_ref(&traveller),
+            &s
+        ));
+        traveller.poses = vec![[1.6, 1.1, 0.0]; 21];
+        assert!(way_is_clear_of(
+            goal,
+            3,
+            std::slice::from_ref(&traveller),
+            &s
+        ));
+        traveller.heading_for = None;
+        traveller.poses = vec![[1.4, 1.0, 0.0]; 21];
+        assert!(
+            way_is_clear_of(goal, 3, std::slice::from_ref(&traveller), &s),
+            "arrived"
+        );
+        assert!(way_is_clear_of(goal, 9, &[], &s), "gone");
+    }
 }

@@ -144,12 +144,12 @@ fn accepted_solutions_satisfy_their_constraints() {
         for tick in 0..60 {
             // A neighbour parked on the straight path, and one crossing it.
             let parked = Neighbour {
-                en_route: false,
+                heading_for: None,
                 id: 7,
                 poses: vec![[0.0, 0.02, 0.0]; 21],
             };
             let crossing = Neighbour {
-                en_route: false,
+                heading_for: None,
                 id: 8,
                 poses: rollout_midpoint(
                     &[0.4, -1.0 + 0.022 * tick as f64, 1.57],
@@ -195,7 +195,7 @@ fn accepted_solutions_satisfy_their_constraints() {
 #[test]
 fn paper_constraint_leaves_positions_unrestricted() {
     let parked = Neighbour {
-        en_route: false,
+        heading_for: None,
         id: 1,
         poses: vec![[0.0, 0.0, 0.0]; 21],
     };
@@ -279,12 +279,12 @@ proptest! {
         let s = MpcSettings { collision: mode, ..Default::default() };
         let mut c = controller(pose, [goal.0, goal.1], s.clone());
         let mut nbrs: Vec<Neighbour> = others.iter().enumerate().map(|(i, (p, v, w))| Neighbour {
-            en_route: false,
+            heading_for: None,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { en_route: false, id: 9, poses: vec![pose; 21] });
+            nbrs.push(Neighbour { heading_for: None, id: 9, poses: vec![pose; 21] });
         }
         let mut x = pose;
         for tick in 0..ticks {
@@ -328,12 +328,12 @@ fn broken_inputs_never_give_unsafe_commands() {
     assert!(out.plan.poses.iter().all(|p| *p == seen));
     let bad = [
         Neighbour {
-            en_route: false,
+            heading_for: None,
             id: 1,
             poses: vec![[f64::NAN, 0.0, 0.0]; 21],
         },
         Neighbour {
-            en_route: false,
+            heading_for: None,
             id: 2,
             poses: vec![[0.1, 0.0, 0.0]; 3],
         },

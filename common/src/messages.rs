@@ -85,6 +85,10 @@ pub struct PlanMsg {
     /// The robot has a goal it has not reached yet (parked robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
+    /// The waypoint it is on its way to, while `en_route`: a parked robot in its way gives way
+    /// off the line to it, and not onto it.
+    #[serde(default)]
+    pub heading_for: Option<[f64; 2]>,
     /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
     /// for measuring the barrier hop across processes on one host.
     #[serde(default)]
@@ -469,6 +473,7 @@ mod tests {
             missing_plans: 0,
             plans_received: 0,
             en_route: false,
+            heading_for: None,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

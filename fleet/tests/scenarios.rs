@@ -104,6 +104,20 @@ fn random_ten_resolve() {
     check(s, CollisionMode::Hyperplane);
 }
 
+/// A parked robot that gives way must not give way onto the traveller's goal: in this scene (8
+/// robots, one per 0.5 m², the bench's tuning seed 1000) robots 3 and 6 traded places at 6's goal
+/// three times when giving way meant straight away from the traveller (last arrival 30.1 s with
+/// d_min = 0.3 m, 18.8 s with 0.25 m); off its way, 10.2 s and 9.6 s.
+#[test]
+fn giving_way_does_not_trade_places() {
+    let s = fleet::bench::random(8, 0.5, 1000);
+    let mut r = ReferenceLoop::new(&s);
+    let sum = r.run();
+    println!("{}", sum.table());
+    assert!(sum.success, "{}", sum.table());
+    assert!(sum.makespan_s <= 15.0, "makespan {} s", sum.makespan_s);
+}
+
 /// The reference loop is deterministic: two runs, identical summaries and trajectories (bitwise).
 #[test]
 fn reference_loop_is_deterministic() {

@@ -23,6 +23,7 @@ pub fn admissible(p: &PlanMsg, key_id: Option<u32>, horizon: usize, ids: &[u32],
     p.poses.len() == horizon + 1
         && p.inputs.len() == horizon
         && p.poses.iter().flatten().all(|v| v.is_finite())
+        && p.heading_for.iter().flatten().all(|v| v.is_finite())
         && ids.contains(&p.id)
         && key_id == Some(p.id)
         && p.cycle.saturating_add(2) >= now
@@ -163,6 +164,12 @@ mod tests {
         assert!(!admissible(&p, Some(1), 10, &[0, 1], 10), "wrong horizon");
         assert!(!admissible(&p, Some(1), 20, &[0, 1], 13), "too old");
         assert!(!admissible(&p, Some(1), 20, &[0, 1], 8), "too far ahead");
+        let mut q = p.clone();
+        q.heading_for = Some([f64::INFINITY, 0.0]);
+        assert!(
+            !admissible(&q, Some(1), 20, &[0, 1], 10),
+            "a waypoint at infinity"
+        );
     }
 
     proptest! {
