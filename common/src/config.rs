@@ -206,7 +206,10 @@ pub struct MpcSettings {
     pub reach_fraction: f64,
     /// Penalty on the terminal box's slack: the box guides, it must never make the QP infeasible.
     pub lambda_terminal: f64,
-    /// Separation enforced by the constraint (the scoring threshold `d_safe` is smaller).
+    /// Separation between robot centres that every sent plan keeps from every neighbour's plan
+    /// (the scoring threshold `d_safe` is smaller). Default 0.25 m: two TurtleBot3 footprints
+    /// (0.21 m) plus 4 cm; 0.3 m cost dense scenes half again their makespan, because parked
+    /// robots 0.5 m apart then wall off the gap between them (docs/design.md, "Spacing").
     pub d_min: f64,
     /// Linearisation margin: the QP's rows ask `d_min + d_margin`, so that the exact rollout of its
     /// solution (a few mm off the QP's positions) still keeps `d_min` and passes the safety filter
@@ -280,7 +283,7 @@ impl Default for MpcSettings {
             reach_fraction: 0.9,
             lambda_terminal: 1e3,
             trust_heading: 0.2,
-            d_min: 0.3,
+            d_min: 0.25,
             d_margin: 0.01,
             lambda_s: 1e4,
             s_max: 0.5,

@@ -111,6 +111,7 @@ fn riccati_answers_as_clarabel_on_the_controllers_qps() {
     let mut t = Tally::default();
     compare(&circle(8), 150, &mut t);
     compare(&random(8, 0.5, 11), 150, &mut t);
+    compare(&random(8, 0.5, 12), 150, &mut t);
     let mut it = t.iterations.clone();
     it.sort();
     println!(
