@@ -34,6 +34,9 @@ pub struct Neighbour {
     /// a robot parked at its own goal gives way to such a neighbour when it is in its way, off
     /// the line to that waypoint (see `crate::supervisor`). `None`: parked or idle.
     pub heading_for: Option<[f64; 2]>,
+    /// It stands at its goal and gives way to a robot on its way that presses against it (its
+    /// plan says so: at its goal, not idle), so a way through it is a way (`crate::planner`).
+    pub parked: bool,
 }
 
 impl Neighbour {
@@ -87,6 +90,9 @@ pub struct Controller {
     /// A neighbour standing still within `d_min` of the final goal (the goal cannot be reached
     /// while it stays).
     blocked_by: Option<u32>,
+    /// The point the supervisor steered for this cycle (`None` when idle or braking): published
+    /// as the plan's `heading_for`, the line a parked neighbour gives way off.
+    steering_for: Option<[f64; 2]>,
     keep_last_qp: bool,
     last_qp: Option<(LocalQp, Option<QpSolution>)>,
     /// Clarabel solvers kept across cycles (updated in place when the pattern allows).
@@ -120,6 +126,7 @@ impl Controller {
             fallbacks: 0,
             filtered: 0,
             blocked_by: None,
+            steering_for: None,
             keep_last_qp: false,
             last_qp: None,
             solvers: SolverCache::default(),
@@ -187,6 +194,7 @@ impl Controller {
     /// One control cycle.
     pub fn step(&mut self, obs: &Observation) -> StepOutput {
         let started = Instant::now();
+        self.steering_for = None;
         let t_len = self.settings.horizon;
         if obs.pose.iter().any(|v| !v.is_finite()) {
             return self.brake_on_broken_state(obs, started);
@@ -216,6 +224,7 @@ impl Controller {
         let target =
             self.supervisor
                 .target(obs, goal, &self.arena, self.robot_radius, &self.settings);
+        self.steering_for = Some(target);
         let local = formulation::build(&self.problem(obs, target, &nominal_inputs, &nominal));
         let (solution, accepted) = self.solve(&local.qp);
         let iterations = solution.as_ref().map_or(0, |s| s.iterations);
@@ -538,7 +547,7 @@ impl Controller {
             missing_plans: 0,
             plans_received: 0,
             en_route,
-            heading_for: en_route.then(|| self.supervisor.current_goal()).flatten(),
+            heading_for: self.steering_for.filter(|_| en_route),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

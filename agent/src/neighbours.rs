@@ -155,6 +155,7 @@ pub fn observe(
         id,
         poses: predict(plan, state, tick, horizon, dt),
         heading_for: plan.filter(|p| p.en_route).map(heading_for),
+        parked: plan.is_some_and(|p| !p.en_route && p.status != common::ControlStatus::Idle),
     }
 }
 

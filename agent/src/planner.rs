@@ -34,13 +34,36 @@ pub fn is_standing(n: &Neighbour) -> bool {
         && n.poses.iter().all(|p| dist(&n.poses[0], p) < STILL)
 }
 
-/// Robots that stand still over the whole prediction: the obstacles the planner routes around.
-pub fn standing(neighbours: &[Neighbour]) -> Vec<[f64; 2]> {
-    neighbours
-        .iter()
-        .filter(|n| is_standing(n))
-        .map(|n| [n.poses[0][0], n.poses[0][1]])
-        .collect()
+/// Robots that stand still over the whole prediction: the obstacles the planner routes around,
+/// or through.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Standing {
+    /// Robots that will not move for us (stuck on their way, idle, or without a plan we know).
+    pub fixed: Vec<[f64; 2]>,
+    /// Robots parked at their goals: each gives way to a robot on its way that presses against
+    /// it (`crate::supervisor`), so the planner may lead through one, at a price.
+    pub parked: Vec<[f64; 2]>,
+}
+
+impl Standing {
+    /// Every standing robot.
+    pub fn all(&self) -> Vec<[f64; 2]> {
+        self.fixed.iter().chain(&self.parked).copied().collect()
+    }
+}
+
+/// The standing robots among `neighbours`.
+pub fn standing(neighbours: &[Neighbour]) -> Standing {
+    let mut out = Standing::default();
+    for n in neighbours.iter().filter(|n| is_standing(n)) {
+        let at = [n.poses[0][0], n.poses[0][1]];
+        if n.parked {
+            out.parked.push(at);
+        } else {
+            out.fixed.push(at);
+        }
+    }
+    out
 }
 
 /// The distance from `c` to the segment `a → b`.
@@ -170,13 +193,21 @@ pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: 
     clear([pose[0], pose[1]], point, obstacles, d_min + 0.01)
 }
 
+/// What a way through a parked robot costs, per metre inside its disc, in metres of the way
+/// around: going through costs the traveller half a stall window of waiting and the parked robot
+/// a move and back, a few seconds in all; round a group of parked robots, the way led along an
+/// arena edge for 8 m (tuning seed 1007, 16 robots, one per 0.5 m²).
+const THROUGH_PARKED: f64 = 3.0;
+
 /// The point to steer for: `goal` if the way there is clear of standing robots, else the
-/// farthest point of an A* path around them that is in a straight line from `pose`. `None` when
-/// there is no way at all (the goal itself is enclosed): then the caller steers for the goal.
+/// farthest point of an A* path around them (or through a parked one, see [`THROUGH_PARKED`])
+/// that is in a straight line from `pose`, seen past the parked robots the path goes through:
+/// the robot drives up to such a robot, presses against it and it gives way. `None` when there
+/// is no way at all (the goal itself is enclosed): then the caller steers for the goal.
 pub fn target(
     pose: &Pose,
     goal: [f64; 2],
-    obstacles: &[[f64; 2]],
+    standing: &Standing,
     arena: &Arena,
     robot_radius: f64,
     d_min: f64,
@@ -184,35 +215,52 @@ pub fn target(
     // With room to spare if there is a way like that, else through gaps just wide enough.
     [d_min + CLEARANCE, d_min + 0.01]
         .into_iter()
-        .find_map(|radius| plan(pose, goal, obstacles, arena, robot_radius, radius))
+        .find_map(|radius| plan(pose, goal, standing, arena, robot_radius, radius))
 }
 
 fn plan(
     pose: &Pose,
     goal: [f64; 2],
-    obstacles: &[[f64; 2]],
+    standing: &Standing,
     arena: &Arena,
     robot_radius: f64,
     radius: f64,
 ) -> Option<[f64; 2]> {
     let start = [pose[0], pose[1]];
     // Standing robots on the goal itself are a blocked goal, not something to plan around.
-    let obstacles: Vec<[f64; 2]> = obstacles
-        .iter()
-        .copied()
-        .filter(|o| dist(o, &goal) >= radius)
-        .collect();
-    if clear(start, goal, &obstacles, radius) {
+    let off_goal = |v: &Vec<[f64; 2]>| -> Vec<[f64; 2]> {
+        v.iter()
+            .copied()
+            .filter(|o| dist(o, &goal) >= radius)
+            .collect()
+    };
+    let standing = Standing {
+        fixed: off_goal(&standing.fixed),
+        parked: off_goal(&standing.parked),
+    };
+    if clear(start, goal, &standing.all(), radius) {
         return Some(goal);
     }
-    let grid = Grid::new(start, goal, &obstacles, arena, robot_radius, radius);
+    let grid = Grid::new(start, goal, &standing, arena, robot_radius, radius);
     let (s, g) = (grid.cell_of(start), grid.cell_of(goal));
     let path = grid.shortest_path(s, g)?;
+    // What the robot must see past: every standing robot but the parked ones the path crosses.
+    let in_sight: Vec<[f64; 2]> = grid
+        .fixed
+        .iter()
+        .chain(grid.parked.iter().filter(|o| {
+            !path
+                .iter()
+                .skip(1)
+                .any(|&c| dist(&grid.centre(c), *o) < radius)
+        }))
+        .copied()
+        .collect();
     // The farthest path point in a straight line from the robot.
     let mut best = grid.centre(path[path.len().min(2) - 1]);
     for &c in path.iter().skip(1) {
         let p = grid.centre(c);
-        if clear(start, p, &grid.obstacles, radius) {
+        if clear(start, p, &in_sight, radius) {
             best = p;
         } else {
             break;
@@ -226,22 +274,30 @@ fn plan(
 }
 
 /// The planning grid: `CELL` cells over the box around start and goal widened by `WINDOW`,
-/// within the arena shrunk by the robot's radius; a cell is blocked when its centre is inside an
-/// obstacle's disc.
+/// within the arena shrunk by the robot's radius; a cell is blocked when its centre is inside a
+/// fixed obstacle's disc, dear (`THROUGH_PARKED`) inside a parked one's.
 struct Grid {
     lo: [f64; 2],
     nx: usize,
     ny: usize,
-    blocked: Vec<bool>,
+    cells: Vec<Cell>,
     /// The obstacles that reach into the grid.
-    obstacles: Vec<[f64; 2]>,
+    fixed: Vec<[f64; 2]>,
+    parked: Vec<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Cell {
+    Free,
+    Parked,
+    Blocked,
 }
 
 impl Grid {
     fn new(
         start: [f64; 2],
         goal: [f64; 2],
-        obstacles: &[[f64; 2]],
+        standing: &Standing,
         arena: &Arena,
         robot_radius: f64,
         radius: f64,
@@ -254,29 +310,40 @@ impl Grid {
             (arena.max[0] - robot_radius).min(start[0].max(goal[0]) + WINDOW),
             (arena.max[1] - robot_radius).min(start[1].max(goal[1]) + WINDOW),
         ];
-        let obstacles: Vec<[f64; 2]> = obstacles
-            .iter()
-            .copied()
-            .filter(|o| {
-                o[0] > lo[0] - radius
-                    && o[0] < hi[0] + radius
-                    && o[1] > lo[1] - radius
-                    && o[1] < hi[1] + radius
-            })
-            .collect();
-        let nx = (((hi[0] - lo[0]) / CELL).ceil() as usize + 1).max(2);
-        let ny = (((hi[1] - lo[1]) / CELL).ceil() as usize + 1).max(2);
+        let reaching_in = |v: &[[f64; 2]]| -> Vec<[f64; 2]> {
+            v.iter()
+                .copied()
+                .filter(|o| {
+                    o[0] > lo[0] - radius
+                        && o[0] < hi[0] + radius
+                        && o[1] > lo[1] - radius
+                        && o[1] < hi[1] + radius
+                })
+                .collect()
+        };
+        // Floor, not ceil: a cell centre beyond `hi` is a waypoint the arena rows never let the
+        // robot reach (one pressed against the wall for 9 s, held on such a waypoint: tuning
+        // seed 1007, 16 robots).
+        let nx = (((hi[0] - lo[0]) / CELL).floor() as usize + 1).max(2);
+        let ny = (((hi[1] - lo[1]) / CELL).floor() as usize + 1).max(2);
         let mut grid = Grid {
             lo,
             nx,
             ny,
-            blocked: Vec::new(),
-            obstacles,
+            cells: Vec::new(),
+            fixed: reaching_in(&standing.fixed),
+            parked: reaching_in(&standing.parked),
         };
-        grid.blocked = (0..nx * ny)
+        grid.cells = (0..nx * ny)
             .map(|c| {
                 let p = grid.centre(c);
-                grid.obstacles.iter().any(|o| dist(&p, o) < radius)
+                if grid.fixed.iter().any(|o| dist(&p, o) < radius) {
+                    Cell::Blocked
+                } else if grid.parked.iter().any(|o| dist(&p, o) < radius) {
+                    Cell::Parked
+                } else {
+                    Cell::Free
+                }
             })
             .collect();
         grid
@@ -297,7 +364,7 @@ impl Grid {
 
     /// A* over the 8-connected grid from cell `s` to cell `g`: the cells of the path, `s` first.
     /// Leaving a blocked cell is allowed (the robot may start inside a disc), entering one is
-    /// not, except the goal's.
+    /// not, except the goal's; a parked robot's cell costs [`THROUGH_PARKED`] times its length.
     fn shortest_path(&self, s: usize, g: usize) -> Option<Vec<usize>> {
         let (nx, ny) = (self.nx, self.ny);
         let h = |c: usize| dist(&self.centre(c), &self.centre(g));
@@ -317,13 +384,18 @@ impl Grid {
                     continue;
                 }
                 let next = b as usize * nx + a as usize;
-                if self.blocked[next] && next != g {
+                if self.cells[next] == Cell::Blocked && next != g {
                     continue;
                 }
-                let step = if di != 0 && dj != 0 {
+                let length = if di != 0 && dj != 0 {
                     std::f64::consts::SQRT_2 * CELL
                 } else {
                     CELL
+                };
+                let step = if self.cells[next] == Cell::Parked && next != g {
+                    THROUGH_PARKED * length
+                } else {
+                    length
                 };
                 let c = cost[cell] + step;
                 if c < cost[next] {
@@ -372,12 +444,19 @@ mod tests {
         max: [2.0, 2.0],
     };
 
+    fn fixed(at: &[[f64; 2]]) -> Standing {
+        Standing {
+            fixed: at.to_vec(),
+            parked: vec![],
+        }
+    }
+
     #[test]
     fn a_clear_way_is_the_goal_itself() {
         let t = target(
             &[0.3, 0.3, 0.0],
             [1.7, 1.7],
-            &[[1.7, 0.3]],
+            &fixed(&[[1.7, 0.3]]),
             &ARENA,
             0.105,
             0.3,
@@ -385,11 +464,39 @@ mod tests {
         assert_eq!(t, Some([1.7, 1.7]));
     }
 
+    /// Every cell of the grid, so every waypoint, is inside the arena shrunk by the robot.
+    #[test]
+    fn the_grid_stays_inside_the_arena() {
+        let arena = Arena {
+            min: [0.0, 0.0],
+            max: [2.83, 2.83],
+        };
+        for (start, goal) in [([0.9, 2.1], [1.6, 0.2]), ([0.2, 0.2], [2.7, 2.7])] {
+            let g = Grid::new(start, goal, &Standing::default(), &arena, 0.105, 0.31);
+            for c in 0..g.nx * g.ny {
+                let p = g.centre(c);
+                assert!(
+                    (0.105 - 1e-9..=2.725 + 1e-9).contains(&p[0])
+                        && (0.105 - 1e-9..=2.725 + 1e-9).contains(&p[1]),
+                    "{p:?}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn a_wall_of_parked_robots_is_walked_around() {
         // Two robots 0.52 m apart straight between start and goal: the gap is too narrow.
         let obstacles = [[1.0, 0.75], [1.0, 1.27]];
-        let t = target(&[0.4, 1.0, 0.0], [1.6, 1.0], &obstacles, &ARENA, 0.105, 0.3).unwrap();
+        let t = target(
+            &[0.4, 1.0, 0.0],
+            [1.6, 1.0],
+            &fixed(&obstacles),
+            &ARENA,
+            0.105,
+            0.3,
+        )
+        .unwrap();
         assert_ne!(t, [1.6, 1.0]);
         assert!(clear([0.4, 1.0], t, &obstacles, 0.36), "{t:?}");
         // It leads above or below the pair, not through the gap.
@@ -397,6 +504,29 @@ mod tests {
             t[1] > 1.27 + 0.2 || t[1] < 0.75 - 0.2 || t[0] < 1.0 - 0.2,
             "{t:?}"
         );
+        // Parked at their goals, the same pair is walked around too: the way round is short.
+        let parked = Standing {
+            fixed: vec![],
+            parked: obstacles.to_vec(),
+        };
+        let t = target(&[0.4, 1.0, 0.0], [1.6, 1.0], &parked, &ARENA, 0.105, 0.3).unwrap();
+        assert!(clear([0.4, 1.0], t, &obstacles, 0.36), "{t:?}");
+    }
+
+    /// A wall of parked robots across the arena, with no gap: the way leads through one of them
+    /// (which gives way when pressed), to the goal beyond it. Stuck robots or robots we know
+    /// nothing about are a wall.
+    #[test]
+    fn a_way_through_a_parked_robot_when_there_is_no_way_round() {
+        let wall: Vec<[f64; 2]> = (0..5).map(|k| [1.0, 0.1 + 0.45 * k as f64]).collect();
+        let parked = Standing {
+            fixed: vec![],
+            parked: wall.clone(),
+        };
+        let (pose, goal) = ([0.4, 1.0, 0.0], [1.6, 1.0]);
+        let t = target(&pose, goal, &parked, &ARENA, 0.105, 0.3).unwrap();
+        assert_eq!(t, goal, "through the wall, straight for the goal");
+        assert_eq!(target(&pose, goal, &fixed(&wall), &ARENA, 0.105, 0.3), None);
     }
 
     /// A neighbour driving from `from` towards `to` over a 2 s horizon (21 poses).
@@ -416,6 +546,7 @@ mod tests {
             id,
             poses,
             heading_for: Some(to),
+            parked: false,
         }
     }
 

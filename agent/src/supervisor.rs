@@ -94,6 +94,9 @@ impl Supervisor {
         self.detours
     }
 
+    pub fn dbg_around(&self) -> Option<[f64; 2]> {
+        self.waypoint_around
+    }
     /// The current detour point, if the robot is on a detour.
     pub fn detour_point(&self) -> Option<[f64; 2]> {
         self.detour.map(|d| d.point)
@@ -264,11 +267,13 @@ impl Supervisor {
         s: &MpcSettings,
     ) -> [f64; 2] {
         let standing = planner::standing(obs.neighbours);
+        let all = standing.all();
         if let Some(w) = self.waypoint_around {
+            // A waypoint beyond a parked robot stays worth driving to: that robot gives way.
             let reached = dist(pose, &w) < 0.1;
             if !reached
-                && planner::still_clear(pose, w, &standing, s.d_min)
-                && !planner::still_clear(pose, goal, &standing, s.d_min)
+                && planner::still_clear(pose, w, &standing.fixed, s.d_min)
+                && !planner::still_clear(pose, goal, &all, s.d_min)
             {
                 return w;
             }
@@ -512,6 +517,7 @@ mod tests {
             id,
             poses: vec![[at[0], at[1], 0.0]; 21],
             heading_for: None,
+            parked: false,
         }
     }
 
@@ -532,6 +538,7 @@ mod tests {
             id: 6,
             poses: vec![[1.05, 1.31, 0.2]; 21],
             heading_for: Some(goal_of_traveller),
+            parked: false,
         };
         let others = [traveller.clone(), standing(4, [0.49, 1.60])];
         let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
@@ -558,6 +565,7 @@ mod tests {
             id: 3,
             poses: vec![[0.4, 1.0, 0.0]; 21],
             heading_for: Some([1.8, 1.1]),
+            parked: false,
         };
         assert!(!way_is_clear_of(
             goal,
