@@ -21,6 +21,9 @@ use std::time::Instant;
 pub struct Scene {
     pub suite: String,
     pub scenario: Scenario,
+    /// The scenario file it was read from (for a generated scene, the file that generates it):
+    /// `fleet bench --write-scenes DIR` writes it, so that one scene can be rerun alone.
+    pub source: String,
 }
 
 /// What a bench run covers.
@@ -73,33 +76,50 @@ fn parse(text: &str, name: &str) -> Scenario {
 
 /// A circle of `n` robots with 0.55 m between neighbours (radius at least 1.2 m).
 pub fn circle(n: usize) -> Scenario {
+    parse(&circle_file(n), &format!("circle{n}"))
+}
+
+/// The scenario file of [`circle`].
+pub fn circle_file(n: usize) -> String {
     let r = (0.55 * n as f64 / std::f64::consts::TAU).max(1.2);
     let bound = 2.0 * r / 0.22;
-    let text = format!(
+    format!(
         "name = \"circle{n}\"\nmax_time = {:.1}\narena = {{ min = [{m}, {m}], max = [{p}, {p}] }}\n[circle]\nn = {n}\nradius = {r}\n",
         60.0 + 3.0 * bound,
         m = -(r + 1.0),
         p = r + 1.0,
-    );
-    parse(&text, &format!("circle{n}"))
+    )
 }
 
 /// `n` robots, random starts and goals ≥ 0.5 m apart, in a square of `area_per_robot · n` m².
 pub fn random(n: usize, area_per_robot: f64, seed: u64) -> Scenario {
+    parse(
+        &random_file(n, area_per_robot, seed),
+        &random_name(n, area_per_robot, seed),
+    )
+}
+
+fn random_name(n: usize, area_per_robot: f64, seed: u64) -> String {
+    format!("random{n}-a{area_per_robot}-s{seed}")
+}
+
+/// The scenario file of [`random`].
+pub fn random_file(n: usize, area_per_robot: f64, seed: u64) -> String {
     let side = (area_per_robot * n as f64).sqrt();
     let bound = side * std::f64::consts::SQRT_2 / 0.22;
-    let name = format!("random{n}-a{area_per_robot}-s{seed}");
-    let text = format!(
-        "name = \"{name}\"\nmax_time = {:.1}\narena = {{ min = [0, 0], max = [{side}, {side}] }}\n[random]\nn = {n}\nseed = {seed}\nmin_separation = 0.5\nmargin = 0.2\n",
+    format!(
+        "name = \"{}\"\nmax_time = {:.1}\narena = {{ min = [0, 0], max = [{side}, {side}] }}\n[random]\nn = {n}\nseed = {seed}\nmin_separation = 0.5\nmargin = 0.2\n",
+        random_name(n, area_per_robot, seed),
         60.0 + 3.0 * bound,
-    );
-    parse(&text, &name)
+    )
 }
 
 /// The scenes of `spec`, in a fixed order.
 pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
     let mut out = Vec::new();
-    let mut push = |suite: &str, mut scenario: Scenario| -> anyhow::Result<()> {
+    let mut push = |suite: &str, source: String, file: &str, name: &str| -> anyhow::Result<()> {
+        let mut scenario =
+            Scenario::parse(&source, file, name).map_err(|e| anyhow::anyhow!("{e}"))?;
         if let Some(c) = spec.collision {
             scenario.controller.collision = c;
         }
@@ -108,6 +128,7 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
         out.push(Scene {
             suite: suite.to_string(),
             scenario,
+            source,
         });
         Ok(())
     };
@@ -121,19 +142,21 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                         include_str!("../../scenarios/intersection4.toml"),
                     ),
                 ] {
-                    push("paper", parse(text, name))?;
+                    push("paper", text.to_string(), name, name)?;
                 }
             }
             "circles" => {
                 for &n in &spec.circle_sizes {
-                    push("circles", circle(n))?;
+                    let name = format!("circle{n}");
+                    push("circles", circle_file(n), &name, &name)?;
                 }
             }
             "random" => {
                 for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
                     for &n in &spec.sizes {
                         for seed in spec.seed_base..spec.seed_base + spec.seeds {
-                            push(label, random(n, area, seed))?;
+                            let name = random_name(n, area, seed);
+                            push(label, random_file(n, area, seed), &name, &name)?;
                         }
                     }
                 }
@@ -151,7 +174,8 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                 for f in files {
                     let s = Scenario::load(&f).map_err(|e| anyhow::anyhow!("{e}"))?;
                     if s.agents.iter().all(|a| !a.route.is_empty()) {
-                        push("dir", s)?;
+                        let file = f.display().to_string();
+                        push("dir", std::fs::read_to_string(&f)?, &file, &s.name)?;
                     }
                 }
             }
@@ -159,6 +183,32 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
         }
     }
     Ok(out)
+}
+
+/// Writes every scene's scenario file to `dir/<scene>.toml`, headed by the bench's overrides (a
+/// scene runs alone as `fleet reference FILE` plus those flags).
+pub fn write_scenes(dir: &Path, scenes: &[Scene], spec: &BenchSpec) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let mut flags: String = spec
+        .overrides
+        .iter()
+        .map(|o| format!(" --set {o}"))
+        .collect();
+    if let Some(c) = spec.collision {
+        flags.push_str(&format!(" --collision {c}"));
+    }
+    for scene in scenes {
+        let header = format!(
+            "# fleet bench, suite {}: rerun alone with `fleet reference THIS_FILE{flags}`\n",
+            scene.suite
+        );
+        let path = dir.join(format!(
+            "{}.toml",
+            scene.scenario.name.replace(['/', '\\'], "_")
+        ));
+        std::fs::write(&path, header + &scene.source)?;
+    }
+    Ok(())
 }
 
 /// The straight-line lower bound on a scenario's makespan.

@@ -128,6 +128,10 @@ struct BenchArgs {
     /// Draw success % and makespan / bound against N here.
     #[arg(long, value_name = "FILE.png")]
     png: Option<PathBuf>,
+    /// Write every scene's scenario file here (DIR/<scene>.toml), to rerun one alone with
+    /// `fleet reference` (`--trace`, `--rrd`, ...).
+    #[arg(long, value_name = "DIR")]
+    write_scenes: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -286,6 +290,10 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
         overrides: args.set,
     };
     let scenes = fleet::bench::scenes(&spec).map_err(|e| BadInput(format!("{e:#}")))?;
+    if let Some(dir) = &args.write_scenes {
+        fleet::bench::write_scenes(dir, &scenes, &spec)
+            .with_context(|| format!("writing scenes to {}", dir.display()))?;
+    }
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));

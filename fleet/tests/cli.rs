@@ -40,6 +40,64 @@ fn reference_writes_summary_and_exits_zero() {
     assert!(s.success && s.agents == 2 && s.collisions == 0);
 }
 
+/// A bench scene written with `--write-scenes` runs alone, with the bench's `--set`, to the same
+/// outcome as in the bench.
+#[test]
+fn a_bench_scene_reruns_alone() {
+    let dir = tmp("scenes");
+    let csv = tmp("bench.csv");
+    let r = fleet()
+        .args(["bench", "--suite", "random", "--sizes", "8", "--seeds", "1"])
+        .args(["--seed-base", "7", "--no-orca", "--set", "pass_range=1.5"])
+        .arg("--csv")
+        .arg(&csv)
+        .arg("--write-scenes")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert_eq!(
+        r.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let file = dir.join("random8-a0.5-s7.toml");
+    let text = std::fs::read_to_string(&file).unwrap();
+    assert!(
+        text.starts_with("# fleet bench, suite random-0.5"),
+        "{text}"
+    );
+    assert!(text.contains("--set pass_range=1.5"), "{text}");
+    let summary = tmp("scene.json");
+    let r = fleet()
+        .arg("reference")
+        .arg(&file)
+        .args(["--set", "pass_range=1.5", "--summary"])
+        .arg(&summary)
+        .output()
+        .unwrap();
+    assert!(
+        r.status.code().is_some(),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let s: common::messages::Summary =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let line = std::fs::read_to_string(&csv)
+        .unwrap()
+        .lines()
+        .find(|l| l.contains("random8-a0.5-s7"))
+        .unwrap()
+        .to_string();
+    let makespan: f64 = line.split(',').nth(9).unwrap().parse().unwrap();
+    assert_eq!(s.agents, 8);
+    assert!(
+        (s.makespan_s - makespan).abs() < 1e-9,
+        "{} vs {line}",
+        s.makespan_s
+    );
+}
+
 #[test]
 fn paper_mode_failure_exits_three() {
     let r = fleet()
