@@ -129,7 +129,7 @@ struct BenchArgs {
     #[arg(long, value_name = "FILE.png")]
     png: Option<PathBuf>,
     /// Write every scene's scenario file here (DIR/<scene>.toml), to rerun one alone with
-    /// `fleet reference` (`--trace`) or record it with `fleet run --rrd`.
+    /// `fleet reference` (`--trace`) or record it with `fleet run --record`.
     #[arg(long, value_name = "DIR")]
     write_scenes: Option<PathBuf>,
 }
