@@ -597,11 +597,13 @@ fn killing_the_simulator_ends_every_agent_cleanly() {
 /// same port. The clients reconnect, the robots are held while the mesh is gone, and the run ends
 /// with both robots arrived and no pair closer than d_safe.
 ///
-/// Ignored in the test command (run it with `--ignored`): it passed twice, then in the test
-/// command one agent never came back (572 held ticks, 1 of 2 arrived at max_time, still no pair
-/// closer than d_safe) — reconnection after a router restart is not reliable yet; cause not found.
+/// Once one agent never came back (572 held ticks, 1 of 2 arrived at max_time, still no pair
+/// closer than d_safe), most likely because its barrier gets right after the reconnection ended
+/// at once with no reply (the symptom of eclipse-zenoh/zenoh#2767; not caught in the act). Since the
+/// barrier asks again on an early empty answer (`agent::node::barrier::get_plan`) it passed 16
+/// runs of 16 (8 alone, 3 alone, 5 beside a bench on both cores), so it is in the test command
+/// again.
 #[test]
-#[ignore = "an agent sometimes does not rejoin after the router restarts (finding, see above)"]
 fn a_router_killed_and_restarted_costs_time_not_safety() {
     let port = fleet::launcher::free_port().unwrap();
     let endpoint = format!("tcp/127.0.0.1:{port}");
