@@ -118,6 +118,20 @@ fn giving_way_does_not_trade_places() {
     assert!(sum.makespan_s <= 15.0, "makespan {} s", sum.makespan_s);
 }
 
+/// A way through a parked robot when the way round is long: in this scene (16 robots, one per
+/// 0.5 m², tuning seed 1007) robot 1 was led round a group of parked robots along the arena's
+/// edge, 8 m, and held against the wall on a waypoint beyond it (last arrival 46.6 s; 24.1 s with
+/// the grid kept inside the arena); through a parked robot, which gives way, 14.1 s.
+#[test]
+fn a_traveller_goes_through_a_parked_robot_rather_than_far_round() {
+    let s = fleet::bench::random(16, 0.5, 1007);
+    let mut r = ReferenceLoop::new(&s);
+    let sum = r.run();
+    println!("{}", sum.table());
+    assert!(sum.success, "{}", sum.table());
+    assert!(sum.makespan_s <= 20.0, "makespan {} s", sum.makespan_s);
+}
+
 /// The reference loop is deterministic: two runs, identical summaries and trajectories (bitwise).
 #[test]
 fn reference_loop_is_deterministic() {
