@@ -555,6 +555,44 @@ mod tests {
         assert!(dist(&pose, &p) <= 0.6 + 1e-9);
     }
 
+    proptest::proptest! {
+        /// In open space, a parked robot anywhere near a traveller's way gets a point off that
+        /// way: at least `d_min + GIVE_WAY_CLEARANCE` from the line to the traveller's waypoint
+        /// and from the traveller, on the side the robot already stands (it never crosses the
+        /// traveller's way to give way), at most 0.6 m from where it stands.
+        #[test]
+        fn giving_way_in_open_space_leaves_the_way_on_its_own_side(
+            from in (-1.0f64..1.0, -1.0f64..1.0),
+            heading in -3.2f64..3.2,
+            reach in 0.4f64..2.5,
+            along in -0.3f64..1.2,
+            lateral in -0.34f64..0.34,
+        ) {
+            let s = MpcSettings::default();
+            let arena = Arena { min: [-6.0, -6.0], max: [6.0, 6.0] };
+            let from = [from.0, from.1];
+            let e = [heading.cos(), heading.sin()];
+            let to = [from[0] + reach * e[0], from[1] + reach * e[1]];
+            let t = along * reach;
+            let pose = [from[0] + t * e[0] - lateral * e[1], from[1] + t * e[1] + lateral * e[0], 0.0];
+            proptest::prop_assume!(dist(&pose, &from) > 0.2);
+            let traveller = Neighbour {
+                id: 1,
+                poses: vec![[from[0], from[1], heading]; 21],
+                heading_for: Some(to),
+                parked: false,
+            };
+            let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);
+            let room = s.d_min + GIVE_WAY_CLEARANCE;
+            proptest::prop_assert!(planner::segment_distance(from, to, p) >= room - 1e-9, "{p:?}");
+            proptest::prop_assert!(dist(&p, &from) >= room - 1e-9);
+            proptest::prop_assert!(dist(&p, &pose) <= 0.6 + 1e-9);
+            let side = |q: [f64; 2]| e[0] * (q[1] - from[1]) - e[1] * (q[0] - from[0]);
+            let mine = side([pose[0], pose[1]]);
+            proptest::prop_assert!(mine * side(p) > 0.0 || (mine == 0.0 && side(p) > 0.0), "crossed: {pose:?} -> {p:?}");
+        }
+    }
+
     /// Once the traveller's way keeps clear of the goal, the robot that gave way may go back; not
     /// before.
     #[test]
