@@ -30,9 +30,10 @@ use std::time::Instant;
 pub struct Neighbour {
     pub id: u32,
     pub poses: Vec<Pose>,
-    /// The waypoint it is on its way to, when it has one it has not reached (its plan says so):
-    /// a robot parked at its own goal gives way to such a neighbour when it is in its way, off
-    /// the line to that waypoint (see `crate::supervisor`). `None`: parked or idle.
+    /// Where it is going, when it has a goal it has not reached (its plan says so): the point it
+    /// steered for in its last cycle. A robot parked at its own goal gives way to such a
+    /// neighbour when it is in its way, off the line to that point (see `crate::supervisor`).
+    /// `None`: parked or idle.
     pub heading_for: Option<[f64; 2]>,
     /// It stands at its goal and gives way to a robot on its way that presses against it (its
     /// plan says so: at its goal, not idle), so a way through it is a way (`crate::planner`).

@@ -159,7 +159,8 @@ pub fn observe(
     }
 }
 
-/// Where an en-route neighbour is going: its waypoint, or (a plan without one) the end of its plan.
+/// Where an en-route neighbour is going: the point its plan says it steers for, or (a plan without
+/// one) the end of its plan.
 fn heading_for(plan: &common::PlanMsg) -> [f64; 2] {
     plan.heading_for.unwrap_or_else(|| {
         let end = plan.poses.last().copied().unwrap_or_default();

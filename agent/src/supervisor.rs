@@ -94,9 +94,6 @@ impl Supervisor {
         self.detours
     }
 
-    pub fn dbg_around(&self) -> Option<[f64; 2]> {
-        self.waypoint_around
-    }
     /// The current detour point, if the robot is on a detour.
     pub fn detour_point(&self) -> Option<[f64; 2]> {
         self.detour.map(|d| d.point)
@@ -386,8 +383,8 @@ fn detour_point(
 const GIVE_WAY_CLEARANCE: f64 = 0.1;
 
 /// Whether the robot `id` (one we gave way to) no longer needs our goal's place: gone from the
-/// neighbourhood, arrived, or its way (the line from it to its waypoint, and its plan) keeps
-/// clear of `goal`.
+/// neighbourhood, arrived, or its way (the line from it to the point it steers for, and its
+/// plan) keeps clear of `goal`.
 fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSettings) -> bool {
     let Some(n) = neighbours.iter().find(|n| n.id == id) else {
         return true;
@@ -402,7 +399,7 @@ fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSet
 }
 
 /// Where a parked robot gives way to `traveller`: sideways off the traveller's way (the line
-/// from it to its waypoint), on the side the robot is already on, as little as clears it by
+/// from it to the point it steers for, `heading_for`), on the side the robot is already on, as little as clears it by
 /// [`GIVE_WAY_CLEARANCE`] — not straight away from it, which, when the robot stands ahead of the
 /// traveller, is along its way and often onto its goal (measured: the robot that gave way parked
 /// on the traveller's goal and the two traded places for 15 s, tuning seed 1000). Candidates

@@ -85,8 +85,9 @@ pub struct PlanMsg {
     /// The robot has a goal it has not reached yet (parked robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
-    /// The waypoint it is on its way to, while `en_route`: a parked robot in its way gives way
-    /// off the line to it, and not onto it.
+    /// The point it steered for this cycle (its goal, a waypoint round standing robots, a
+    /// detour), while `en_route`: a parked robot in its way gives way off the line to it, and
+    /// not onto it.
     #[serde(default)]
     pub heading_for: Option<[f64; 2]>,
     /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
