@@ -11,6 +11,16 @@ fn scenario(name: &str) -> PathBuf {
     manifest_dir().join("../scenarios").join(name)
 }
 
+/// The command exited with `code` (else: its stderr).
+fn exits_with(r: &std::process::Output, code: i32) {
+    assert_eq!(
+        r.status.code(),
+        Some(code),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+}
+
 fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("fleet-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -27,12 +37,7 @@ fn reference_writes_summary_and_exits_zero() {
         .arg(&out)
         .output()
         .unwrap();
-    assert_eq!(
-        r.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&r.stderr)
-    );
+    exits_with(&r, 0);
     let stdout = String::from_utf8_lossy(&r.stdout);
     assert!(stdout.contains("success true"), "{stdout}");
     let s: common::messages::Summary =
@@ -55,12 +60,7 @@ fn a_bench_scene_reruns_alone() {
         .arg(&dir)
         .output()
         .unwrap();
-    assert_eq!(
-        r.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&r.stderr)
-    );
+    exits_with(&r, 0);
     let file = dir.join("random8-a0.5-s7.toml");
     let text = std::fs::read_to_string(&file).unwrap();
     assert!(
@@ -76,11 +76,6 @@ fn a_bench_scene_reruns_alone() {
         .arg(&summary)
         .output()
         .unwrap();
-    assert!(
-        r.status.code().is_some(),
-        "{}",
-        String::from_utf8_lossy(&r.stderr)
-    );
     let s: common::messages::Summary =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     let line = std::fs::read_to_string(&csv)
@@ -90,6 +85,9 @@ fn a_bench_scene_reruns_alone() {
         .unwrap()
         .to_string();
     let makespan: f64 = line.split(',').nth(9).unwrap().parse().unwrap();
+    let success = line.split(',').nth(4) == Some("true");
+    exits_with(&r, if success { 0 } else { 3 });
+    assert_eq!(s.success, success);
     assert_eq!(s.agents, 8);
     assert!(
         (s.makespan_s - makespan).abs() < 1e-9,
@@ -159,12 +157,7 @@ fn qp_export_is_self_contained() {
         .arg(&out)
         .output()
         .unwrap();
-    assert_eq!(
-        r.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&r.stderr)
-    );
+    exits_with(&r, 0);
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     let mat = |v: &serde_json::Value| {

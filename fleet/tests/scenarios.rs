@@ -110,12 +110,19 @@ fn random_ten_resolve() {
 /// d_min = 0.3 m, 18.8 s with 0.25 m); off its way, 10.2 s and 9.6 s.
 #[test]
 fn giving_way_does_not_trade_places() {
-    let s = fleet::bench::random(8, 0.5, 1000);
-    let mut r = ReferenceLoop::new(&s);
-    let sum = r.run();
+    succeeds_within(fleet::bench::random(8, 0.5, 1000), 15.0);
+}
+
+/// The reference loop on `s` succeeds, the last robot home within `makespan_s`.
+fn succeeds_within(s: Scenario, makespan_s: f64) {
+    let sum = ReferenceLoop::new(&s).run();
     println!("{}", sum.table());
     assert!(sum.success, "{}", sum.table());
-    assert!(sum.makespan_s <= 15.0, "makespan {} s", sum.makespan_s);
+    assert!(
+        sum.makespan_s <= makespan_s,
+        "makespan {} s",
+        sum.makespan_s
+    );
 }
 
 /// A way through a parked robot when the way round is long: in this scene (16 robots, one per
@@ -124,12 +131,7 @@ fn giving_way_does_not_trade_places() {
 /// the grid kept inside the arena); through a parked robot, which gives way, 14.1 s.
 #[test]
 fn a_traveller_goes_through_a_parked_robot_rather_than_far_round() {
-    let s = fleet::bench::random(16, 0.5, 1007);
-    let mut r = ReferenceLoop::new(&s);
-    let sum = r.run();
-    println!("{}", sum.table());
-    assert!(sum.success, "{}", sum.table());
-    assert!(sum.makespan_s <= 20.0, "makespan {} s", sum.makespan_s);
+    succeeds_within(fleet::bench::random(16, 0.5, 1007), 20.0);
 }
 
 /// The reference loop is deterministic: two runs, identical summaries and trajectories (bitwise).
