@@ -50,6 +50,15 @@ impl Standing {
     pub fn all(&self) -> Vec<[f64; 2]> {
         self.fixed.iter().chain(&self.parked).copied().collect()
     }
+
+    /// The standing robots at positions `keep` accepts, each kind kept apart.
+    fn retain(&self, keep: impl Fn(&[f64; 2]) -> bool) -> Standing {
+        let pick = |v: &[[f64; 2]]| v.iter().copied().filter(|o| keep(o)).collect();
+        Standing {
+            fixed: pick(&self.fixed),
+            parked: pick(&self.parked),
+        }
+    }
 }
 
 /// The standing robots among `neighbours`.
@@ -228,16 +237,7 @@ fn plan(
 ) -> Option<[f64; 2]> {
     let start = [pose[0], pose[1]];
     // Standing robots on the goal itself are a blocked goal, not something to plan around.
-    let off_goal = |v: &Vec<[f64; 2]>| -> Vec<[f64; 2]> {
-        v.iter()
-            .copied()
-            .filter(|o| dist(o, &goal) >= radius)
-            .collect()
-    };
-    let standing = Standing {
-        fixed: off_goal(&standing.fixed),
-        parked: off_goal(&standing.parked),
-    };
+    let standing = standing.retain(|o| dist(o, &goal) >= radius);
     if clear(start, goal, &standing.all(), radius) {
         return Some(goal);
     }
@@ -246,9 +246,10 @@ fn plan(
     let path = grid.shortest_path(s, g)?;
     // What the robot must see past: every standing robot but the parked ones the path crosses.
     let in_sight: Vec<[f64; 2]> = grid
+        .standing
         .fixed
         .iter()
-        .chain(grid.parked.iter().filter(|o| {
+        .chain(grid.standing.parked.iter().filter(|o| {
             !path
                 .iter()
                 .skip(1)
@@ -281,9 +282,8 @@ struct Grid {
     nx: usize,
     ny: usize,
     cells: Vec<Cell>,
-    /// The obstacles that reach into the grid.
-    fixed: Vec<[f64; 2]>,
-    parked: Vec<[f64; 2]>,
+    /// The standing robots that reach into the grid.
+    standing: Standing,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -310,17 +310,13 @@ impl Grid {
             (arena.max[0] - robot_radius).min(start[0].max(goal[0]) + WINDOW),
             (arena.max[1] - robot_radius).min(start[1].max(goal[1]) + WINDOW),
         ];
-        let reaching_in = |v: &[[f64; 2]]| -> Vec<[f64; 2]> {
-            v.iter()
-                .copied()
-                .filter(|o| {
-                    o[0] > lo[0] - radius
-                        && o[0] < hi[0] + radius
-                        && o[1] > lo[1] - radius
-                        && o[1] < hi[1] + radius
-                })
-                .collect()
-        };
+        // The obstacles that reach into the grid.
+        let standing = standing.retain(|o| {
+            o[0] > lo[0] - radius
+                && o[0] < hi[0] + radius
+                && o[1] > lo[1] - radius
+                && o[1] < hi[1] + radius
+        });
         // Floor, not ceil: a cell centre beyond `hi` is a waypoint the arena rows never let the
         // robot reach (one pressed against the wall for 9 s, held on such a waypoint: tuning
         // seed 1007, 16 robots).
@@ -331,15 +327,14 @@ impl Grid {
             nx,
             ny,
             cells: Vec::new(),
-            fixed: reaching_in(&standing.fixed),
-            parked: reaching_in(&standing.parked),
+            standing,
         };
         grid.cells = (0..nx * ny)
             .map(|c| {
                 let p = grid.centre(c);
-                if grid.fixed.iter().any(|o| dist(&p, o) < radius) {
+                if grid.standing.fixed.iter().any(|o| dist(&p, o) < radius) {
                     Cell::Blocked
-                } else if grid.parked.iter().any(|o| dist(&p, o) < radius) {
+                } else if grid.standing.parked.iter().any(|o| dist(&p, o) < radius) {
                     Cell::Parked
                 } else {
                     Cell::Free

@@ -214,12 +214,7 @@ impl Supervisor {
         let d_goal = dist(pose, &goal);
         if let Some((point, id)) = self.give_way_point(obs, d_goal, window, arena, radius, s) {
             self.pressed_by_traveller = None;
-            let point = self.start_detour(point, tick, s);
-            if let Some(d) = self.detour.as_mut() {
-                d.giving_way_to = Some(id);
-                d.until_tick = tick + 2 * s.detour_ticks as u64;
-            }
-            return point;
+            return self.start_detour(point, tick, s, Some(id));
         }
         let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
@@ -245,7 +240,7 @@ impl Supervisor {
             radius,
             s,
         );
-        self.start_detour(point, tick, s)
+        self.start_detour(point, tick, s, None)
     }
 
     /// The way to the goal around robots that stand still: the goal itself when the way is
@@ -280,13 +275,22 @@ impl Supervisor {
         steer
     }
 
-    fn start_detour(&mut self, point: [f64; 2], tick: u64, s: &MpcSettings) -> [f64; 2] {
+    /// Starts a detour to `point`: out of a jam for `detour_ticks`, or, giving way to a robot,
+    /// for at most twice that (it ends when that robot's way is clear).
+    fn start_detour(
+        &mut self,
+        point: [f64; 2],
+        tick: u64,
+        s: &MpcSettings,
+        giving_way_to: Option<u32>,
+    ) -> [f64; 2] {
+        let ticks = s.detour_ticks as u64 * if giving_way_to.is_some() { 2 } else { 1 };
         self.waypoint_around = None;
         self.detour = Some(Detour {
             point,
             started: tick,
-            until_tick: tick + s.detour_ticks as u64,
-            giving_way_to: None,
+            until_tick: tick + ticks,
+            giving_way_to,
         });
         self.detours += 1;
         point

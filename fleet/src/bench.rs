@@ -117,9 +117,7 @@ pub fn random_file(n: usize, area_per_robot: f64, seed: u64) -> String {
 /// The scenes of `spec`, in a fixed order.
 pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
     let mut out = Vec::new();
-    let mut push = |suite: &str, source: String, file: &str, name: &str| -> anyhow::Result<()> {
-        let mut scenario =
-            Scenario::parse(&source, file, name).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut push = |suite: &str, mut scenario: Scenario, source: String| -> anyhow::Result<()> {
         if let Some(c) = spec.collision {
             scenario.controller.collision = c;
         }
@@ -142,21 +140,20 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                         include_str!("../../scenarios/intersection4.toml"),
                     ),
                 ] {
-                    push("paper", text.to_string(), name, name)?;
+                    push("paper", parse(text, name), text.to_string())?;
                 }
             }
             "circles" => {
                 for &n in &spec.circle_sizes {
-                    let name = format!("circle{n}");
-                    push("circles", circle_file(n), &name, &name)?;
+                    push("circles", circle(n), circle_file(n))?;
                 }
             }
             "random" => {
                 for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
                     for &n in &spec.sizes {
                         for seed in spec.seed_base..spec.seed_base + spec.seeds {
-                            let name = random_name(n, area, seed);
-                            push(label, random_file(n, area, seed), &name, &name)?;
+                            let source = random_file(n, area, seed);
+                            push(label, random(n, area, seed), source)?;
                         }
                     }
                 }
@@ -172,10 +169,14 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                     .collect();
                 files.sort();
                 for f in files {
-                    let s = Scenario::load(&f).map_err(|e| anyhow::anyhow!("{e}"))?;
+                    let source = std::fs::read_to_string(&f)?;
+                    let stem = f
+                        .file_stem()
+                        .map_or("scenario".into(), |s| s.to_string_lossy());
+                    let s = Scenario::parse(&source, &f.display().to_string(), &stem)
+                        .map_err(|e| anyhow::anyhow!("{e}"))?;
                     if s.agents.iter().all(|a| !a.route.is_empty()) {
-                        let file = f.display().to_string();
-                        push("dir", std::fs::read_to_string(&f)?, &file, &s.name)?;
+                        push("dir", s, source)?;
                     }
                 }
             }
