@@ -147,9 +147,9 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
 /// linearised model controllable at rest: about `v = 0` the position rows cannot see that turning
 /// and then driving reaches a goal beside the robot (the look-ahead point alone gives a lever of
 /// `lookahead·δθ`, 3 cm per radian, and robots crawled 7 cm off their goals for seconds), while
-/// the heading is a state that `ω` moves directly. The pull fades from full at twice the goal
-/// tolerance to nothing at the tolerance, where the bearing of a point a few cm away is noise;
-/// there, an operator's final heading (`facing`) is tracked instead.
+/// the heading is a state that `ω` moves directly. The pull is full down to the goal tolerance
+/// and fades to nothing at half of it, where the bearing of a point a few cm away is noise (the
+/// robot has arrived by then); an operator's final heading (`facing`) is tracked instead.
 fn heading_reference(
     nom: &Pose,
     target: [f64; 2],
@@ -166,7 +166,12 @@ fn heading_reference(
     if let Some(h) = facing {
         return (s.q[2], unwrapped(h));
     }
-    let fade = ((d - s.goal_tolerance) / s.goal_tolerance).clamp(0.0, 1.0);
+    // Full weight down to the tolerance: between 2 and 1 tolerances (where it used to fade) a robot
+    // that had passed its goal with a few cm to spare lost the only pull that turns it back, and
+    // the look-ahead lever alone (3 cm per radian against the turn's cost) took 3–5 s to cover
+    // the last 1–2 cm (measured on dense random scenes: the last robot of 4 in 10).
+    let half = 0.5 * s.goal_tolerance;
+    let fade = ((d - half) / half).clamp(0.0, 1.0);
     let forward = wrap_angle(bearing - nom[2]);
     let axis = if forward.abs() <= std::f64::consts::FRAC_PI_2 {
         forward
@@ -350,13 +355,14 @@ mod tests {
     }
 
     #[test]
-    fn the_pull_fades_inside_twice_the_tolerance_and_an_operator_heading_wins() {
+    fn the_pull_fades_inside_the_tolerance_and_an_operator_heading_wins() {
         let s = MpcSettings::default();
         let tol = s.goal_tolerance;
         let at = |d: f64| heading_reference(&[0.0, 0.0, 0.0], [0.0, d], None, &s).0;
-        assert_eq!(at(0.9 * tol), 0.0);
-        assert!((at(1.5 * tol) - 0.5 * s.q[2]).abs() < 1e-9);
-        assert_eq!(at(2.0 * tol), s.q[2]);
+        assert_eq!(at(0.45 * tol), 0.0);
+        assert!((at(0.75 * tol) - 0.5 * s.q[2]).abs() < 1e-9);
+        assert_eq!(at(tol), s.q[2]);
+        assert_eq!(at(1.5 * tol), s.q[2]);
         let (w, h) = heading_reference(&[0.0, 0.0, 0.0], [0.0, 0.01], Some(1.0), &s);
         assert_eq!(w, s.q[2]);
         assert!(close(h, 1.0));

@@ -186,8 +186,8 @@ pub struct MpcSettings {
     /// Input weights `[rv, romega]`.
     pub r: [f64; 2],
     /// Within this distance of the target the heading reference is the axis through it (the
-    /// bearing or its opposite, the nearer), fading out between twice the goal tolerance and the
-    /// tolerance; beyond it, the bearing. (The name is kept from when the weight was zero here.)
+    /// bearing or its opposite, the nearer), fading out between the goal tolerance and half of
+    /// it; beyond it, the bearing. (The name is kept from when the weight was zero here.)
     pub heading_deweight_radius: f64,
     /// The position cost and the terminal box act on a point this far ahead of the axle
     /// (metres, `< goal_tolerance`). A unicycle at rest linearised about `v = 0` cannot move

@@ -122,6 +122,33 @@ fn a_robot_beside_its_goal_turns_and_drives_onto_it_in_seconds() {
     }
 }
 
+/// A robot at rest a few cm outside its goal's tolerance, the goal 45–135° off its heading, alone:
+/// what a robot that passed its goal with a little to spare sees. With the heading pull fading
+/// out between twice the tolerance and the tolerance it hovered there (2.2–3.2 s, measured; on
+/// dense random scenes 3–5 s for the last robot of 4 scenes in 10); pulled onto the axis through
+/// the goal down to the tolerance, it turns and steps in (0.7–1.6 s).
+#[test]
+fn a_robot_a_few_cm_off_its_goal_turns_onto_it_at_once() {
+    for (offset, bearing) in [
+        (0.055, 1.57),
+        (0.065, 0.8),
+        (0.065, 1.57),
+        (0.08, 0.8),
+        (0.08, 2.4),
+        (0.08, -2.4),
+    ] {
+        let (x, y) = (offset * f64::cos(bearing), offset * f64::sin(bearing));
+        let s = Scenario::parse(&format!("name='near'\nmax_time=30\narena={{min=[-2,-2],max=[2,2]}}\n[[agents]]\nstart=[0,0,0]\ngoal=[{x},{y}]\n"), "x", "x").unwrap();
+        let sum = ReferenceLoop::new(&s).run();
+        assert!(sum.success, "{}", sum.table());
+        assert!(
+            sum.makespan_s <= 1.8,
+            "{offset} m off at {bearing} rad: {}",
+            sum.table()
+        );
+    }
+}
+
 /// Two failure modes of fresh seeds (issue 9, `fleet bench --seed-base 5000`), 32 robots at one
 /// per 0.8 m²: in seed 5004 a robot went back and forth for 100 s between the two ways around a
 /// group of parked robots (the planner's answer flipped as it moved; it now holds a waypoint
