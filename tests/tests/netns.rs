@@ -240,9 +240,8 @@ fn a_partitioned_agent_stops_its_robot_and_rejoins_when_the_link_heals() {
     std::thread::sleep(Duration::from_secs(3));
     lan.link(3, true);
     let sum = fleet_tests::ended_safely(&mut f.sim, &summary, Duration::from_secs(120), 2);
-    // Held while cut off. Measured: 12 held ticks and 126 stretched ticks (+2.0 s) — the
-    // router's queue towards the dead link holds up the others' traffic too (zenoh's `Block`
-    // congestion control; docs/design.md, "Delivery"), so the clock stretched rather than tick
-    // 30 times without agent 1.
-    assert!(sum.watchdog_holds >= 5, "{}", sum.table());
+    // Held while cut off, the clock close to its beat: 26 held ticks in the 3 s, 0.6 s of stretch
+    // (measured). With one fetch timeout shared by all the plans an agent fetched, the cut-off
+    // agent's among them, it was 12 held ticks and 2.0 s.
+    assert!(sum.watchdog_holds >= 17, "{}", sum.table());
 }

@@ -551,10 +551,12 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
     // SAFETY: as above.
     unsafe { libc::kill(pid, libc::SIGCONT) };
     let sum = fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(90), 4);
-    // Held while frozen. Measured: 12–13 held ticks and ~2.0 s of stretch over the 3 s — the
-    // other agents' `Block` puts wait on the frozen agent's full link (docs/design.md,
-    // "Delivery"), so the clock ran slower instead of ticking 30 times without it.
-    assert!(sum.watchdog_holds >= 5, "{}", sum.table());
+    // Held while frozen, and the clock kept close to its beat: 25 held ticks in the 3 s, 0.8 s of
+    // stretch (measured). While the others still waited a whole fetch timeout on the frozen
+    // agent every cycle — one timeout shared by all the plans a robot fetched, the frozen one's
+    // among them — it was 12–13 held ticks and 2.0 s of stretch; at under 17 held ticks the
+    // silent agent is again costing every cycle a whole wait.
+    assert!(sum.watchdog_holds >= 17, "{}", sum.table());
 }
 
 /// Kill the simulator of a running real-time fleet: every agent sees its token go, stops and

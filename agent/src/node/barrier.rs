@@ -193,16 +193,15 @@ async fn get_plan_once(
     None
 }
 
-/// Fetches several plans (neighbour, cycle, ask again on an early empty answer) concurrently;
-/// `None` where none came in `timeout`.
+/// Fetches several plans (neighbour, cycle, ask again on an early empty answer, timeout)
+/// concurrently, each within its own timeout; `None` where none came in time.
 pub async fn get_plans(
     session: &Session,
     keys: &Keys,
-    wanted: &[(u32, u64, bool)],
-    timeout: Duration,
+    wanted: &[(u32, u64, bool, Duration)],
 ) -> Vec<Option<PlanMsg>> {
     let mut set = tokio::task::JoinSet::new();
-    for (i, &(j, cy, again)) in wanted.iter().enumerate() {
+    for (i, &(j, cy, again, timeout)) in wanted.iter().enumerate() {
         let (s, k) = (session.clone(), keys.clone());
         set.spawn(async move { (i, get_plan(&s, &k, j, cy, timeout, again).await) });
     }

@@ -518,12 +518,8 @@ impl AgentNode {
         } else {
             self.opts.barrier_timeout
         };
-        let timeout = self.fetch_timeout(&missing, full);
-        let asks: Vec<(u32, u64, bool)> = missing
-            .iter()
-            .map(|&(j, cy)| (j, cy, !self.silent.contains_key(&j)))
-            .collect();
-        let fetched = barrier::get_plans(&self.session, &self.keys, &asks, timeout).await;
+        let asks = self.asks(&missing, full);
+        let fetched = barrier::get_plans(&self.session, &self.keys, &asks).await;
         let mut timed_out = false;
         for (p, &(j, cy)) in fetched.into_iter().zip(&missing) {
             match p {
@@ -572,19 +568,25 @@ impl AgentNode {
         (observed, late)
     }
 
-    /// How long to wait for the plans that are `missing` (`full` normally): a tenth
-    /// of it when every one of them is from a neighbour whose plan of an earlier cycle did not
-    /// come and which has published nothing since — a frozen or cut-off agent must not cost the
-    /// others a whole wait every cycle (in real time that stretched the clock by ~0.2 s a tick).
-    fn fetch_timeout(&mut self, missing: &[(u32, u64)], full: Duration) -> Duration {
+    /// The fetches of the plans that are `missing`: `(neighbour, cycle, ask again on an early
+    /// empty answer, timeout)`. A neighbour whose plan of an earlier cycle did not come and which
+    /// has published nothing since is asked once, for a tenth of `full`: a frozen or cut-off agent
+    /// must not cost the others a whole wait every cycle. The wait is per neighbour, not one for
+    /// all: with one shared timeout, a robot whose fetch also asked for plans still on their way
+    /// (its earlier neighbours', in the same cycle) waited the whole `full` on the silent one
+    /// every cycle — in real time 0.2 s a tick, 2.0 s of clock stretch over a 3 s SIGSTOP.
+    fn asks(&mut self, missing: &[(u32, u64)], full: Duration) -> Vec<(u32, u64, bool, Duration)> {
         let cache = self.cache.lock();
         self.silent
             .retain(|&j, since| !cache.keys().any(|&(i, cy)| i == j && cy >= *since));
-        if !missing.is_empty() && missing.iter().all(|(j, _)| self.silent.contains_key(j)) {
-            (full / 10).max(Duration::from_millis(10))
-        } else {
-            full
-        }
+        let short = (full / 10).max(Duration::from_millis(10));
+        missing
+            .iter()
+            .map(|&(j, cy)| match self.silent.contains_key(&j) {
+                true => (j, cy, false, short),
+                false => (j, cy, true, full),
+            })
+            .collect()
     }
 
     /// A fallback, a goal that became blocked or free, waypoints reached.
