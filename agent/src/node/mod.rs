@@ -424,7 +424,7 @@ impl AgentNode {
             }
         }
         let timeout = if self.silent_predecessor.is_some() {
-            (self.opts.barrier_timeout / 10).max(Duration::from_millis(10))
+            brief(self.opts.barrier_timeout)
         } else {
             self.opts.barrier_timeout
         };
@@ -579,12 +579,14 @@ impl AgentNode {
         let cache = self.cache.lock();
         self.silent
             .retain(|&j, since| !cache.keys().any(|&(i, cy)| i == j && cy >= *since));
-        let short = (full / 10).max(Duration::from_millis(10));
         missing
             .iter()
-            .map(|&(j, cy)| match self.silent.contains_key(&j) {
-                true => (j, cy, false, short),
-                false => (j, cy, true, full),
+            .map(|&(j, cy)| {
+                if self.silent.contains_key(&j) {
+                    (j, cy, false, brief(full))
+                } else {
+                    (j, cy, true, full)
+                }
             })
             .collect()
     }
@@ -637,4 +639,10 @@ impl AgentNode {
                 .await;
         }
     }
+}
+
+/// How long an agent already found silent is waited for: a tenth of the whole wait, at least
+/// 10 ms (it may have come back; a whole wait every cycle would stretch a real-time clock).
+fn brief(full: Duration) -> Duration {
+    (full / 10).max(Duration::from_millis(10))
 }
