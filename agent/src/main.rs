@@ -1,5 +1,7 @@
 //! `agent --id N`: one robot's controller on the Zenoh mesh. Everything else (scenario,
-//! parameters, start and goal) comes from the simulator.
+//! parameters, start and goal) comes from the simulator. `agent --id 0,1,2` runs several robots'
+//! controllers on one session, as one host that serves several robots would: each is the same
+//! `run_agent` with its own keys, barrier and token; only the session is shared.
 
 use clap::Parser;
 use common::zenoh_args::{open, ZenohArgs};
@@ -13,9 +15,9 @@ use std::time::Duration;
     about = "One robot's sequential-DMPC controller on Zenoh"
 )]
 struct Args {
-    /// The robot's id in the scenario.
-    #[arg(long)]
-    id: u32,
+    /// The robot's id in the scenario; several (`--id 0,1,2` or repeated) share one session.
+    #[arg(long, value_delimiter = ',', required = true, num_args = 1..)]
+    id: Vec<u32>,
     /// Key prefix: dmpc/<fleet>/...
     #[arg(long, default_value = "demo")]
     fleet: String,
@@ -33,19 +35,43 @@ struct Args {
 async fn main() -> ExitCode {
     common::zenoh_args::init_logging();
     let args = Args::parse();
-    let mut opts = agent::node::AgentOptions::new(args.id, &args.fleet);
-    opts.barrier_timeout = Duration::from_millis(args.barrier_timeout_ms);
-    opts.startup_timeout = Duration::from_secs(args.startup_timeout_s);
-    let result = async {
-        let session = open(&args.zenoh).await?;
-        agent::node::run_agent(session, opts).await
-    }
-    .await;
-    match result {
-        Ok(_) => ExitCode::SUCCESS,
+    let mut ids = args.id.clone();
+    ids.sort_unstable();
+    ids.dedup();
+    let session = match open(&args.zenoh).await {
+        Ok(s) => s,
         Err(e) => {
-            eprintln!("agent {}: {e:#}", args.id);
-            ExitCode::from(2)
+            eprintln!("agent: {e:#}");
+            return ExitCode::from(2);
         }
+    };
+    let mut agents = tokio::task::JoinSet::new();
+    for &id in &ids {
+        let mut opts = agent::node::AgentOptions::new(id, &args.fleet);
+        opts.barrier_timeout = Duration::from_millis(args.barrier_timeout_ms);
+        opts.startup_timeout = Duration::from_secs(args.startup_timeout_s);
+        let session = session.clone();
+        agents.spawn(async move { (id, agent::node::run_agent(session, opts).await) });
+    }
+    // Every robot's controller runs to its end; one that fails does not stop the others (their
+    // robots would be held by the simulator's watchdog for nothing).
+    let mut failed = false;
+    while let Some(joined) = agents.join_next().await {
+        match joined {
+            Ok((_, Ok(_))) => {}
+            Ok((id, Err(e))) => {
+                eprintln!("agent {id}: {e:#}");
+                failed = true;
+            }
+            Err(e) => {
+                eprintln!("agent: {e}");
+                failed = true;
+            }
+        }
+    }
+    if failed {
+        ExitCode::from(2)
+    } else {
+        ExitCode::SUCCESS
     }
 }

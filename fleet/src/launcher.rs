@@ -2,6 +2,12 @@
 //! one process, each with its own Zenoh session, so every message is real Zenoh traffic.
 //! `--processes`: the `simulator` and `agent` binaries as child processes.
 //!
+//! Sessions: by default every agent has its own session (and, with `--processes`, its own
+//! process), as robots on separate machines would. [`RunOptions::agents_per_session`] groups
+//! consecutive robots onto one session (one `agent --id A,B,..` process each), as one host that
+//! runs several robots' controllers would: their messages to each other stay inside zenoh's
+//! in-process routing, their messages to the others still cross TCP.
+//!
 //! Wiring: with no `-e/-l` the simulator listens on a free loopback port and every agent connects
 //! to it (multicast off); `-l ENDPOINT` makes the simulator listen there instead (reachable by
 //! outside clients); `-e ENDPOINT` (e.g. a zenohd router, with `-m client`) is passed to every role.
@@ -46,6 +52,9 @@ pub struct RunOptions {
     pub record: Option<PathBuf>,
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
     pub keep_trajectory: bool,
+    /// Robots whose agents share one Zenoh session (and, with `--processes`, one `agent`
+    /// process): 1 (default) gives every agent its own; N or more puts them all on one.
+    pub agents_per_session: usize,
 }
 
 impl RunOptions {
@@ -63,7 +72,21 @@ impl RunOptions {
             max_stretch: Duration::from_millis(300),
             record: None,
             keep_trajectory: false,
+            agents_per_session: 1,
         }
+    }
+
+    /// The robots to start, grouped by session: consecutive ids of the scenario,
+    /// `agents_per_session` to a group, the skipped ones left out.
+    pub fn session_groups(&self, scenario: &Scenario) -> Vec<Vec<u32>> {
+        let ids: Vec<u32> = scenario
+            .ids()
+            .into_iter()
+            .filter(|id| !self.skip_agents.contains(id))
+            .collect();
+        ids.chunks(self.agents_per_session.max(1))
+            .map(<[u32]>::to_vec)
+            .collect()
     }
 }
 
@@ -145,20 +168,20 @@ pub async fn run_embedded(
         None => None,
     };
     let mut agents = tokio::task::JoinSet::new();
-    for id in scenario.ids() {
-        if opts.skip_agents.contains(&id) {
-            continue;
-        }
+    for group in opts.session_groups(scenario) {
         let session = open(&agent_args).await?;
-        let mut a = AgentOptions::new(id, &opts.fleet);
-        if opts.realtime {
-            a.barrier_timeout = realtime_barrier_timeout(opts.max_stretch);
+        for id in group {
+            let mut a = AgentOptions::new(id, &opts.fleet);
+            if opts.realtime {
+                a.barrier_timeout = realtime_barrier_timeout(opts.max_stretch);
+            }
+            let session = session.clone();
+            agents.spawn(async move {
+                run_agent(session, a)
+                    .await
+                    .with_context(|| format!("agent {id}"))
+            });
         }
-        agents.spawn(async move {
-            run_agent(session, a)
-                .await
-                .with_context(|| format!("agent {id}"))
-        });
     }
     let result = sim.await.map_err(|e| anyhow!("simulator task: {e}"))??;
     // Agents stop on the final tick; give them a moment, then leave.
@@ -242,7 +265,8 @@ fn zenoh_flags(a: &ZenohArgs) -> Vec<String> {
     v
 }
 
-/// Runs the fleet as child processes (`simulator`, one `agent` per robot).
+/// Runs the fleet as child processes (`simulator`, one `agent` per session group, by default one
+/// per robot).
 ///
 /// Long, on purpose: each child's command line written out in full, so that what a user would
 /// type to start a role by hand is readable here.
@@ -293,19 +317,20 @@ pub async fn run_processes(
     own_process_group(&mut sim);
     let mut sim = sim.spawn().context("starting simulator")?;
     let mut agents = Vec::new();
-    for id in scenario.ids() {
-        if opts.skip_agents.contains(&id) {
-            continue;
-        }
+    for group in opts.session_groups(scenario) {
+        let ids: Vec<String> = group.iter().map(u32::to_string).collect();
         let mut a = tokio::process::Command::new(sibling_binary("agent")?);
-        a.args(["--id", &id.to_string(), "--fleet", &opts.fleet]);
+        a.args(["--id", &ids.join(","), "--fleet", &opts.fleet]);
         if opts.realtime {
             let t = realtime_barrier_timeout(opts.max_stretch);
             a.args(["--barrier-timeout-ms", &t.as_millis().to_string()]);
         }
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         own_process_group(&mut a);
-        agents.push(a.spawn().with_context(|| format!("starting agent {id}"))?);
+        agents.push(
+            a.spawn()
+                .with_context(|| format!("starting the agent of {}", ids.join(",")))?,
+        );
     }
     let logger = match &opts.record {
         Some(path) => {

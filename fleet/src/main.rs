@@ -77,6 +77,11 @@ struct RunArgs {
     /// Scenario agents not to start (to see the fleet carry on without them).
     #[arg(long, value_name = "ID")]
     skip_agent: Vec<u32>,
+    /// Robots whose agents share one Zenoh session (with --processes: one `agent --id A,B,..`
+    /// process), as one host serving several robots would; 1 gives each its own.
+    #[arg(long, default_value_t = 1, value_name = "K",
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    agents_per_session: usize,
     /// Draw the trajectories and the minimum-distance curve into this PNG.
     #[arg(long, value_name = "FILE.png")]
     plot: Option<PathBuf>,
@@ -234,6 +239,7 @@ fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
     opts.realtime = args.clock.realtime;
     opts.until = args.clock.until();
     opts.skip_agents = args.skip_agent;
+    opts.agents_per_session = args.agents_per_session;
     opts.wait_observers = args.wait_observers;
     opts.record = args.record;
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -38,8 +38,11 @@ fn same_result(a: &Summary, b: &Summary) {
 /// Runs `s` embedded as fleet `fleet` (lockstep) and asserts it succeeds with the reference loop's
 /// summary and trajectories, bit for bit; returns the run's summary.
 async fn embedded_equals_reference(s: &Scenario, fleet: &str) -> Summary {
+    embedded_equals_reference_with(s, RunOptions::new(fleet, ZenohArgs::default())).await
+}
+
+async fn embedded_equals_reference_with(s: &Scenario, mut opts: RunOptions) -> Summary {
     let (ref_sum, ref_trace) = reference(s);
-    let mut opts = RunOptions::new(fleet, ZenohArgs::default());
     opts.keep_trajectory = true;
     let (sum, traj) = run_embedded(s, &opts).await.unwrap();
     assert!(sum.success, "{}", sum.table());
@@ -57,6 +60,22 @@ async fn embedded_run_equals_reference_loop_bit_for_bit() {
     let (_, s) = scenario("intersection4.toml");
     let sum = embedded_equals_reference(&s, "it-embedded").await;
     assert_eq!(sum.barrier_timeouts, 0);
+}
+
+/// Agents grouped onto shared sessions (3, 3 and 2 robots: one host serving several robots),
+/// so that some barrier queries and plans stay inside one session and others cross TCP: the
+/// same run, bit for bit.
+#[tokio::test(flavor = "multi_thread")]
+async fn agents_sharing_sessions_equal_the_reference() {
+    let (_, s) = scenario("circle8.toml");
+    let mut opts = RunOptions::new("it-shared", ZenohArgs::default());
+    opts.agents_per_session = 3;
+    assert_eq!(
+        opts.session_groups(&s),
+        vec![vec![0, 1, 2], vec![3, 4, 5], vec![6, 7]]
+    );
+    let sum = embedded_equals_reference_with(&s, opts).await;
+    assert_eq!((sum.barrier_timeouts, sum.missing_plans), (0, 0));
 }
 
 /// Coloured rounds on Zenoh: agents of one round solve at the same time, each waiting only for
@@ -137,6 +156,32 @@ fn processes_run_equals_reference_loop() {
             .arg("run")
             .arg(&path)
             .args(["--processes", "--fleet", "it-processes", "--summary"])
+            .arg(&summary)
+            .arg("--trace")
+            .arg(&trace),
+    );
+    let sum: Summary = read_summary(&summary);
+    same_result(&sum, &ref_sum);
+    assert_eq!(
+        std::fs::read_to_string(&trace).unwrap(),
+        ref_trace,
+        "trajectories differ"
+    );
+}
+
+/// Two `agent` processes serving two robots each (`agent --id 0,1`, `agent --id 2,3`): the
+/// same run as one process per robot.
+#[test]
+fn agent_processes_serving_several_robots_equal_the_reference() {
+    let (path, s) = scenario("intersection4.toml");
+    let (ref_sum, ref_trace) = reference(&s);
+    let (summary, trace) = (tmp("proc2.json"), tmp("proc2.csv"));
+    run_ok(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(&path)
+            .args(["--processes", "--agents-per-session", "2"])
+            .args(["--fleet", "it-processes2", "--summary"])
             .arg(&summary)
             .arg("--trace")
             .arg(&trace),
@@ -425,13 +470,21 @@ async fn hostile_plans_change_nothing() {
 async fn forged_ticks_change_nothing() {
     let (_, s) = scenario("intersection4.toml");
     let (ref_sum, _) = reference(&s);
-    let (opts, endpoint) = listening_fleet("it-forged-ticks");
+    let (mut opts, endpoint) = listening_fleet("it-forged-ticks");
+    // The first tick waits for the stranger (its observer token, declared once it listens to
+    // the ticks): a run of 0.4 s could otherwise end before the stranger is connected.
+    opts.wait_observers = 1;
     let stranger = tokio::spawn(async move {
         let z = stranger_session(&endpoint).await;
         let key = "dmpc/it-forged-ticks/sim/tick";
         // Start once the real clock runs (a forged *first* tick is the resynchronisation's case,
         // tested in `agent::node::ticks`; it costs a few ticks, so the run would differ).
         let ticks = z.declare_subscriber(key).await.unwrap();
+        let _token = z
+            .liveliness()
+            .declare_token("dmpc/it-forged-ticks/alive/observer/stranger")
+            .await
+            .unwrap();
         let _ = ticks.recv_async().await;
         // Undeclared at once: a subscriber that stops draining its queue backs up the
         // simulator's `Block` publisher (docs/design.md, "Delivery") — a different attack.
