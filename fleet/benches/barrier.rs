@@ -1,7 +1,9 @@
-//! The sequence barrier on a real Zenoh mesh (embedded fleet: one process, one session per role,
-//! loopback TCP). `cargo bench -p fleet --bench barrier --profile dev [-- SIM_SECONDS]` prints,
-//! for N = 4, 16, 32, 64 robots on an antipodal circle (0.55 m spacing) in lockstep, with the
-//! paper's sequential ring and with coloured rounds side by side:
+//! The sequence barrier on a real Zenoh mesh (embedded fleet: one process, loopback TCP).
+//! `cargo bench -p fleet --bench barrier --profile dev [-- SIM_SECONDS]` prints, for N = 4, 16,
+//! 32, 64 robots on an antipodal circle (0.55 m spacing) in lockstep, three runs side by side:
+//! the paper's sequential ring and coloured rounds with one session per agent (robots on
+//! separate machines), and the sequential ring with every agent on one shared session (one host
+//! serving the whole fleet; the simulator keeps its own session, across TCP):
 //! * rounds per cycle at tick 0 (sequential: N);
 //! * hop (sequential): from a plan's publication to its successor's solve start (p50 / p99), the
 //!   time the barrier adds per agent in the sequence;
@@ -62,11 +64,16 @@ fn rounds(s: &Scenario) -> usize {
     .rounds()
 }
 
-async fn measure(s: &Scenario) -> Measured {
+async fn measure(s: &Scenario, agents_per_session: usize) -> Measured {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
-    let fleet = format!("bench-{}-{}", s.agents.len(), s.controller.schedule);
+    let fleet = format!(
+        "bench-{}-{}-{agents_per_session}",
+        s.agents.len(),
+        s.controller.schedule
+    );
     let mut opts = RunOptions::new(&fleet, ZenohArgs::loopback(vec![endpoint.clone()], vec![]));
     opts.wait_observers = 1;
+    opts.agents_per_session = agents_per_session;
     let plans: Arc<Mutex<PlanTimes>> = Arc::default();
     let p2 = plans.clone();
     let (fleet2, ep2) = (fleet.clone(), endpoint.clone());
@@ -143,9 +150,10 @@ fn main() {
          (cargo bench -p fleet --bench barrier --profile dev)"
     );
     println!(
-        "{:>3} {:>10} {:>6} {:>9} {:>9} {:>10} {:>10} {:>11} {:>11} {:>9} {:>6}",
+        "{:>3} {:>10} {:>9} {:>6} {:>9} {:>9} {:>10} {:>10} {:>11} {:>11} {:>9} {:>6}",
         "N",
         "schedule",
+        "sessions",
         "rounds",
         "hop p50",
         "hop p99",
@@ -158,9 +166,19 @@ fn main() {
     );
     for n in [4usize, 16, 32, 64] {
         let mut base = None;
-        for schedule in [common::Schedule::Sequential, common::Schedule::Coloured] {
+        let runs = [
+            (common::Schedule::Sequential, 1),
+            (common::Schedule::Coloured, 1),
+            (common::Schedule::Sequential, n),
+        ];
+        for (schedule, agents_per_session) in runs {
             let s = circle(n, sim_s, schedule);
-            let m = rt.block_on(measure(&s));
+            let m = rt.block_on(measure(&s, agents_per_session));
+            let sessions = if agents_per_session == 1 {
+                "each"
+            } else {
+                "shared"
+            };
             let speedup = base.map_or(String::new(), |b: f64| {
                 format!(" ({:.2}x)", b / m.wall_per_sim_s)
             });
@@ -173,9 +191,10 @@ fn main() {
                 }
             };
             println!(
-                "{:>3} {:>10} {:>6} {:>9} {:>9} {:>7} us {:>10.1} {:>11.1} {:>9.3} s {:>9.2}{} {:>6}",
+                "{:>3} {:>10} {:>9} {:>6} {:>9} {:>9} {:>7} us {:>10.1} {:>11.1} {:>9.3} s {:>9.2}{} {:>6}",
                 n,
                 schedule.to_string(),
+                sessions,
                 rounds(&s),
                 hop(50.0),
                 hop(99.0),
