@@ -523,6 +523,91 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
     );
 }
 
+/// Real time, processes, two robots to an agent process (`--agents-per-session 2`: `agent --id
+/// 0,1` and `agent --id 2,3`, one host serving two robots). SIGKILL of the process that serves
+/// robots 2 and 3 holds both (one failure domain, said in docs/design.md), robots 0 and 1 keep
+/// clear of them where they stand, and the same process started again brings both back.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_killed_process_serving_two_robots_holds_both_and_they_rejoin() {
+    let fleet = "it-rt-shared-kill";
+    let summary = tmp("rt-shared-kill.json");
+    let RunningFleet {
+        child: run,
+        endpoint,
+    } = spawn_fleet(
+        "intersection4.toml",
+        fleet,
+        &summary,
+        &[
+            "--realtime",
+            "--processes",
+            "--until",
+            "arrived",
+            "--agents-per-session",
+            "2",
+        ],
+    );
+    let keys = Keys::new(fleet);
+    let session = connect(&endpoint).await;
+    let (_states, seen) = record_states(&session, &keys).await;
+    let latest = |id: u32| {
+        let seen = seen.lock().unwrap();
+        seen.iter()
+            .rev()
+            .find_map(|(k, s)| s.get(&id).map(|st| (*k, st.pose)))
+    };
+    let deadline = Instant::now() + Duration::from_secs(40);
+    while latest(2).is_none_or(|(k, _)| k < 10) {
+        assert!(Instant::now() < deadline, "robot 2 never moved");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let pid = pid_of("agent", &format!("--id 2,3 --fleet {fleet} ")).expect("the process of 2,3");
+    // SAFETY: kill(2) on a process this test's fleet started.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let at_kill = [latest(2).unwrap(), latest(3).unwrap()];
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    for (id, (killed_at, pose)) in [2u32, 3].into_iter().zip(at_kill) {
+        let (k_later, pose_later) = latest(id).unwrap();
+        assert!(
+            k_later >= killed_at + 15,
+            "the clock stopped: {killed_at} -> {k_later}"
+        );
+        let drift = dist(&pose, &pose_later);
+        eprintln!("robot {id}: drift {drift:.3} m after the kill");
+        assert!(
+            drift <= 3.0 * 0.022 + 1e-9,
+            "robot {id} drove {drift:.3} m after its process died"
+        );
+    }
+    let again = fleet_tests::ChildGuard(
+        std::process::Command::new(fleet_tests::binary("agent"))
+            .args([
+                "--id",
+                "2,3",
+                "--fleet",
+                fleet,
+                "--barrier-timeout-ms",
+                "50",
+            ])
+            .args(["-e", &endpoint, "--no-multicast-scouting"])
+            .spawn()
+            .unwrap(),
+    );
+    let status = exit_of(run, Duration::from_secs(90))
+        .await
+        .expect("the run did not end after robots 2 and 3 came back");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    eprintln!("{}", sum.table());
+    assert_eq!((sum.arrived, sum.collisions), (4, 0), "{}", sum.table());
+    // Both robots held for the 2 s without a controller (20 ticks each, at least).
+    assert!(sum.watchdog_holds >= 2 * 15, "{}", sum.table());
+    assert!(
+        exit_of(again, Duration::from_secs(10)).await.is_some(),
+        "the restarted process ended too"
+    );
+}
+
 /// Real time, processes: SIGSTOP one agent for 3 s, then SIGCONT. Its robot is held while the
 /// agent is frozen, the other robots keep clear, and when it thaws it acts on the newest tick and
 /// its robot arrives.
