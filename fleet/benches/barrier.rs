@@ -1,6 +1,6 @@
 //! The sequence barrier on a real Zenoh mesh (embedded fleet: one process, loopback TCP).
-//! `cargo bench -p fleet --bench barrier --profile dev [-- SIM_SECONDS]` prints, for N = 4, 16,
-//! 32, 64 robots on an antipodal circle (0.55 m spacing) in lockstep, three runs side by side:
+//! `cargo bench -p fleet --bench barrier --profile dev [-- SIM_SECONDS [N,N,..]]` prints, for N =
+//! 4, 16, 32, 64 robots (or the Ns given) on an antipodal circle (0.55 m spacing) in lockstep, three runs side by side:
 //! the paper's sequential ring and coloured rounds with one session per agent (robots on
 //! separate machines), and the sequential ring with every agent on one shared session (one host
 //! serving the whole fleet; the simulator keeps its own session, across TCP):
@@ -137,10 +137,13 @@ async fn measure(s: &Scenario, agents_per_session: usize) -> Measured {
 }
 
 fn main() {
-    let sim_s: f64 = std::env::args()
-        .skip(1)
-        .find_map(|a| a.parse().ok())
-        .unwrap_or(20.0);
+    // `-- SIM_SECONDS [N,N,..]`: arguments cargo adds (`--bench`) are skipped.
+    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let sim_s: f64 = args.first().and_then(|a| a.parse().ok()).unwrap_or(20.0);
+    let sizes: Vec<usize> = args
+        .get(1)
+        .map(|a| a.split(',').filter_map(|n| n.parse().ok()).collect())
+        .unwrap_or_else(|| vec![4, 16, 32, 64]);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -164,7 +167,7 @@ fn main() {
         "x real",
         "safe"
     );
-    for n in [4usize, 16, 32, 64] {
+    for n in sizes {
         let mut base = None;
         let runs = [
             (common::Schedule::Sequential, 1),
