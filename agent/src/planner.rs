@@ -541,6 +541,7 @@ mod tests {
             id,
             poses,
             heading_for: Some(to),
+            to_go: 0.0,
             parked: false,
         }
     }
