@@ -35,9 +35,6 @@ pub struct Neighbour {
     /// neighbour when it is in its way, off the line to that point (see `crate::supervisor`).
     /// `None`: parked or idle.
     pub heading_for: Option<[f64; 2]>,
-    /// Length of the route it still has to go (its plan says so; 0 when not en route or
-    /// without a plan): priority in a jam under `JamPriority::ToGo`.
-    pub to_go: f64,
     /// It stands at its goal and gives way to a robot on its way that presses against it (its
     /// plan says so: at its goal, not idle), so a way through it is a way (`crate::planner`).
     pub parked: bool,
@@ -551,11 +548,6 @@ impl Controller {
             missing_plans: 0,
             plans_received: 0,
             en_route,
-            to_go_m: if en_route {
-                self.supervisor.to_go(&obs.pose)
-            } else {
-                0.0
-            },
             heading_for: self.steering_for.filter(|_| en_route),
             solve_started_unix_us: 0,
             published_unix_us: 0,

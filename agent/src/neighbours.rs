@@ -155,7 +155,6 @@ pub fn observe(
         id,
         poses: predict(plan, state, tick, horizon, dt),
         heading_for: plan.filter(|p| p.en_route).map(heading_for),
-        to_go: plan.filter(|p| p.en_route).map_or(0.0, |p| p.to_go_m),
         parked: plan.is_some_and(|p| !p.en_route && p.status != common::ControlStatus::Idle),
     }
 }
@@ -291,7 +290,6 @@ mod tests {
             missing_plans: 0,
             plans_received: 0,
             en_route: true,
-            to_go_m: 1.0,
             heading_for: Some([0.0, 0.0]),
             solve_started_unix_us: 0,
             published_unix_us: 0,

@@ -541,7 +541,6 @@ mod tests {
             id,
             poses,
             heading_for: Some(to),
-            to_go: 0.0,
             parked: false,
         }
     }

@@ -194,7 +194,6 @@ mod tests {
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let other = Neighbour {
             heading_for: None,
-            to_go: 0.0,
             parked: false,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
@@ -217,7 +216,6 @@ mod tests {
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let nbrs = [Neighbour {
             heading_for: None,
-            to_go: 0.0,
             parked: false,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
@@ -259,7 +257,7 @@ mod properties {
                    .iter()
                    .enumerate()
                    .map(|(i, (s, u))| Neighbour {
-                       heading_for: Some([0.0, 0.0]), to_go: 0.0,
+                       heading_for: Some([0.0, 0.0]),
     parked: false,
                        id: i as u32 + 1,
                        poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),

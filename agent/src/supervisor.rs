@@ -20,7 +20,7 @@ use crate::planner;
 use common::messages::Pose;
 use common::model::dist;
 use common::scenario::Arena;
-use common::{JamPriority, MpcSettings};
+use common::MpcSettings;
 use std::collections::VecDeque;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -92,39 +92,6 @@ impl Supervisor {
 
     pub fn detours(&self) -> u64 {
         self.detours
-    }
-
-    /// Length of the route still to go from `pose`: to the current waypoint, then leg by leg to
-    /// the last (0 when idle).
-    pub fn to_go(&self, pose: &Pose) -> f64 {
-        let Some(goal) = self.current_goal() else {
-            return 0.0;
-        };
-        let legs: f64 = self.route[self.waypoint..]
-            .windows(2)
-            .map(|w| dist(&w[0], &w[1]))
-            .sum();
-        dist(pose, &goal) + legs
-    }
-
-    /// Whether neighbour `id` goes before this robot in a jam (`jam_priority`): the lower id, or
-    /// the one with more route to go (what the makespan waits for), ties to the lower id.
-    fn goes_first(&self, id: u32, obs: &Observation, s: &MpcSettings) -> bool {
-        self.rank(id, obs, s) > self.rank(self.id, obs, s)
-    }
-
-    /// Robot `id`'s rank in a jam, this robot's or a neighbour's: the higher goes first.
-    fn rank(&self, id: u32, obs: &Observation, s: &MpcSettings) -> (f64, i64) {
-        let to_go = match s.jam_priority {
-            JamPriority::Id => 0.0,
-            JamPriority::ToGo if id == self.id => self.to_go(&obs.pose),
-            JamPriority::ToGo => obs
-                .neighbours
-                .iter()
-                .find(|n| n.id == id)
-                .map_or(0.0, |n| n.to_go),
-        };
-        (to_go, -i64::from(id))
     }
 
     /// The current detour point, if the robot is on a detour.
@@ -251,7 +218,7 @@ impl Supervisor {
         }
         let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
-        if !self.gives_way_in_a_jam(obs, d_goal, window, s) {
+        if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
         }
         // Out of the way of the robot that goes first: sideways to the line towards it (in a
@@ -261,10 +228,9 @@ impl Supervisor {
         let first = self
             .constrained_by
             .iter()
-            .map(|(id, _)| (*id, self.rank(*id, obs, s)))
-            .filter(|(_, rank)| *rank > self.rank(self.id, obs, s))
-            .max_by(|a, b| a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
-            .and_then(|(id, _)| obs.neighbours.iter().find(|n| n.id == id))
+            .filter(|(id, _)| *id < self.id)
+            .min_by_key(|(id, _)| *id)
+            .and_then(|(id, _)| obs.neighbours.iter().find(|n| n.id == *id))
             .map(|n| [n.poses[0][0], n.poses[0][1]]);
         let point = detour_point(
             pose,
@@ -359,12 +325,11 @@ impl Supervisor {
     /// second window in a row, when nobody outranks it).
     fn gives_way_in_a_jam(
         &mut self,
-        obs: &Observation,
+        pose: &Pose,
         d_goal: f64,
         window: usize,
         s: &MpcSettings,
     ) -> bool {
-        let pose = &obs.pose;
         self.progress.push_back((d_goal, [pose[0], pose[1]]));
         while self.progress.len() > window + 1 {
             self.progress.pop_front();
@@ -393,10 +358,7 @@ impl Supervisor {
             self.stalls = 0;
             return true;
         }
-        let outranked = self
-            .constrained_by
-            .iter()
-            .any(|(id, _)| self.goes_first(*id, obs, s));
+        let outranked = self.constrained_by.iter().any(|(id, _)| *id < self.id);
         if !outranked && self.stalls < 2 {
             return false;
         }
@@ -556,54 +518,8 @@ mod tests {
             id,
             poses: vec![[at[0], at[1], 0.0]; 21],
             heading_for: None,
-            to_go: 0.0,
             parked: false,
         }
-    }
-
-    #[test]
-    fn to_go_is_the_route_still_to_drive() {
-        let s = MpcSettings::default();
-        let mut sup = Supervisor::new(0, vec![[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]);
-        assert!((sup.to_go(&[0.0, 0.0, 0.0]) - 3.0).abs() < 1e-12);
-        sup.advance_route(&[1.0, 0.0, 0.0], &s);
-        assert!((sup.to_go(&[1.0, 0.0, 0.0]) - 2.0).abs() < 1e-12);
-        assert_eq!(Supervisor::new(0, vec![]).to_go(&[0.0, 0.0, 0.0]), 0.0);
-    }
-
-    /// `jam_priority`: by id, the lower id goes first; by route to go, the robot with more to go
-    /// (the one the makespan waits for), ties to the lower id, and a robot not on its way (to go
-    /// 0) never before one that is.
-    #[test]
-    fn the_robot_with_more_to_go_goes_first() {
-        let mut s = MpcSettings::default();
-        let sup = Supervisor::new(1, vec![[3.0, 0.0]]);
-        let with_to_go = |id: u32, to_go: f64| Neighbour {
-            to_go,
-            ..standing(id, [0.3, 0.0])
-        };
-        let neighbours = [
-            with_to_go(0, 1.0),
-            with_to_go(2, 5.0),
-            with_to_go(3, 3.0),
-            with_to_go(4, 0.0),
-        ];
-        let obs = Observation {
-            tick: 0,
-            pose: [0.0, 0.0, 0.0],
-            neighbours: &neighbours,
-        };
-        let first = |s: &MpcSettings| -> Vec<u32> {
-            (0..5)
-                .filter(|&id| id != 1 && sup.goes_first(id, &obs, s))
-                .collect()
-        };
-        assert_eq!(first(&s), vec![0]);
-        s.jam_priority = JamPriority::ToGo;
-        // Robot 1 has 3 m to go: robot 2 (5 m) goes first; robot 3 (3 m, a higher id) does not.
-        assert_eq!(first(&s), vec![2]);
-        let sup3 = Supervisor::new(4, vec![[3.0, 0.0]]);
-        assert!(sup3.goes_first(3, &obs, &s), "a tie goes to the lower id");
     }
 
     /// The scene that traded places for 15 s (tuning seed 1000, 8 robots, one per 0.5 m²): a
@@ -623,7 +539,6 @@ mod tests {
             id: 6,
             poses: vec![[1.05, 1.31, 0.2]; 21],
             heading_for: Some(goal_of_traveller),
-            to_go: 0.0,
             parked: false,
         };
         let others = [traveller.clone(), standing(4, [0.49, 1.60])];
@@ -665,7 +580,7 @@ mod tests {
             let traveller = Neighbour {
                 id: 1,
                 poses: vec![[from[0], from[1], heading]; 21],
-                heading_for: Some(to), to_go: 0.0,
+                heading_for: Some(to),
                 parked: false,
             };
             let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);
@@ -689,7 +604,6 @@ mod tests {
             id: 3,
             poses: vec![[0.4, 1.0, 0.0]; 21],
             heading_for: Some([1.8, 1.1]),
-            to_go: 0.0,
             parked: false,
         };
         assert!(!way_is_clear_of(

@@ -145,14 +145,12 @@ fn accepted_solutions_satisfy_their_constraints() {
             // A neighbour parked on the straight path, and one crossing it.
             let parked = Neighbour {
                 heading_for: None,
-                to_go: 0.0,
                 parked: false,
                 id: 7,
                 poses: vec![[0.0, 0.02, 0.0]; 21],
             };
             let crossing = Neighbour {
                 heading_for: None,
-                to_go: 0.0,
                 parked: false,
                 id: 8,
                 poses: rollout_midpoint(
@@ -200,7 +198,6 @@ fn accepted_solutions_satisfy_their_constraints() {
 fn paper_constraint_leaves_positions_unrestricted() {
     let parked = Neighbour {
         heading_for: None,
-        to_go: 0.0,
         parked: false,
         id: 1,
         poses: vec![[0.0, 0.0, 0.0]; 21],
@@ -285,13 +282,13 @@ proptest! {
         let s = MpcSettings { collision: mode, ..Default::default() };
         let mut c = controller(pose, [goal.0, goal.1], s.clone());
         let mut nbrs: Vec<Neighbour> = others.iter().enumerate().map(|(i, (p, v, w))| Neighbour {
-            heading_for: None, to_go: 0.0,
+            heading_for: None,
  parked: false,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { heading_for: None, to_go: 0.0,
+            nbrs.push(Neighbour { heading_for: None,
  parked: false, id: 9, poses: vec![pose; 21] });
         }
         let mut x = pose;
@@ -337,14 +334,12 @@ fn broken_inputs_never_give_unsafe_commands() {
     let bad = [
         Neighbour {
             heading_for: None,
-            to_go: 0.0,
             parked: false,
             id: 1,
             poses: vec![[f64::NAN, 0.0, 0.0]; 21],
         },
         Neighbour {
             heading_for: None,
-            to_go: 0.0,
             parked: false,
             id: 2,
             poses: vec![[0.1, 0.0, 0.0]; 3],

@@ -78,18 +78,6 @@ impl fmt::Display for NeighbourMode {
     }
 }
 
-/// Who goes first in a jam (see `agent::supervisor`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum JamPriority {
-    /// A lower id goes first.
-    #[default]
-    Id,
-    /// The robot with more of its route still to go goes first (ties: the lower id): the robot
-    /// that would arrive last is the one the makespan waits for.
-    ToGo,
-}
-
 /// In which order the agents of one cycle solve (see `agent::neighbours::SolveOrder`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[cfg_attr(feature = "net", derive(clap::ValueEnum))]
@@ -266,8 +254,6 @@ pub struct MpcSettings {
     /// few more per priority rank, so that the robots of a symmetric jam do not all move at once.
     pub stall_window: usize,
     pub stall_progress: f64,
-    /// Who has priority in a jam.
-    pub jam_priority: JamPriority,
     pub detour_ticks: usize,
     /// Lateral offset of the detour waypoint.
     pub detour_offset: f64,
@@ -310,7 +296,6 @@ impl Default for MpcSettings {
             yield_angle_deg: 45.0,
             pass_range: 1.6,
             stall_window: 30,
-            jam_priority: JamPriority::Id,
             stall_progress: 0.05,
             detour_ticks: 30,
             detour_offset: 0.6,

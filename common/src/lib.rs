@@ -21,8 +21,6 @@ pub mod tasks;
 #[cfg(feature = "net")]
 pub mod zenoh_args;
 
-pub use config::{
-    CollisionMode, JamPriority, MpcSettings, NeighbourMode, QpSolver, RunEnd, Schedule,
-};
+pub use config::{CollisionMode, MpcSettings, NeighbourMode, QpSolver, RunEnd, Schedule};
 pub use messages::{CmdMsg, ControlStatus, MetricsMsg, PlanMsg, Pose, StateMsg, Summary, TickMsg};
 pub use scenario::Scenario;

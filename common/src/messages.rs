@@ -85,11 +85,6 @@ pub struct PlanMsg {
     /// The robot has a goal it has not reached yet (parked robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
-    /// Length of the route it still has to go, metres (to its current waypoint, then leg by leg
-    /// to its final goal); 0 when not en route. Decides priority in a jam under
-    /// `jam_priority = "to_go"`.
-    #[serde(default)]
-    pub to_go_m: f64,
     /// The point it steered for this cycle (its goal, a waypoint round standing robots, a
     /// detour), while `en_route`: a parked robot in its way gives way off the line to it, and
     /// not onto it.
@@ -479,7 +474,6 @@ mod tests {
             missing_plans: 0,
             plans_received: 0,
             en_route: false,
-            to_go_m: 0.0,
             heading_for: None,
             solve_started_unix_us: 0,
             published_unix_us: 0,

@@ -24,8 +24,6 @@ pub fn admissible(p: &PlanMsg, key_id: Option<u32>, horizon: usize, ids: &[u32],
         && p.inputs.len() == horizon
         && p.poses.iter().flatten().all(|v| v.is_finite())
         && p.heading_for.iter().flatten().all(|v| v.is_finite())
-        && p.to_go_m.is_finite()
-        && p.to_go_m >= 0.0
         && ids.contains(&p.id)
         && key_id == Some(p.id)
         && p.cycle.saturating_add(2) >= now
@@ -172,11 +170,6 @@ mod tests {
             !admissible(&q, Some(1), 20, &[0, 1], 10),
             "a waypoint at infinity"
         );
-        for to_go in [f64::NAN, f64::INFINITY, -1.0] {
-            let mut q = p.clone();
-            q.to_go_m = to_go;
-            assert!(!admissible(&q, Some(1), 20, &[0, 1], 10), "to go {to_go}");
-        }
     }
 
     proptest! {
