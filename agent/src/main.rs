@@ -24,6 +24,11 @@ struct Args {
     /// Longest wait for the predecessor's plan, milliseconds.
     #[arg(long, default_value_t = 2000)]
     barrier_timeout_ms: u64,
+    /// Added to the barrier timeout for each agent (or round) before this one in the cycle's
+    /// chain, milliseconds: in lockstep the last agent's wait is everyone's cycle before it. 0 in
+    /// real time.
+    #[arg(long, default_value_t = common::CHAIN_ALLOWANCE.as_millis() as u64)]
+    chain_allowance_ms: u64,
     /// Longest wait for the simulator at start-up, seconds.
     #[arg(long, default_value_t = 30)]
     startup_timeout_s: u64,
@@ -49,6 +54,7 @@ async fn main() -> ExitCode {
     for &id in &ids {
         let mut opts = agent::node::AgentOptions::new(id, &args.fleet);
         opts.barrier_timeout = Duration::from_millis(args.barrier_timeout_ms);
+        opts.chain_allowance = Duration::from_millis(args.chain_allowance_ms);
         opts.startup_timeout = Duration::from_secs(args.startup_timeout_s);
         let session = session.clone();
         agents.spawn(async move { (id, agent::node::run_agent(session, opts).await) });

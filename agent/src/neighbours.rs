@@ -93,6 +93,17 @@ impl SolveOrder {
         }
     }
 
+    /// How many steps of the cycle's chain come before `me`: the agents before it (sequential) or
+    /// the rounds before its round (coloured). What `me` may legitimately wait for grows with it
+    /// (`common::CHAIN_ALLOWANCE`).
+    pub fn steps_before(&self, me: u32) -> usize {
+        match (self.schedule, self.round.get(&me)) {
+            (_, None) => 0,
+            (Schedule::Sequential, Some(_)) => self.round.keys().filter(|&&j| j < me).count(),
+            (Schedule::Coloured, Some(&r)) => r as usize,
+        }
+    }
+
     /// The round of `id` (0 for everyone in the sequential schedule).
     pub fn round(&self, id: u32) -> Option<u32> {
         self.round.get(&id).copied()
@@ -345,6 +356,9 @@ mod tests {
         assert_eq!(wanted_cycle(3, 4, &s, 0), None);
         assert_eq!(s.rounds(), 4);
         assert_eq!(s.groups(), vec![vec![0], vec![1], vec![3], vec![4]]);
+        // The chain before each agent: the alive agents before it (2 is not alive).
+        let steps: Vec<usize> = [0, 1, 2, 3, 4].iter().map(|&i| s.steps_before(i)).collect();
+        assert_eq!(steps, vec![0, 1, 0, 2, 3]);
     }
 
     /// Coloured: a 64-robot circle (0.55 m spacing, radius 2.5 m) needs far fewer rounds than
@@ -361,6 +375,10 @@ mod tests {
             2.5,
         );
         assert!(s.rounds() <= 12, "{} rounds", s.rounds());
+        // Coloured, the chain before an agent is the rounds before its round.
+        for &i in &order {
+            assert_eq!(s.steps_before(i), s.round(i).unwrap() as usize);
+        }
         for &i in &order {
             for j in select(NeighbourMode::Proximity, i, &order, &pos, 2.5) {
                 assert_ne!(s.round(i), s.round(j), "{i} and {j}");

@@ -78,6 +78,16 @@ impl fmt::Display for NeighbourMode {
     }
 }
 
+/// Lockstep: how much longer than its base timeout an agent may wait for each step of the cycle's
+/// chain before it (each agent before it in the ring, or each round before its round), and the
+/// simulator for each agent's command. In a chain the last agent's legitimate wait is the sum of
+/// everyone's cycle before it: 64 agent processes on 2 cores took 1.2 s to pass tick 0 along the
+/// ring in one run; in another, with a flat 2 s timeout, agents 20–62 of the ring timed out at
+/// tick 0 (133 barrier timeouts and 438 missing plans in all: a run that left the reference). A hung agent still costs its
+/// successor one base timeout plus this per step; real time does not scale (the clock's stretch
+/// bounds every wait there).
+pub const CHAIN_ALLOWANCE: std::time::Duration = std::time::Duration::from_millis(100);
+
 /// In which order the agents of one cycle solve (see `agent::neighbours::SolveOrder`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[cfg_attr(feature = "net", derive(clap::ValueEnum))]

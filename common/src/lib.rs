@@ -21,6 +21,8 @@ pub mod tasks;
 #[cfg(feature = "net")]
 pub mod zenoh_args;
 
-pub use config::{CollisionMode, MpcSettings, NeighbourMode, QpSolver, RunEnd, Schedule};
+pub use config::{
+    CollisionMode, MpcSettings, NeighbourMode, QpSolver, RunEnd, Schedule, CHAIN_ALLOWANCE,
+};
 pub use messages::{CmdMsg, ControlStatus, MetricsMsg, PlanMsg, Pose, StateMsg, Summary, TickMsg};
 pub use scenario::Scenario;

@@ -138,7 +138,10 @@ async fn measure(s: &Scenario, agents_per_session: usize) -> Measured {
 
 fn main() {
     // `-- SIM_SECONDS [N,N,..]`: arguments cargo adds (`--bench`) are skipped.
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
     let sim_s: f64 = args.first().and_then(|a| a.parse().ok()).unwrap_or(20.0);
     let sizes: Vec<usize> = args
         .get(1)

@@ -43,7 +43,7 @@ pub struct RunOptions {
     pub startup_timeout: Duration,
     /// Observers to wait for before the first tick (see `SimOptions::wait_observers`).
     pub wait_observers: usize,
-    /// Lockstep: longest wait for one tick's commands.
+    /// Lockstep: longest wait for one tick's commands (plus `common::CHAIN_ALLOWANCE` per agent).
     pub cmd_timeout: Duration,
     /// Real time: how long past its beat a tick may wait for a missing command (see
     /// `SimOptions::max_stretch`).
@@ -52,6 +52,10 @@ pub struct RunOptions {
     pub record: Option<PathBuf>,
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
     pub keep_trajectory: bool,
+    /// Lockstep: the agents' barrier timeout and what it grows by per step of the chain before an
+    /// agent (`AgentOptions`' defaults: 2 s and `common::CHAIN_ALLOWANCE`). Real time sets its own.
+    pub barrier_timeout: Duration,
+    pub chain_allowance: Duration,
     /// Robots whose agents share one Zenoh session (and, with `--processes`, one `agent`
     /// process): 1 (default) gives every agent its own; N or more puts them all on one.
     pub agents_per_session: usize,
@@ -73,6 +77,8 @@ impl RunOptions {
             record: None,
             keep_trajectory: false,
             agents_per_session: 1,
+            barrier_timeout: Duration::from_secs(2),
+            chain_allowance: common::CHAIN_ALLOWANCE,
         }
     }
 
@@ -172,8 +178,11 @@ pub async fn run_embedded(
         let session = open(&agent_args).await?;
         for id in group {
             let mut a = AgentOptions::new(id, &opts.fleet);
+            a.barrier_timeout = opts.barrier_timeout;
+            a.chain_allowance = opts.chain_allowance;
             if opts.realtime {
                 a.barrier_timeout = realtime_barrier_timeout(opts.max_stretch);
+                a.chain_allowance = Duration::ZERO;
             }
             let session = session.clone();
             agents.spawn(async move {
@@ -324,6 +333,7 @@ pub async fn run_processes(
         if opts.realtime {
             let t = realtime_barrier_timeout(opts.max_stretch);
             a.args(["--barrier-timeout-ms", &t.as_millis().to_string()]);
+            a.args(["--chain-allowance-ms", "0"]);
         }
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         own_process_group(&mut a);

@@ -32,7 +32,8 @@ struct Args {
     /// before the first tick.
     #[arg(long, default_value_t = 0)]
     wait_observers: usize,
-    /// Lockstep: longest wait for one tick's commands, milliseconds.
+    /// Lockstep: longest wait for one tick's commands, milliseconds, plus `common::CHAIN_ALLOWANCE`
+    /// (100 ms) per agent of the scenario: the last command comes after everyone's cycle.
     #[arg(long, default_value_t = 2000)]
     cmd_timeout_ms: u64,
     /// Real time: how long past its wall-clock beat a tick may wait for a missing command before

@@ -78,6 +78,40 @@ async fn agents_sharing_sessions_equal_the_reference() {
     assert_eq!((sum.barrier_timeouts, sum.missing_plans), (0, 0));
 }
 
+/// In lockstep the last agent of a ring waits for everyone's cycle before it, so its barrier
+/// timeout grows with its place in the chain (`common::CHAIN_ALLOWANCE` per agent before it; the
+/// simulator's wait for commands likewise). Here the base timeout is 1 ms, far less than the 15
+/// hops of a 16-robot ring: with the allowance no agent times out on its predecessor; without it
+/// (a flat 1 ms, as a flat 2 s was for 64 agent processes on 2 cores) the agents late in the ring
+/// do. (Plans fetched past the barrier keep their own short timeout, so this run is not compared
+/// with the reference.)
+#[tokio::test(flavor = "multi_thread")]
+async fn the_barrier_timeout_grows_with_the_chain_before_an_agent() {
+    let text =
+        "name = 'ring16'\nmax_time = 2.0\narena = { min = [-2.3, -2.3], max = [2.3, 2.3] }\n\
+        [circle]\nn = 16\nradius = 1.4\n";
+    let s = Scenario::parse(text, "ring16", "ring16").unwrap();
+    let run = |fleet: &str, allowance: Duration| {
+        let mut opts = RunOptions::new(fleet, ZenohArgs::default());
+        opts.until = common::RunEnd::MaxTime;
+        opts.barrier_timeout = Duration::from_millis(1);
+        opts.chain_allowance = allowance;
+        opts
+    };
+    let (sum, _) = run_embedded(&s, &run("it-chain", common::CHAIN_ALLOWANCE))
+        .await
+        .unwrap();
+    assert_eq!(sum.barrier_timeouts, 0, "{}", sum.table());
+    let (flat, _) = run_embedded(&s, &run("it-chain-flat", Duration::ZERO))
+        .await
+        .unwrap();
+    assert!(flat.barrier_timeouts > 0, "{}", flat.table());
+    eprintln!(
+        "barrier timeouts: {} with the allowance, {} with a flat 1 ms",
+        sum.barrier_timeouts, flat.barrier_timeouts
+    );
+}
+
 /// Coloured rounds on Zenoh: agents of one round solve at the same time, each waiting only for
 /// its neighbours of earlier rounds; the run equals the reference loop's rounds bit for bit. On
 /// circle8 the rounds are fewer than the robots (opposite robots are not neighbours), so this is

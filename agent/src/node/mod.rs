@@ -49,6 +49,9 @@ pub struct AgentOptions {
     /// Longest wait for the predecessor's plan. In lockstep the simulator's clock waits for us, so
     /// this only guards against a hung predecessor; in real time use a fraction of dt.
     pub barrier_timeout: Duration,
+    /// Added to `barrier_timeout` for each step of the cycle's chain before this agent
+    /// (`common::CHAIN_ALLOWANCE` in lockstep; zero in real time).
+    pub chain_allowance: Duration,
     /// Longest wait for the simulator to serve the scenario at start-up.
     pub startup_timeout: Duration,
 }
@@ -59,6 +62,7 @@ impl AgentOptions {
             id,
             fleet: fleet.into(),
             barrier_timeout: Duration::from_secs(2),
+            chain_allowance: common::CHAIN_ALLOWANCE,
             startup_timeout: Duration::from_secs(30),
         }
     }
@@ -311,13 +315,19 @@ impl AgentNode {
         // Sequential: the ring's barrier, on the predecessor. Coloured rounds: no predecessor;
         // the fetch of the earlier rounds' plans below is the barrier.
         let sequential = self.controller.settings().schedule == Schedule::Sequential;
+        // What this agent may wait for grows with the chain before it (docs/design.md, "The
+        // sequence barrier").
+        let steps_before = u32::try_from(solve_order.steps_before(self.id)).unwrap_or(u32::MAX);
+        let wait = self.opts.barrier_timeout + self.opts.chain_allowance * steps_before;
         let mut barrier_wait_us = if sequential {
-            self.wait_for_predecessor(&order, k).await
+            self.wait_for_predecessor(&order, k, wait).await
         } else {
             0
         };
         let fetching = Instant::now();
-        let (neighbours, late) = self.observe_neighbours(tick, &order, &solve_order).await;
+        let (neighbours, late) = self
+            .observe_neighbours(tick, &order, &solve_order, wait)
+            .await;
         if !sequential {
             barrier_wait_us = fetching.elapsed().as_micros() as u64;
         }
@@ -403,9 +413,9 @@ impl AgentNode {
         )
     }
 
-    /// The sequence barrier: waits (at most `barrier_timeout`) for the predecessor's plan of
-    /// cycle `k`; returns the microseconds waited.
-    async fn wait_for_predecessor(&mut self, order: &[u32], k: u64) -> u64 {
+    /// The sequence barrier: waits (at most `wait`) for the predecessor's plan of cycle `k`;
+    /// returns the microseconds waited.
+    async fn wait_for_predecessor(&mut self, order: &[u32], k: u64, wait: Duration) -> u64 {
         let started = Instant::now();
         let Some(p) = order.iter().copied().rfind(|&o| o < self.id) else {
             return 0;
@@ -426,7 +436,7 @@ impl AgentNode {
         let timeout = if self.silent_predecessor.is_some() {
             brief(self.opts.barrier_timeout)
         } else {
-            self.opts.barrier_timeout
+            wait
         };
         let again = self.silent_predecessor.is_none();
         match barrier::get_plan(&self.session, &self.keys, p, k, timeout, again).await {
@@ -471,6 +481,7 @@ impl AgentNode {
         tick: &TickMsg,
         order: &[u32],
         solve_order: &neighbours::SolveOrder,
+        wait: Duration,
     ) -> (Vec<Neighbour>, Vec<u32>) {
         let (k, s) = (tick.tick, self.controller.settings());
         let positions: Vec<(u32, [f64; 2])> = tick
@@ -514,9 +525,9 @@ impl AgentNode {
         // Sequential: the barrier already waited for the ring; this only fetches what the
         // subscription has not brought yet. Coloured: this is the barrier.
         let full = if sequential {
-            self.opts.barrier_timeout.min(Duration::from_millis(500))
+            wait.min(Duration::from_millis(500))
         } else {
-            self.opts.barrier_timeout
+            wait
         };
         let asks = self.asks(&missing, full);
         let fetched = barrier::get_plans(&self.session, &self.keys, &asks).await;

@@ -43,7 +43,8 @@ pub struct SimOptions {
     /// How long to wait for the scenario's agents to come alive before starting without the
     /// missing ones.
     pub startup_timeout: Duration,
-    /// Lockstep: the longest wait for one tick's commands.
+    /// Lockstep: the longest wait for one tick's commands, before `common::CHAIN_ALLOWANCE` per
+    /// agent is added.
     pub cmd_timeout: Duration,
     /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
     /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
@@ -414,7 +415,10 @@ pub async fn run_simulator(
         let dt = Duration::from_secs_f64(scenario.dt);
         Clock::real_time(dt, opts.max_stretch, Instant::now())
     } else {
-        Clock::lockstep(opts.cmd_timeout)
+        // The last command of a tick comes after everyone's cycle in the chain: the wait grows
+        // with the fleet as the agents' barrier waits do (`common::CHAIN_ALLOWANCE`).
+        let n = u32::try_from(ids.len()).unwrap_or(u32::MAX);
+        Clock::lockstep(opts.cmd_timeout + common::CHAIN_ALLOWANCE * n)
     };
     outputs.metrics(&world).await?;
     while !finished(&world, opts.until, max_ticks) && !opts.stop.load(Ordering::SeqCst) {
