@@ -21,16 +21,16 @@ struct Args {
     /// Key prefix: dmpc/<fleet>/...
     #[arg(long, default_value = "demo")]
     fleet: String,
-    /// Longest wait for the predecessor's plan, milliseconds.
-    #[arg(long, default_value_t = 2000)]
+    /// Longest wait for the predecessor's plan, milliseconds (at most an hour).
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     barrier_timeout_ms: u64,
     /// Added to the barrier timeout for each agent (or round) before this one in the cycle's
     /// chain, milliseconds: in lockstep the last agent's wait is everyone's cycle before it. 0 in
     /// real time.
-    #[arg(long, default_value_t = common::CHAIN_ALLOWANCE.as_millis() as u64)]
+    #[arg(long, default_value_t = common::CHAIN_ALLOWANCE.as_millis() as u64, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     chain_allowance_ms: u64,
     /// Longest wait for the simulator at start-up, seconds.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(..=86_400))]
     startup_timeout_s: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,

@@ -25,8 +25,8 @@ struct Args {
     clock: common::config::ClockArgs,
     #[command(flatten)]
     output: common::config::OutputArgs,
-    /// Longest wait for the scenario's agents at start-up, seconds.
-    #[arg(long, default_value_t = 20.0)]
+    /// Longest wait for the scenario's agents at start-up, seconds (0 to a day).
+    #[arg(long, default_value_t = 20.0, value_parser = seconds)]
     startup_timeout_s: f64,
     /// Wait for this many observers (loggers, scripts holding an `alive/observer/*` token)
     /// before the first tick.
@@ -34,12 +34,12 @@ struct Args {
     wait_observers: usize,
     /// Lockstep: longest wait for one tick's commands, milliseconds, plus `common::CHAIN_ALLOWANCE`
     /// (100 ms) per agent of the scenario: the last command comes after everyone's cycle.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     cmd_timeout_ms: u64,
     /// Real time: how long past its wall-clock beat a tick may wait for a missing command before
     /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
     /// on a stale command; the stretch is in the summary.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     max_stretch_ms: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
@@ -91,5 +91,16 @@ async fn main() -> ExitCode {
             eprintln!("simulator: {e:#}");
             ExitCode::from(2)
         }
+    }
+}
+
+/// A duration flag in seconds: a finite number from 0 to a day (`Duration::from_secs_f64`
+/// panics on NaN, negative or huge values).
+fn seconds(text: &str) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|e| format!("{e}"))?;
+    if v.is_finite() && (0.0..=86_400.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{text} is not a number of seconds from 0 to 86400"))
     }
 }

@@ -445,6 +445,30 @@ fn every_binary_answers_help() {
         Some(2),
         "agent without --id is bad input"
     );
+    // Durations a `Duration` could not hold (or NaN) are refused by name, never a panic.
+    let scenario = repo().join("scenarios/intersection4.toml");
+    let refused: [(&str, Vec<&str>); 4] = [
+        (
+            "agent",
+            vec!["--id", "0", "--chain-allowance-ms", "99999999999"],
+        ),
+        ("agent", vec!["--id", "0,x"]),
+        ("simulator", vec!["--startup-timeout-s", "nan"]),
+        (
+            "simulator",
+            vec!["--cmd-timeout-ms", "18446744073709551615"],
+        ),
+    ];
+    for (b, args) in refused {
+        let mut c = Command::new(binary(b));
+        if b == "simulator" {
+            c.arg("--scenario").arg(&scenario);
+        }
+        let out = c.args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{b} {args:?}: {err}");
+        assert!(err.contains("invalid value"), "{b} {args:?}: {err}");
+    }
 }
 
 /// Options of an embedded fleet that listens on a fresh loopback port, and that endpoint.

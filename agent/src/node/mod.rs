@@ -318,7 +318,10 @@ impl AgentNode {
         // What this agent may wait for grows with the chain before it (docs/design.md, "The
         // sequence barrier").
         let steps_before = u32::try_from(solve_order.steps_before(self.id)).unwrap_or(u32::MAX);
-        let wait = self.opts.barrier_timeout + self.opts.chain_allowance * steps_before;
+        let wait = self
+            .opts
+            .barrier_timeout
+            .saturating_add(self.opts.chain_allowance.saturating_mul(steps_before));
         let mut barrier_wait_us = if sequential {
             self.wait_for_predecessor(&order, k, wait).await
         } else {

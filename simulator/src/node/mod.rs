@@ -418,7 +418,10 @@ pub async fn run_simulator(
         // The last command of a tick comes after everyone's cycle in the chain: the wait grows
         // with the fleet as the agents' barrier waits do (`common::CHAIN_ALLOWANCE`).
         let n = u32::try_from(ids.len()).unwrap_or(u32::MAX);
-        Clock::lockstep(opts.cmd_timeout + common::CHAIN_ALLOWANCE * n)
+        Clock::lockstep(
+            opts.cmd_timeout
+                .saturating_add(common::CHAIN_ALLOWANCE.saturating_mul(n)),
+        )
     };
     outputs.metrics(&world).await?;
     while !finished(&world, opts.until, max_ticks) && !opts.stop.load(Ordering::SeqCst) {
