@@ -34,6 +34,23 @@ fn reached(seen: &Seen, id: u32, p: [f64; 2], tol: f64, from: u64) -> Option<u64
         .map(|(k, _)| *k)
 }
 
+/// Robot `id`'s newest published state: its tick and pose.
+fn latest_state(seen: &Seen, id: u32) -> Option<(u64, common::Pose)> {
+    let seen = seen.lock().unwrap();
+    seen.iter()
+        .rev()
+        .find_map(|(k, s)| s.get(&id).map(|st| (*k, st.pose)))
+}
+
+/// Waits until robot `id` has been seen at tick 10 or later (1 s of driving), at most 40 s.
+async fn wait_until_under_way(seen: &Seen, id: u32) {
+    let deadline = Instant::now() + Duration::from_secs(40);
+    while latest_state(seen, id).is_none_or(|(k, _)| k < 10) {
+        assert!(Instant::now() < deadline, "robot {id} never moved");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// Every robot's published state, by tick, for as long as the subscriber lives.
 async fn record_states(
     session: &zenoh::Session,
@@ -464,18 +481,8 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
     let keys = Keys::new(fleet);
     let session = connect(&endpoint).await;
     let (_states, seen) = record_states(&session, &keys).await;
-    let latest = |id: u32| {
-        let seen = seen.lock().unwrap();
-        seen.iter()
-            .rev()
-            .find_map(|(k, s)| s.get(&id).map(|st| (*k, st.pose)))
-    };
-    // Wait until robot 1 is under way (1 s of driving).
-    let deadline = Instant::now() + Duration::from_secs(40);
-    while latest(1).is_none_or(|(k, _)| k < 10) {
-        assert!(Instant::now() < deadline, "robot 1 never moved");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let latest = |id: u32| latest_state(&seen, id);
+    wait_until_under_way(&seen, 1).await;
     let pid = agent_pid(fleet, 1).expect("agent 1's process");
     // SAFETY: kill(2) on a process this test's fleet started.
     unsafe { libc::kill(pid, libc::SIGKILL) };
@@ -550,17 +557,8 @@ async fn a_killed_process_serving_two_robots_holds_both_and_they_rejoin() {
     let keys = Keys::new(fleet);
     let session = connect(&endpoint).await;
     let (_states, seen) = record_states(&session, &keys).await;
-    let latest = |id: u32| {
-        let seen = seen.lock().unwrap();
-        seen.iter()
-            .rev()
-            .find_map(|(k, s)| s.get(&id).map(|st| (*k, st.pose)))
-    };
-    let deadline = Instant::now() + Duration::from_secs(40);
-    while latest(2).is_none_or(|(k, _)| k < 10) {
-        assert!(Instant::now() < deadline, "robot 2 never moved");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let latest = |id: u32| latest_state(&seen, id);
+    wait_until_under_way(&seen, 2).await;
     let pid = pid_of("agent", &format!("--id 2,3 --fleet {fleet} ")).expect("the process of 2,3");
     // SAFETY: kill(2) on a process this test's fleet started.
     unsafe { libc::kill(pid, libc::SIGKILL) };

@@ -180,16 +180,19 @@ async fn a_late_real_time_fleet_stretches_its_clock_and_equals_the_reference() {
     );
 }
 
-#[test]
-fn processes_run_equals_reference_loop() {
+/// `fleet run intersection4 --processes EXTRA..` as fleet `fleet`: the summary and the
+/// trajectories of the reference loop, bit for bit.
+fn processes_equal_reference(fleet: &str, extra: &[&str]) {
     let (path, s) = scenario("intersection4.toml");
     let (ref_sum, ref_trace) = reference(&s);
-    let (summary, trace) = (tmp("proc.json"), tmp("proc.csv"));
+    let (summary, trace) = (tmp(&format!("{fleet}.json")), tmp(&format!("{fleet}.csv")));
     run_ok(
         Command::new(binary("fleet"))
             .arg("run")
             .arg(&path)
-            .args(["--processes", "--fleet", "it-processes", "--summary"])
+            .args(["--processes", "--fleet", fleet])
+            .args(extra)
+            .arg("--summary")
             .arg(&summary)
             .arg("--trace")
             .arg(&trace),
@@ -203,30 +206,16 @@ fn processes_run_equals_reference_loop() {
     );
 }
 
+#[test]
+fn processes_run_equals_reference_loop() {
+    processes_equal_reference("it-processes", &[]);
+}
+
 /// Two `agent` processes serving two robots each (`agent --id 0,1`, `agent --id 2,3`): the
 /// same run as one process per robot.
 #[test]
 fn agent_processes_serving_several_robots_equal_the_reference() {
-    let (path, s) = scenario("intersection4.toml");
-    let (ref_sum, ref_trace) = reference(&s);
-    let (summary, trace) = (tmp("proc2.json"), tmp("proc2.csv"));
-    run_ok(
-        Command::new(binary("fleet"))
-            .arg("run")
-            .arg(&path)
-            .args(["--processes", "--agents-per-session", "2"])
-            .args(["--fleet", "it-processes2", "--summary"])
-            .arg(&summary)
-            .arg("--trace")
-            .arg(&trace),
-    );
-    let sum: Summary = read_summary(&summary);
-    same_result(&sum, &ref_sum);
-    assert_eq!(
-        std::fs::read_to_string(&trace).unwrap(),
-        ref_trace,
-        "trajectories differ"
-    );
+    processes_equal_reference("it-processes2", &["--agents-per-session", "2"]);
 }
 
 /// Every process in client mode, through a real zenohd started here.
