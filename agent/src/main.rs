@@ -40,7 +40,7 @@ struct Args {
 async fn main() -> ExitCode {
     common::zenoh_args::init_logging();
     let args = Args::parse();
-    let mut ids = args.id.clone();
+    let mut ids = args.id;
     ids.sort_unstable();
     ids.dedup();
     let session = match open(&args.zenoh).await {

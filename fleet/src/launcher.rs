@@ -53,7 +53,7 @@ pub struct RunOptions {
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
     pub keep_trajectory: bool,
     /// Lockstep: the agents' barrier timeout and what it grows by per step of the chain before an
-    /// agent (`AgentOptions`' defaults: 2 s and `common::CHAIN_ALLOWANCE`). Real time sets its own.
+    /// agent (`AgentOptions`' defaults). Real time uses its own ([`RunOptions::agent_timing`]).
     pub barrier_timeout: Duration,
     pub chain_allowance: Duration,
     /// Robots whose agents share one Zenoh session (and, with `--processes`, one `agent`
@@ -77,8 +77,19 @@ impl RunOptions {
             record: None,
             keep_trajectory: false,
             agents_per_session: 1,
-            barrier_timeout: Duration::from_secs(2),
-            chain_allowance: common::CHAIN_ALLOWANCE,
+            barrier_timeout: AgentOptions::new(0, fleet).barrier_timeout,
+            chain_allowance: AgentOptions::new(0, fleet).chain_allowance,
+        }
+    }
+
+    /// Every agent's barrier timeout and chain allowance, embedded or as a process: the lockstep
+    /// settings, or in real time a fraction of the clock's stretch and no allowance (the stretch
+    /// bounds every wait there).
+    pub fn agent_timing(&self) -> (Duration, Duration) {
+        if self.realtime {
+            (realtime_barrier_timeout(self.max_stretch), Duration::ZERO)
+        } else {
+            (self.barrier_timeout, self.chain_allowance)
         }
     }
 
@@ -178,12 +189,7 @@ pub async fn run_embedded(
         let session = open(&agent_args).await?;
         for id in group {
             let mut a = AgentOptions::new(id, &opts.fleet);
-            a.barrier_timeout = opts.barrier_timeout;
-            a.chain_allowance = opts.chain_allowance;
-            if opts.realtime {
-                a.barrier_timeout = realtime_barrier_timeout(opts.max_stretch);
-                a.chain_allowance = Duration::ZERO;
-            }
+            (a.barrier_timeout, a.chain_allowance) = opts.agent_timing();
             let session = session.clone();
             agents.spawn(async move {
                 run_agent(session, a)
@@ -330,11 +336,9 @@ pub async fn run_processes(
         let ids: Vec<String> = group.iter().map(u32::to_string).collect();
         let mut a = tokio::process::Command::new(sibling_binary("agent")?);
         a.args(["--id", &ids.join(","), "--fleet", &opts.fleet]);
-        if opts.realtime {
-            let t = realtime_barrier_timeout(opts.max_stretch);
-            a.args(["--barrier-timeout-ms", &t.as_millis().to_string()]);
-            a.args(["--chain-allowance-ms", "0"]);
-        }
+        let (barrier, chain) = opts.agent_timing();
+        a.args(["--barrier-timeout-ms", &barrier.as_millis().to_string()]);
+        a.args(["--chain-allowance-ms", &chain.as_millis().to_string()]);
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         own_process_group(&mut a);
         agents.push(

@@ -42,6 +42,24 @@ fn latest_state(seen: &Seen, id: u32) -> Option<(u64, common::Pose)> {
         .find_map(|(k, s)| s.get(&id).map(|st| (*k, st.pose)))
 }
 
+/// Asserts that robot `id`, whose controller died when it was at `pose` at tick `killed_at`, is
+/// held: the clock ran on (15 ticks or more since) and the robot moved at most the tick in flight
+/// and the states still on their way, at v_max (3 × 0.022 m; measured 0.022 m). Driving on its
+/// last command it would move 0.44 m in 2 s.
+fn assert_held(seen: &Seen, id: u32, (killed_at, pose): (u64, common::Pose)) {
+    let (k_later, pose_later) = latest_state(seen, id).unwrap();
+    assert!(
+        k_later >= killed_at + 15,
+        "the clock stopped: {killed_at} -> {k_later}"
+    );
+    let drift = dist(&pose, &pose_later);
+    eprintln!("robot {id}: killed at tick {killed_at} {pose:?}; tick {k_later} {pose_later:?}: drift {drift:.3} m");
+    assert!(
+        drift <= 3.0 * 0.022 + 1e-9,
+        "robot {id} drove {drift:.3} m after its controller died"
+    );
+}
+
 /// Waits until robot `id` has been seen at tick 10 or later (1 s of driving), at most 40 s.
 async fn wait_until_under_way(seen: &Seen, id: u32) {
     let deadline = Instant::now() + Duration::from_secs(40);
@@ -486,22 +504,9 @@ async fn a_killed_agent_stops_its_robot_and_a_restarted_one_rejoins() {
     let pid = agent_pid(fleet, 1).expect("agent 1's process");
     // SAFETY: kill(2) on a process this test's fleet started.
     unsafe { libc::kill(pid, libc::SIGKILL) };
-    let (killed_at, pose_at_kill) = latest(1).unwrap();
+    let at_kill = latest(1).unwrap();
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let (k_later, pose_later) = latest(1).unwrap();
-    assert!(
-        k_later >= killed_at + 15,
-        "the clock kept running: {killed_at} -> {k_later}"
-    );
-    // Held at the first tick without its command: at most the tick in flight and the states
-    // still on their way, at v_max (0.022 m a tick; measured 0.022 m). Driving on its last
-    // command, it would move 0.44 m in these 2 s.
-    let drift = dist(&pose_at_kill, &pose_later);
-    eprintln!("killed {pid} at tick {killed_at} {pose_at_kill:?}; tick {k_later} {pose_later:?}: drift {drift:.3}");
-    assert!(
-        drift <= 3.0 * 0.022 + 1e-9,
-        "robot 1 drove {drift:.3} m after its agent died"
-    );
+    assert_held(&seen, 1, at_kill);
     let (_, still) = latest(1).unwrap();
     tokio::time::sleep(Duration::from_millis(500)).await;
     assert_eq!(
@@ -564,18 +569,8 @@ async fn a_killed_process_serving_two_robots_holds_both_and_they_rejoin() {
     unsafe { libc::kill(pid, libc::SIGKILL) };
     let at_kill = [latest(2).unwrap(), latest(3).unwrap()];
     tokio::time::sleep(Duration::from_secs(2)).await;
-    for (id, (killed_at, pose)) in [2u32, 3].into_iter().zip(at_kill) {
-        let (k_later, pose_later) = latest(id).unwrap();
-        assert!(
-            k_later >= killed_at + 15,
-            "the clock stopped: {killed_at} -> {k_later}"
-        );
-        let drift = dist(&pose, &pose_later);
-        eprintln!("robot {id}: drift {drift:.3} m after the kill");
-        assert!(
-            drift <= 3.0 * 0.022 + 1e-9,
-            "robot {id} drove {drift:.3} m after its process died"
-        );
+    for (id, at) in [2u32, 3].into_iter().zip(at_kill) {
+        assert_held(&seen, id, at);
     }
     let again = fleet_tests::ChildGuard(
         std::process::Command::new(fleet_tests::binary("agent"))
