@@ -1,0 +1,161 @@
+//! What one barrier hop can cost between two Zenoh sessions on this host, before any of our
+//! code runs: the one-way time of a plan-sized (2.5 kB) message, as a put to a subscriber and as
+//! the reply to a query that was held until the plan existed (the sequence barrier's way), with
+//! zenoh's default unicast transport and with its `lowlatency` transport.
+//!
+//! `cargo run -p fleet --example zenoh_hop [-- SAMPLES [IDLE_US]]` (peer sessions in one process over
+//! tcp/127.0.0.1, multicast off; the four cases interleaved so the machine's noise hits them
+//! alike). The fleet's measured hop is in `cargo bench -p fleet --bench barrier`.
+
+use common::metrics::percentile;
+use common::zenoh_args::ZenohArgs;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::query::{ConsolidationMode, Query};
+use zenoh::Session;
+
+const PLAN_BYTES: usize = 2500;
+
+/// Two sessions, `a` listening and `b` connected, with or without the low-latency transport.
+async fn pair(lowlatency: bool) -> anyhow::Result<(Session, Session)> {
+    let ep = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port()?);
+    let mut sessions = Vec::new();
+    for (listen, connect) in [(vec![ep.clone()], vec![]), (vec![], vec![ep.clone()])] {
+        let mut config = ZenohArgs::loopback(listen, connect).to_config()?;
+        if lowlatency {
+            // `lowlatency` requires QoS off (zenoh's DEFAULT_CONFIG.json5).
+            for (key, value) in [
+                ("transport/unicast/lowlatency", "true"),
+                ("transport/unicast/qos/enabled", "false"),
+            ] {
+                config
+                    .insert_json5(key, value)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+            }
+        }
+        sessions.push(
+            zenoh::open(config)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?,
+        );
+    }
+    let b = sessions.pop().unwrap();
+    Ok((sessions.pop().unwrap(), b))
+}
+
+/// One-way microseconds of `samples` puts and `samples` held-query replies, interleaved.
+async fn measure(
+    a: &Session,
+    b: &Session,
+    samples: usize,
+    idle: Duration,
+) -> anyhow::Result<[Vec<u64>; 2]> {
+    let err = |e: zenoh::Error| anyhow::anyhow!("{e}");
+    let held: Arc<Mutex<Vec<Query>>> = Arc::default();
+    let h = held.clone();
+    let _queryable = a
+        .declare_queryable("hop/query")
+        .callback(move |q| h.lock().unwrap().push(q))
+        .await
+        .map_err(err)?;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let _sub = b
+        .declare_subscriber("hop/put")
+        .callback(move |_| {
+            let _ = tx.send(());
+        })
+        .await
+        .map_err(err)?;
+    let publisher = a.declare_publisher("hop/put").await.map_err(err)?;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let payload = vec![b'x'; PLAN_BYTES];
+    let (mut puts, mut replies) = (Vec::new(), Vec::new());
+    while replies.len() < samples {
+        // A put, received by a subscriber callback that wakes a task (as the agents' are).
+        let t0 = Instant::now();
+        publisher.put(payload.clone()).await.map_err(err)?;
+        rx.recv().await;
+        puts.push(t0.elapsed().as_micros() as u64);
+        tokio::time::sleep(idle).await;
+        // A query asked before the answer exists, held, then answered.
+        let answers = b
+            .get("hop/query")
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(1))
+            .await
+            .map_err(err)?;
+        let query = loop {
+            if let Some(q) = held.lock().unwrap().pop() {
+                break q;
+            }
+            tokio::time::sleep(Duration::from_micros(200)).await;
+        };
+        tokio::time::sleep(idle).await;
+        let t0 = Instant::now();
+        query
+            .reply("hop/query", payload.clone())
+            .await
+            .map_err(err)?;
+        let answer = answers
+            .recv_async()
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if answer.result().is_ok() {
+            replies.push(t0.elapsed().as_micros() as u64);
+        }
+        drop(query);
+        tokio::time::sleep(idle).await;
+    }
+    Ok([puts, replies])
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> anyhow::Result<()> {
+    let arg = |i: usize, default: u64| -> anyhow::Result<u64> {
+        Ok(std::env::args()
+            .nth(i)
+            .map(|s| s.parse())
+            .transpose()?
+            .unwrap_or(default))
+    };
+    let samples = arg(1, 1000)? as usize;
+    // Idle before each message: in a fleet the receiver has waited for its turn (its threads
+    // parked), which costs a wake-up that back-to-back ping-pong (0) does not pay.
+    let idle = Duration::from_micros(arg(2, 2000)?);
+    let default = pair(false).await?;
+    let low = pair(true).await?;
+    let mut all: [[Vec<u64>; 2]; 2] = Default::default();
+    // Interleaved in rounds of 100, so a noisy moment hits both transports alike.
+    for _ in 0..samples.div_ceil(100) {
+        for (i, (a, b)) in [&default, &low].into_iter().enumerate() {
+            let [p, r] = measure(a, b, 100, idle).await?;
+            all[i][0].extend(p);
+            all[i][1].extend(r);
+        }
+    }
+    println!(
+        "one-way, {PLAN_BYTES} B, two peer sessions over tcp/127.0.0.1, {samples} samples each, {} us idle before each",
+        idle.as_micros()
+    );
+    println!(
+        "{:>12} {:>22} {:>9} {:>9}",
+        "transport", "message", "p50", "p99"
+    );
+    let base = percentile(&all[0][0], 50.0) as f64;
+    for (t, name) in ["default", "lowlatency"].iter().enumerate() {
+        for (m, what) in ["put -> subscriber", "held query's reply"]
+            .iter()
+            .enumerate()
+        {
+            let v = &all[t][m];
+            let p50 = percentile(v, 50.0);
+            println!(
+                "{name:>12} {what:>22} {:>6} us {:>6} us  ({:.2}x the default put)",
+                p50,
+                percentile(v, 99.0),
+                p50 as f64 / base
+            );
+        }
+    }
+    Ok(())
+}
