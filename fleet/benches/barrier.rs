@@ -11,7 +11,9 @@
 //!   rounds' plans), p50;
 //! * plans received per agent per tick (an agent subscribes to its neighbours' plan keys only)
 //!   and plan bytes published per tick;
-//! * wall time per simulated second and the real-time factor.
+//! * wall time per simulated second and the real-time factor;
+//! * then, for the sequential runs, where a tick's wall time goes: the agents' solves, the hops
+//!   between them and the turnaround through the simulator, summed along the ring.
 //!
 //! An observer session subscribes to the plans and is waited for before the first tick.
 
@@ -36,6 +38,11 @@ struct Measured {
     /// Plans the agents' subscriptions delivered, per agent per tick.
     received_per_agent_tick: f64,
     success: bool,
+    /// Sequential only: a tick's critical path, per tick (ms, medians over ticks): the agents'
+    /// solve-to-publication times summed, the hops summed, and the turnaround from the last
+    /// agent's publication to the first agent's solve start of the next tick (its command to the
+    /// simulator, the world step, the next tick to every agent).
+    path_ms: Option<[f64; 3]>,
 }
 
 fn circle(n: usize, max_time: f64, schedule: common::Schedule) -> Scenario {
@@ -121,6 +128,23 @@ async fn measure(s: &Scenario, agents_per_session: usize) -> Measured {
             }
         }
     }
+    let path_ms = (s.controller.schedule == common::Schedule::Sequential).then(|| {
+        let (mut solving, mut hopping, mut turnaround) = (Vec::new(), Vec::new(), Vec::new());
+        for tick in 0..sum.ticks {
+            let row: Option<Vec<_>> = ids.iter().map(|&i| plans.get(&(tick, i))).collect();
+            let Some(row) = row else { continue };
+            solving.push(row.iter().map(|p| p.1.saturating_sub(p.0)).sum::<u64>());
+            hopping.push(
+                row.windows(2)
+                    .map(|w| w[1].0.saturating_sub(w[0].1))
+                    .sum::<u64>(),
+            );
+            if let Some(next) = plans.get(&(tick + 1, ids[0])) {
+                turnaround.push(next.0.saturating_sub(row.last().unwrap().1));
+            }
+        }
+        [solving, hopping, turnaround].map(|v| percentile(&v, 50.0) as f64 / 1000.0)
+    });
     let waits: Vec<u64> = plans.values().map(|p| p.2).collect();
     let bytes: usize = plans.values().map(|p| p.3).sum();
     let sim_s = sum.ticks as f64 * s.dt;
@@ -133,6 +157,7 @@ async fn measure(s: &Scenario, agents_per_session: usize) -> Measured {
         received_per_agent_tick: sum.plans_received as f64
             / (sum.ticks.max(1) * s.agents.len() as u64) as f64,
         success: sum.collisions == 0,
+        path_ms,
     }
 }
 
@@ -170,6 +195,7 @@ fn main() {
         "x real",
         "safe"
     );
+    let mut paths = Vec::new();
     for n in sizes {
         let mut base = None;
         let runs = [
@@ -213,6 +239,25 @@ fn main() {
                 m.success,
             );
             let _ = m.sim_s;
+            paths.extend(
+                m.path_ms
+                    .map(|p| (n, sessions, p, m.wall_per_sim_s * 100.0)),
+            );
         }
+    }
+    println!(
+        "\nsequential ring, one tick's critical path (medians over ticks, ms): the agents' solves \
+         (solve start to publication, summed), the hops (summed), the turnaround (last plan to the \
+         next tick's first solve)"
+    );
+    println!(
+        "{:>3} {:>9} {:>9} {:>9} {:>11} {:>9} {:>13}",
+        "N", "sessions", "solves", "hops", "turnaround", "sum", "wall per tick"
+    );
+    for (n, sessions, [solves, hops, turnaround], wall) in paths {
+        println!(
+            "{n:>3} {sessions:>9} {solves:>9.1} {hops:>9.1} {turnaround:>11.1} {:>9.1} {wall:>13.1}",
+            solves + hops + turnaround
+        );
     }
 }
