@@ -239,10 +239,8 @@ fn main() {
                 m.success,
             );
             let _ = m.sim_s;
-            paths.extend(
-                m.path_ms
-                    .map(|p| (n, sessions, p, m.wall_per_sim_s * 100.0)),
-            );
+            let wall_per_tick_ms = m.wall_per_sim_s * s.dt * 1000.0;
+            paths.extend(m.path_ms.map(|p| (n, sessions, p, wall_per_tick_ms)));
         }
     }
     println!(
