@@ -43,7 +43,7 @@ pub struct RunOptions {
     pub startup_timeout: Duration,
     /// Observers to wait for before the first tick (see `SimOptions::wait_observers`).
     pub wait_observers: usize,
-    /// Lockstep: longest wait for one tick's commands (plus `common::CHAIN_ALLOWANCE` per agent).
+    /// Lockstep: longest wait for one tick's commands (plus `chain_allowance` per agent).
     pub cmd_timeout: Duration,
     /// Real time: how long past its beat a tick may wait for a missing command (see
     /// `SimOptions::max_stretch`).
@@ -53,7 +53,8 @@ pub struct RunOptions {
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
     pub keep_trajectory: bool,
     /// Lockstep: the agents' barrier timeout and what it grows by per step of the chain before an
-    /// agent (`AgentOptions`' defaults). Real time uses its own ([`RunOptions::agent_timing`]).
+    /// agent (`AgentOptions`' defaults); the simulator's command wait grows by the same allowance
+    /// per agent. Real time uses its own ([`RunOptions::agent_timing`]).
     pub barrier_timeout: Duration,
     pub chain_allowance: Duration,
     /// Robots whose agents share one Zenoh session (and, with `--processes`, one `agent`
@@ -63,6 +64,7 @@ pub struct RunOptions {
 
 impl RunOptions {
     pub fn new(fleet: &str, zenoh: ZenohArgs) -> Self {
+        let agent = AgentOptions::new(0, fleet);
         RunOptions {
             fleet: fleet.into(),
             zenoh,
@@ -77,8 +79,8 @@ impl RunOptions {
             record: None,
             keep_trajectory: false,
             agents_per_session: 1,
-            barrier_timeout: AgentOptions::new(0, fleet).barrier_timeout,
-            chain_allowance: AgentOptions::new(0, fleet).chain_allowance,
+            barrier_timeout: agent.barrier_timeout,
+            chain_allowance: agent.chain_allowance,
         }
     }
 
@@ -167,6 +169,7 @@ pub async fn run_embedded(
     sim_opts.startup_timeout = opts.startup_timeout;
     sim_opts.wait_observers = opts.wait_observers + usize::from(opts.record.is_some());
     sim_opts.cmd_timeout = opts.cmd_timeout;
+    sim_opts.chain_allowance = opts.chain_allowance;
     sim_opts.max_stretch = opts.max_stretch;
     sim_opts.keep_trajectory = opts.keep_trajectory;
     let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
@@ -314,6 +317,10 @@ pub async fn run_processes(
     sim.args([
         "--cmd-timeout-ms",
         &opts.cmd_timeout.as_millis().to_string(),
+    ]);
+    sim.args([
+        "--chain-allowance-ms",
+        &opts.chain_allowance.as_millis().to_string(),
     ]);
     if let Some(t) = trace {
         sim.arg("--trace").arg(t);

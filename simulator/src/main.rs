@@ -32,10 +32,14 @@ struct Args {
     /// before the first tick.
     #[arg(long, default_value_t = 0)]
     wait_observers: usize,
-    /// Lockstep: longest wait for one tick's commands, milliseconds, plus `common::CHAIN_ALLOWANCE`
-    /// (100 ms) per agent of the scenario: the last command comes after everyone's cycle.
+    /// Lockstep: longest wait for one tick's commands, milliseconds, plus --chain-allowance-ms per
+    /// agent of the scenario: the last command comes after everyone's cycle.
     #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     cmd_timeout_ms: u64,
+    /// Lockstep: added to --cmd-timeout-ms per agent, milliseconds; give it the agents' own
+    /// --chain-allowance-ms.
+    #[arg(long, default_value_t = common::CHAIN_ALLOWANCE.as_millis() as u64, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
+    chain_allowance_ms: u64,
     /// Real time: how long past its wall-clock beat a tick may wait for a missing command before
     /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
     /// on a stale command; the stretch is in the summary.
@@ -63,6 +67,7 @@ async fn main() -> ExitCode {
     opts.wait_observers = args.wait_observers;
     opts.keep_trajectory = args.output.trace.is_some();
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
+    opts.chain_allowance = Duration::from_millis(args.chain_allowance_ms);
     opts.max_stretch = Duration::from_millis(args.max_stretch_ms);
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
     let result = async {

@@ -436,7 +436,7 @@ fn every_binary_answers_help() {
     );
     // Durations a `Duration` could not hold (or NaN) are refused by name, never a panic.
     let scenario = repo().join("scenarios/intersection4.toml");
-    let refused: [(&str, Vec<&str>); 4] = [
+    let refused: [(&str, Vec<&str>); 5] = [
         (
             "agent",
             vec!["--id", "0", "--chain-allowance-ms", "99999999999"],
@@ -447,6 +447,7 @@ fn every_binary_answers_help() {
             "simulator",
             vec!["--cmd-timeout-ms", "18446744073709551615"],
         ),
+        ("simulator", vec!["--chain-allowance-ms", "99999999999"]),
     ];
     for (b, args) in refused {
         let mut c = Command::new(binary(b));

@@ -43,9 +43,13 @@ pub struct SimOptions {
     /// How long to wait for the scenario's agents to come alive before starting without the
     /// missing ones.
     pub startup_timeout: Duration,
-    /// Lockstep: the longest wait for one tick's commands, before `common::CHAIN_ALLOWANCE` per
-    /// agent is added.
+    /// Lockstep: the longest wait for one tick's commands, before `chain_allowance` per agent is
+    /// added.
     pub cmd_timeout: Duration,
+    /// Lockstep: added to `cmd_timeout` per agent of the scenario — the agents' own allowance per
+    /// step of the chain (`common::CHAIN_ALLOWANCE` by default), since a tick's last command comes
+    /// after everyone's cycle.
+    pub chain_allowance: Duration,
     /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
     /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
     pub max_missed_ticks: u32,
@@ -69,6 +73,7 @@ impl SimOptions {
             stop: Arc::new(AtomicBool::new(false)),
             startup_timeout: Duration::from_secs(20),
             cmd_timeout: Duration::from_secs(2),
+            chain_allowance: common::CHAIN_ALLOWANCE,
             max_missed_ticks: 3,
             max_stretch: Duration::from_millis(300),
             wait_observers: 0,
@@ -416,11 +421,11 @@ pub async fn run_simulator(
         Clock::real_time(dt, opts.max_stretch, Instant::now())
     } else {
         // The last command of a tick comes after everyone's cycle in the chain: the wait grows
-        // with the fleet as the agents' barrier waits do (`common::CHAIN_ALLOWANCE`).
+        // with the fleet as the agents' barrier waits do.
         let n = u32::try_from(ids.len()).unwrap_or(u32::MAX);
         Clock::lockstep(
             opts.cmd_timeout
-                .saturating_add(common::CHAIN_ALLOWANCE.saturating_mul(n)),
+                .saturating_add(opts.chain_allowance.saturating_mul(n)),
         )
     };
     outputs.metrics(&world).await?;
