@@ -1,11 +1,11 @@
 //! What one barrier hop can cost between two Zenoh sessions on this host, before any of our
 //! code runs: the one-way time of a plan-sized (2.5 kB) message, as a put to a subscriber and as
-//! the reply to a query that was held until the plan existed (the sequence barrier's way), with
-//! zenoh's default unicast transport and with its `lowlatency` transport.
+//! the reply to a query that was held until the plan existed (the sequence barrier's way), over
+//! loopback TCP and over a Unix socket, each with zenoh's default unicast transport and with its
+//! `lowlatency` transport.
 //!
-//! `cargo run -p fleet --example zenoh_hop [-- SAMPLES [IDLE_US]]` (peer sessions in one process over
-//! tcp/127.0.0.1, multicast off; the four cases interleaved so the machine's noise hits them
-//! alike). The fleet's measured hop is in `cargo bench -p fleet --bench barrier`.
+//! `cargo run -p fleet --example zenoh_hop [-- SAMPLES [IDLE_US]]` (peer sessions in one process,
+//! multicast off; the cases interleaved so the machine's noise hits them alike). The fleet's measured hop is in `cargo bench -p fleet --bench barrier`.
 
 use common::metrics::percentile;
 use common::zenoh_args::ZenohArgs;
@@ -16,9 +16,19 @@ use zenoh::Session;
 
 const PLAN_BYTES: usize = 2500;
 
-/// Two sessions, `a` listening and `b` connected, with or without the low-latency transport.
-async fn pair(lowlatency: bool) -> anyhow::Result<(Session, Session)> {
-    let ep = format!("tcp/127.0.0.1:{}", fleet::launcher::free_port()?);
+/// Two sessions, `a` listening and `b` connected, over loopback TCP or a Unix socket, with or
+/// without the low-latency transport.
+async fn pair(unix: bool, lowlatency: bool) -> anyhow::Result<(Session, Session)> {
+    let ep = if unix {
+        let path = std::env::temp_dir().join(format!(
+            "zenoh_hop-{}-{}.sock",
+            std::process::id(),
+            fleet::launcher::free_port()?
+        ));
+        format!("unixsock-stream/{}", path.display())
+    } else {
+        format!("tcp/127.0.0.1:{}", fleet::launcher::free_port()?)
+    };
     let mut sessions = Vec::new();
     for (listen, connect) in [(vec![ep.clone()], vec![]), (vec![], vec![ep.clone()])] {
         let mut config = ZenohArgs::loopback(listen, connect).to_config()?;
@@ -122,27 +132,31 @@ async fn main() -> anyhow::Result<()> {
     // Idle before each message: in a fleet the receiver has waited for its turn (its threads
     // parked), which costs a wake-up that back-to-back ping-pong (0) does not pay.
     let idle = Duration::from_micros(arg(2, 2000)?);
-    let default = pair(false).await?;
-    let low = pair(true).await?;
-    let mut all: [[Vec<u64>; 2]; 2] = Default::default();
-    // Interleaved in rounds of 100, so a noisy moment hits both transports alike.
+    let cases = [
+        ("tcp", pair(false, false).await?),
+        ("tcp lowlatency", pair(false, true).await?),
+        ("unixsock", pair(true, false).await?),
+        ("unix lowlatency", pair(true, true).await?),
+    ];
+    let mut all: Vec<[Vec<u64>; 2]> = vec![Default::default(); cases.len()];
+    // Interleaved in rounds of 100, so a noisy moment hits every transport alike.
     for _ in 0..samples.div_ceil(100) {
-        for (i, (a, b)) in [&default, &low].into_iter().enumerate() {
+        for (i, (_, (a, b))) in cases.iter().enumerate() {
             let [p, r] = measure(a, b, 100, idle).await?;
             all[i][0].extend(p);
             all[i][1].extend(r);
         }
     }
     println!(
-        "one-way, {PLAN_BYTES} B, two peer sessions over tcp/127.0.0.1, {samples} samples each, {} us idle before each",
+        "one-way, {PLAN_BYTES} B, two peer sessions in one process, {samples} samples each, {} us idle before each",
         idle.as_micros()
     );
     println!(
-        "{:>12} {:>22} {:>9} {:>9}",
+        "{:>16} {:>22} {:>9} {:>9}",
         "transport", "message", "p50", "p99"
     );
     let base = percentile(&all[0][0], 50.0) as f64;
-    for (t, name) in ["default", "lowlatency"].iter().enumerate() {
+    for (t, (name, _)) in cases.iter().enumerate() {
         for (m, what) in ["put -> subscriber", "held query's reply"]
             .iter()
             .enumerate()
@@ -150,7 +164,7 @@ async fn main() -> anyhow::Result<()> {
             let v = &all[t][m];
             let p50 = percentile(v, 50.0);
             println!(
-                "{name:>12} {what:>22} {:>6} us {:>6} us  ({:.2}x the default put)",
+                "{name:>16} {what:>22} {:>6} us {:>6} us  ({:.2}x the tcp put)",
                 p50,
                 percentile(v, 99.0),
                 p50 as f64 / base
