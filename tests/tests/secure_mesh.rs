@@ -202,25 +202,28 @@ fn encrypted_mesh(name: &str, fleet: &str, scheme: &str, mtls: bool) -> (PathBuf
     (dir, router)
 }
 
-/// Ignored in the test command: zenoh 1.10.2's TLS-over-TCP link drops under load (a read/write
-/// race on one rustls stream: "TX task failed: handshake not complete", README), so lockstep runs
-/// lose messages and replies and leave the reference. Run it with `--ignored`; `TLS_EXACT=1`
-/// also asserts equality with the reference (4 of 5 runs here failed it).
+/// The same identities over TLS over TCP, with mutual TLS (as the QUIC test below): the outside
+/// checks, the two of mTLS, and a run equal to the reference. zenoh 1.10.2's own TLS link read and
+/// wrote one rustls stream from two tasks at once (eclipse-zenoh/zenoh#2557): links closed under
+/// load and 6 of 7 such runs left the reference (one with a collision, README). It passes with
+/// our copy of the link (`vendor/zenoh-link-tls`) in the binaries and in zenohd
+/// (`scripts/install-zenohd`).
 #[test]
-#[ignore = "zenoh's TLS link drops under load (open finding, README)"]
-fn the_same_identities_work_over_tls() {
-    let (dir, _router) = encrypted_mesh("secure-tls", "it-secure-tls", "tls", false);
-    check_from_outside(&dir, "it-secure-tls");
-    fleet_through(
-        &dir,
-        "it-secure-tls",
-        std::env::var_os("TLS_EXACT").is_some(),
-    );
+fn the_same_identities_work_over_tls_with_client_certificates() {
+    let (dir, _router) = encrypted_mesh("secure-tls", "it-secure-tls", "tls", true);
+    let text = check_from_outside(&dir, "it-secure-tls");
+    for check in [
+        "a client without a client certificate is refused (mTLS)",
+        "agent 0's password with agent 1's certificate cannot put agent 0's plan (mTLS)",
+    ] {
+        assert!(text.contains(&format!("ok   {check}")), "{check}:\n{text}");
+    }
+    fleet_through(&dir, "it-secure-tls", true);
 }
 
 /// The same identities over QUIC (TLS 1.3 inside, the same certificates and config section),
 /// with mutual TLS: every role also holds a client certificate (common name = the role), and the
-/// ACL's subjects are password *and* certificate. Exact, where TLS over TCP is not (see above):
+/// ACL's subjects are password *and* certificate. Exact, as TLS over TCP (above) with our copy of its link:
 /// the outside checks, two more for mTLS (no client certificate: refused; agent 0's password with
 /// agent 1's certificate: cannot put agent 0's plan), and a run equal to the reference.
 #[test]
