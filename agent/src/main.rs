@@ -32,6 +32,10 @@ struct Args {
     /// Longest wait for the simulator at start-up, seconds.
     #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(..=86_400))]
     startup_timeout_s: u64,
+    /// How long the simulator's liveliness token may be gone before the agent exits, seconds: a
+    /// token also vanishes while only this agent's link is down, and comes back with it.
+    #[arg(long, default_value_t = 5.0, value_parser = grace_seconds)]
+    simulator_grace_s: f64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -56,6 +60,7 @@ async fn main() -> ExitCode {
         opts.barrier_timeout = Duration::from_millis(args.barrier_timeout_ms);
         opts.chain_allowance = Duration::from_millis(args.chain_allowance_ms);
         opts.startup_timeout = Duration::from_secs(args.startup_timeout_s);
+        opts.simulator_grace = Duration::from_secs_f64(args.simulator_grace_s);
         let session = session.clone();
         agents.spawn(async move { (id, agent::node::run_agent(session, opts).await) });
     }
@@ -79,5 +84,15 @@ async fn main() -> ExitCode {
         ExitCode::from(2)
     } else {
         ExitCode::SUCCESS
+    }
+}
+
+/// A grace period in seconds: finite, 0 to an hour.
+fn grace_seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if v.is_finite() && (0.0..=3600.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("must be between 0 and 3600 seconds, got {s}"))
     }
 }

@@ -712,3 +712,83 @@ fn a_router_killed_and_restarted_costs_time_not_safety() {
     let _router = fleet_tests::start_zenohd(&args, port);
     fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(120), 2);
 }
+
+/// Resets (`ss -K`, as root) one established TCP link to the router at `port`, the `n`-th in
+/// the order `ss` lists them (mod their number). Whether one was reset; `Err` when this machine
+/// cannot (not root, or a kernel without socket destruction).
+fn reset_one_link(port: u16, n: usize) -> Result<bool, String> {
+    let list = std::process::Command::new("ss")
+        .args(["-tnH", "state", "established"])
+        .arg(format!("( sport = :{port} )"))
+        .output()
+        .map_err(|e| format!("ss: {e}"))?;
+    let text = String::from_utf8_lossy(&list.stdout);
+    let peers: Vec<&str> = text
+        .lines()
+        .filter_map(|l| l.split_whitespace().nth(3))
+        .collect();
+    if peers.is_empty() {
+        return Ok(false);
+    }
+    let peer_port = peers[n % peers.len()].rsplit(':').next().unwrap_or("0");
+    let kill = std::process::Command::new("ss")
+        .args(["-K", "-tnH", "state", "established"])
+        .arg(format!("( sport = :{port} and dport = :{peer_port} )"))
+        .output()
+        .map_err(|e| format!("ss -K: {e}"))?;
+    if !kill.status.success() {
+        return Err(format!(
+            "ss -K failed: {}",
+            String::from_utf8_lossy(&kill.stderr).trim()
+        ));
+    }
+    Ok(!String::from_utf8_lossy(&kill.stdout).trim().is_empty())
+}
+
+/// Links reset under a running fleet (as a flaky network, a NAT timeout or a TLS link closing
+/// does): every 1.5 s for 15 s one of the router's TCP links (simulator's or an agent's) is
+/// destroyed, and zenoh reconnects. A reset link also takes the simulator's liveliness token
+/// from that client's view until it reconnects; agents that exited on that (before
+/// `AgentOptions::simulator_grace`) left their robots held for good: 0–3 of 4 arrived in four
+/// such runs by hand. Now every robot arrives, and no pair comes closer than d_safe. Skips,
+/// saying so, where sockets cannot be destroyed (not root).
+#[test]
+fn links_reset_under_a_running_fleet_cost_time_not_robots() {
+    let port = fleet::launcher::free_port().unwrap();
+    if let Err(why) = reset_one_link(port, 0) {
+        eprintln!("SKIPPED: cannot reset TCP links here ({why})");
+        return;
+    }
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let args: [&std::ffi::OsStr; 3] = [
+        "-l".as_ref(),
+        endpoint.as_ref(),
+        "--no-multicast-scouting".as_ref(),
+    ];
+    let _router = fleet_tests::start_zenohd(&args, port);
+    let summary = tmp("rt-link-resets.json");
+    let mut run = fleet_tests::ChildGuard(
+        std::process::Command::new(fleet_tests::binary("fleet"))
+            .arg("run")
+            .arg(fleet_tests::repo().join("scenarios/intersection4.toml"))
+            .args(["--processes", "--realtime", "--until", "arrived"])
+            .args(["--fleet", "it-rt-resets", "-m", "client", "-e", &endpoint])
+            .args(["--no-multicast-scouting", "--summary"])
+            .arg(&summary)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    std::thread::sleep(Duration::from_secs(2));
+    let mut resets = 0;
+    for n in 0..10 {
+        std::thread::sleep(Duration::from_millis(1500));
+        resets += reset_one_link(port, 3 * n + 1).unwrap() as usize;
+    }
+    assert!(resets >= 8, "only {resets} links were reset");
+    let sum = fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(120), 4);
+    eprintln!(
+        "{resets} link resets cost: makespan {:.1} s (reference 19.5 s), {} barrier timeouts, {} held robot-ticks, closest {:.3} m",
+        sum.makespan_s, sum.barrier_timeouts, sum.watchdog_holds, sum.min_distance
+    );
+}

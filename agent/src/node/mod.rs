@@ -54,6 +54,12 @@ pub struct AgentOptions {
     pub chain_allowance: Duration,
     /// Longest wait for the simulator to serve the scenario at start-up.
     pub startup_timeout: Duration,
+    /// How long the simulator's liveliness token may be gone before the agent gives up and exits.
+    /// A token also vanishes when only this agent's own link drops (a reset, a router restart, a
+    /// TLS link closing): zenoh reconnects and the token comes back. Exiting at once there left
+    /// the robot held for the rest of the run (one link reset under load: the agent gone for
+    /// good); a simulator that is really gone costs the agents this long before they exit.
+    pub simulator_grace: Duration,
 }
 
 impl AgentOptions {
@@ -64,6 +70,7 @@ impl AgentOptions {
             barrier_timeout: Duration::from_secs(2),
             chain_allowance: common::CHAIN_ALLOWANCE,
             startup_timeout: Duration::from_secs(30),
+            simulator_grace: Duration::from_secs(5),
         }
     }
 }
@@ -81,33 +88,35 @@ pub struct AgentReport {
     /// Alive neighbours predicted from their state because the plan the cycle needed had not
     /// come (late ones excepted: those make the agent hold).
     pub missing_plans: u64,
+    /// Times the simulator's liveliness token went away (and maybe came back: see
+    /// [`AgentOptions::simulator_grace`]).
+    pub simulator_losses: u64,
 }
 
-/// Whether the simulator is still there (its liveliness token), and a wake-up when it goes.
+/// Whether the simulator is still there (its liveliness token), and a wake-up when it goes or
+/// comes back.
 struct SimulatorWatch {
     alive: Arc<AtomicBool>,
-    gone: Arc<Notify>,
+    changed: Arc<Notify>,
     _sub: zenoh::pubsub::Subscriber<()>,
 }
 
 impl SimulatorWatch {
     async fn new(session: &Session, keys: &Keys) -> anyhow::Result<Self> {
-        let (alive, gone) = (Arc::new(AtomicBool::new(true)), Arc::new(Notify::new()));
-        let (alive_cb, gone_cb) = (alive.clone(), gone.clone());
+        let (alive, changed) = (Arc::new(AtomicBool::new(true)), Arc::new(Notify::new()));
+        let (alive_cb, changed_cb) = (alive.clone(), changed.clone());
         let sub = session
             .liveliness()
             .declare_subscriber(keys.alive("simulator", "*"))
             .callback(move |s| {
-                if s.kind() == SampleKind::Delete {
-                    alive_cb.store(false, Ordering::SeqCst);
-                    gone_cb.notify_one();
-                }
+                alive_cb.store(s.kind() == SampleKind::Put, Ordering::SeqCst);
+                changed_cb.notify_one();
             })
             .await
             .map_err(|e| anyhow!("liveliness subscriber: {e}"))?;
         Ok(SimulatorWatch {
             alive,
-            gone,
+            changed,
             _sub: sub,
         })
     }
@@ -243,13 +252,43 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         silent: Default::default(),
     };
     let mut tick_gate = ticks::TickGate::new(scenario.ids(), scenario.dt);
+    // Since when the simulator's token has been gone (`None` while it is there).
+    let mut simulator_gone_since: Option<tokio::time::Instant> = None;
+    let grace = node.opts.simulator_grace;
     loop {
+        let give_up = simulator_gone_since.map(|t| t + grace);
         let sample = tokio::select! {
             s = ticks.recv_async() => match s { Ok(s) => s, Err(_) => break },
-            _ = simulator.gone.notified() => break,
-            _ = tokio::time::sleep(Duration::from_secs(30)) => {
-                if !simulator.alive.load(Ordering::SeqCst) { break }
+            _ = simulator.changed.notified() => {
+                let alive = simulator.alive.load(Ordering::SeqCst);
+                match (alive, simulator_gone_since) {
+                    (false, None) => {
+                        tracing::warn!(id, grace_s = grace.as_secs_f64(),
+                            "the simulator's token is gone; waiting for it to come back");
+                        node.report.simulator_losses += 1;
+                        simulator_gone_since = Some(tokio::time::Instant::now());
+                    }
+                    (true, Some(since)) => {
+                        tracing::info!(id, after_s = since.elapsed().as_secs_f64(),
+                            "the simulator's token is back");
+                        simulator_gone_since = None;
+                    }
+                    _ => {}
+                }
                 continue;
+            }
+            _ = async {
+                match give_up {
+                    Some(t) => tokio::time::sleep_until(t).await,
+                    None => std::future::pending().await,
+                }
+            } => {
+                if simulator.alive.load(Ordering::SeqCst) {
+                    simulator_gone_since = None;
+                    continue;
+                }
+                tracing::warn!(id, "the simulator is gone; the agent stops");
+                break;
             }
         };
         // Ticks that queued while this agent was busy (frozen, not waited for, catching up): act
@@ -290,6 +329,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         barrier_timeouts = report.barrier_timeouts,
         holds = report.holds,
         missing_plans = report.missing_plans,
+        simulator_losses = report.simulator_losses,
         rejected_ticks = ?tick_gate.rejected,
         rejected_plans = node.cache.rejected(),
         "agent done"
