@@ -15,7 +15,7 @@
 use crate::formulation::{self, LocalQp, Problem};
 use crate::qp::{QpProblem, QpSolution, SolverCache};
 use crate::riccati::StagedQp;
-use crate::safety::{certify, Certified, ClearanceBounds};
+use crate::safety::{certify, safe_reference, Certified, ClearanceBounds};
 use crate::supervisor::Supervisor;
 use clarabel::solver::SolverStatus;
 use common::messages::{CmdMsg, ControlStatus, PlanMsg, Pose};
@@ -203,8 +203,18 @@ impl Controller {
         self.last_pose = Some(obs.pose);
         let nominal_inputs = self.nominal_inputs(obs.tick);
         let nominal = rollout_exact(&obs.pose, &nominal_inputs, self.dt);
-        let bounds = ClearanceBounds::new(
+        // What the filter falls back to: the shifted plan, or standing still where a neighbour
+        // that left its plan makes the shifted plan unsafe (`safety::safe_reference`).
+        let (reference_inputs, reference) = safe_reference(
+            &obs.pose,
+            &nominal_inputs,
             &nominal,
+            obs.neighbours,
+            self.settings.d_min,
+            self.dt,
+        );
+        let bounds = ClearanceBounds::new(
+            &reference,
             obs.neighbours,
             self.settings.d_min,
             &self.arena,
@@ -214,7 +224,7 @@ impl Controller {
             // Idle: stop here if that is safe, else run the previous plan out (it ends at rest).
             let out = certify(
                 &obs.pose,
-                &nominal_inputs,
+                &reference_inputs,
                 &vec![[0.0, 0.0]; t_len],
                 &bounds,
                 self.dt,
@@ -236,8 +246,8 @@ impl Controller {
         let Some((proposal, violation)) = accepted else {
             return self.fall_back_to_nominal(
                 obs,
-                nominal_inputs,
-                nominal,
+                reference_inputs,
+                reference,
                 active,
                 started,
                 iterations,
@@ -252,7 +262,7 @@ impl Controller {
                 alpha: 1.0,
             }
         } else {
-            certify(&obs.pose, &nominal_inputs, &proposal, &bounds, self.dt)
+            certify(&obs.pose, &reference_inputs, &proposal, &bounds, self.dt)
         };
         if out.alpha < 1.0 {
             self.filtered += 1;
@@ -289,8 +299,9 @@ impl Controller {
         )
     }
 
-    /// No acceptable solve: send the nominal, the shifted previous plan, which every neighbour
-    /// was checked against and which runs out at rest.
+    /// No acceptable solve: send the safe reference — the shifted previous plan, which every
+    /// neighbour was checked against and which runs out at rest, or standing still where a
+    /// neighbour left its plan (`safety::safe_reference`).
     fn fall_back_to_nominal(
         &mut self,
         obs: &Observation,
@@ -326,7 +337,16 @@ impl Controller {
         } else {
             self.last_seen()
         };
-        let poses = rollout_exact(&pose, &nominal_inputs, self.dt);
+        let nominal = rollout_exact(&pose, &nominal_inputs, self.dt);
+        // Unless a neighbour has left its plan: then stand (`safety::safe_reference`).
+        let (nominal_inputs, poses) = safe_reference(
+            &pose,
+            &nominal_inputs,
+            &nominal,
+            obs.neighbours,
+            self.settings.d_min,
+            self.dt,
+        );
         self.fallbacks += 1;
         let out = Certified {
             inputs: nominal_inputs,

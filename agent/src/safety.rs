@@ -42,14 +42,25 @@
 //! `d_min` apart at every step. A neighbour whose prediction is unusable (wrong length, not
 //! finite) cannot be checked and is left out; the reference loop and the node never produce one.
 //!
+//! A neighbour that does *not* follow its plan breaks the induction: the shifted plan was checked
+//! against where the neighbour was going, not where it is (held by the simulator's watchdog when
+//! its commands stopped coming, a dead agent, real time where a late plan is a different plan).
+//! Then the shifted plan may drive into it, and it would also pass `ρ` (which it defines). So
+//! the reference that `ρ` is measured from and that the filter falls back to is the shifted plan
+//! only while it keeps every neighbour at least `min(d_min, the distance now)` away at every
+//! step; otherwise it is standing still where the robot is ([`safe_reference`]). Standing keeps
+//! the distance to a neighbour that stands; one that moves is predicted from its state or its new
+//! plan and is answerable for its own plan, which sees this robot stand. The surprise of one tick
+//! (a neighbour held where its plan said it would move) costs at most `2·v_max·dt` = 4.4 cm, inside
+//! `d_min − d_safe` = 5 cm; after it, nobody closes in on a standing robot.
+//!
 //! What the argument does not cover, stated so that nobody relies on it: the `ring` neighbourhood
 //! (robots that are not ring neighbours are never checked against each other, however close);
 //! the instants between ticks (two robots `d` apart at two consecutive ticks can be closer in
-//! between by up to `d − √(d² − (v·dt)²)`, 0.8 mm at the defaults); a neighbour without a
-//! plan (predicted at constant velocity from its state) or one that does not follow its plan
-//! (a stranger's commands, a dead agent before the simulator's watchdog); real time, where a late
-//! plan is a different plan; the paper's own constraint mode (`paper`), which is reproduced
-//! without this filter on purpose. The world integrates the exact unicycle, so in lockstep the
+//! between by up to `d − √(d² − (v·dt)²)`, 0.8 mm at the defaults); two neighbours that both
+//! leave their plans in the same tick and move towards each other (each is predicted standing
+//! or at constant velocity by the other); the paper's own constraint mode (`paper`), which is
+//! reproduced without this filter on purpose. The world integrates the exact unicycle, so in lockstep the
 //! plans are where the robots will be; the QP's linearisation error (mm) only costs `α < 1`.
 
 use crate::controller::Neighbour;
@@ -127,6 +138,48 @@ impl<'a> ClearanceBounds<'a> {
 /// A neighbour's prediction that the filter (and the QP) can use: one finite pose per step.
 pub fn usable(n: &Neighbour, t_len: usize) -> bool {
     n.poses.len() == t_len + 1 && n.poses.iter().flatten().all(|v| v.is_finite())
+}
+
+/// How much closer than `min(d_min, the distance now)` the shifted previous plan may bring a
+/// neighbour before it no longer counts as safe (rounding, not physics: plans that neighbours
+/// follow keep the bound exactly).
+pub const FALLBACK_TOLERANCE_M: f64 = 1e-6;
+
+/// The plan that the filter falls back to, and measures every candidate against: the shifted
+/// previous plan (`nominal`), if it keeps every usable neighbour at least
+/// `min(d_min, the distance now)` away at every step, else **standing still** where the robot is.
+///
+/// The shifted plan is safe only against neighbours that do what their plans said (the proof
+/// sketch above). One that does not — held by the simulator's watchdog when its commands stopped
+/// coming (a link reset, a dead agent), a stranger's robot, a robot without a plan predicted from
+/// its state — can be standing in the way of a plan made while it was still moving along: with
+/// the shifted plan as the fallback, a robot whose QP had no room left (the surprise put it inside
+/// `d_min`) drove that plan, at full speed, into a held neighbour (0.083 m in a real-time run
+/// whose links were reset, `links_reset_under_a_running_fleet_cost_time_not_robots`). Standing
+/// still keeps the distance to a standing neighbour as it is, and leaves the rest to the
+/// neighbours that move, which see this robot stand in its published plan. Where every
+/// neighbour follows its plan (lockstep, every agent alive) the shifted plan passes, so the
+/// argument above and the bit-for-bit equality with the reference loop are untouched.
+pub fn safe_reference(
+    x0: &Pose,
+    nominal_inputs: &[Input],
+    nominal: &[Pose],
+    neighbours: &[Neighbour],
+    d_min: f64,
+    dt: f64,
+) -> (Vec<Input>, Vec<Pose>) {
+    let t_len = nominal.len() - 1;
+    let keeps_its_distance = neighbours.iter().filter(|n| usable(n, t_len)).all(|n| {
+        let now = d_min.min(dist(x0, &n.poses[0]));
+        (1..=t_len).all(|t| dist(&nominal[t], &n.poses[t]) >= now - FALLBACK_TOLERANCE_M)
+    });
+    if keeps_its_distance {
+        (nominal_inputs.to_vec(), nominal.to_vec())
+    } else {
+        let stand = vec![[0.0, 0.0]; nominal_inputs.len()];
+        let poses = rollout_exact(x0, &stand, dt);
+        (stand, poses)
+    }
 }
 
 /// The fractions of the step from the nominal to the proposal that [`certify`] tries, largest
@@ -207,6 +260,39 @@ mod tests {
         // Away from it is fine as proposed.
         let c = certify(&x0, &nominal_inputs, &[[-0.22, 0.0]; 20], &bounds, 0.1);
         assert_eq!(c.alpha, 1.0);
+    }
+
+    #[test]
+    fn a_shifted_plan_into_a_neighbour_that_stopped_is_not_the_fallback() {
+        // Our shifted plan follows a neighbour 0.26 m ahead at full speed, as its plan said it
+        // would drive on; the neighbour was held and stands. The shifted plan would close the gap
+        // to nothing; the reference is to stand, and whatever the filter lets out keeps 0.26 m.
+        let (x0, dt, d_min) = ([0.0, 0.0, 0.0], 0.1, 0.25);
+        let nominal_inputs = vec![[0.22, 0.0]; 20];
+        let nominal = rollout_exact(&x0, &nominal_inputs, dt);
+        let held = [Neighbour {
+            heading_for: None,
+            parked: false,
+            id: 1,
+            poses: vec![[0.26, 0.0, 0.0]; 21],
+        }];
+        let (inputs, reference) = safe_reference(&x0, &nominal_inputs, &nominal, &held, d_min, dt);
+        assert!(inputs.iter().all(|u| *u == [0.0, 0.0]));
+        let bounds = ClearanceBounds::new(&reference, &held, d_min, &arena(), 0.105);
+        for proposal in [nominal_inputs.clone(), vec![[0.1, 0.3]; 20]] {
+            let c = certify(&x0, &inputs, &proposal, &bounds, dt);
+            assert!(c
+                .poses
+                .iter()
+                .all(|p| dist(p, &[0.26, 0.0]) >= 0.25 - 1e-12));
+        }
+        // The same neighbour driving on ahead of us, as its plan said: the shifted plan stays.
+        let driving = [Neighbour {
+            poses: rollout_exact(&[0.26, 0.0, 0.0], &nominal_inputs, dt),
+            ..held[0].clone()
+        }];
+        let (inputs, _) = safe_reference(&x0, &nominal_inputs, &nominal, &driving, d_min, dt);
+        assert_eq!(inputs, nominal_inputs);
     }
 
     #[test]
