@@ -21,6 +21,10 @@ pub struct ReferenceLoop {
     pub plans: BTreeMap<(u32, u64), PlanMsg>,
     /// Every robot's pose at every tick, by id order (index = tick).
     pub trajectory: Vec<Vec<[f64; 3]>>,
+    /// Robots the world holds (zero input) whatever their agents command, as the simulator's
+    /// watchdog holds a robot whose commands stopped coming while its agent still plans (a lost
+    /// link): for fault tests. Empty in every normal run.
+    pub held: std::collections::BTreeSet<u32>,
     solve_us: LogHistogram,
     started: Instant,
 }
@@ -47,6 +51,7 @@ impl ReferenceLoop {
             controllers,
             plans: BTreeMap::new(),
             trajectory,
+            held: Default::default(),
             solve_us: LogHistogram::default(),
             started: Instant::now(),
         }
@@ -133,7 +138,10 @@ impl ReferenceLoop {
         self.plans.retain(|&(_, c), _| c >= tick);
         let cmds: Vec<(u32, [f64; 2])> = outputs
             .iter()
-            .map(|o| (o.cmd.id, [o.cmd.v, o.cmd.omega]))
+            .map(|o| match self.held.contains(&o.cmd.id) {
+                true => (o.cmd.id, [0.0, 0.0]),
+                false => (o.cmd.id, [o.cmd.v, o.cmd.omega]),
+            })
             .collect();
         self.world.step(&cmds);
         self.trajectory

@@ -208,6 +208,47 @@ fn a_solve_that_keeps_failing_ends_in_a_stop() {
     assert!(r.controllers[0].fallbacks() >= horizon as u64);
 }
 
+/// A neighbour held where its plan said it would drive on (its commands lost, as under a link
+/// reset, while its agent still plans and publishes): the robot following it must not drive its
+/// shifted plan into it. Before `agent::safety::safe_reference` the shifted plan was both what
+/// the filter measured against and the fallback, so it always passed (a real-time run with
+/// links reset: 0.083 m, the follower's QP out of room). Here the follower's solves are made to
+/// fail: once it sees the neighbour stand it comes no closer than `min(d_min, the gap then)`.
+#[test]
+fn a_robot_behind_a_held_neighbour_does_not_drive_into_it() {
+    let s = Scenario::parse("name='held'\nmax_time=30\narena={min=[-3,-3],max=[3,3]}\n[[agents]]\nstart=[-2.3,0,0]\ngoal=[2,0]\n[[agents]]\nstart=[-2.0,0,0]\ngoal=[2.6,0]\n", "x", "x").unwrap();
+    let mut r = ReferenceLoop::new(&s);
+    for _ in 0..30 {
+        r.step();
+    }
+    let gap = |r: &ReferenceLoop| {
+        let st = r.world.states();
+        dist(&st[0].pose, &st[1].pose)
+    };
+    assert!(
+        r.world.states()[0].vel[0] > 0.15 && gap(&r) < 0.4,
+        "following closely at speed before the hold: {:.3} m",
+        gap(&r)
+    );
+    r.held.insert(1);
+    // And the follower's solves fail from now on (as when the surprise leaves its QP no room):
+    // what it drives is its fallback.
+    r.controllers[0].settings_mut().max_iter = 1;
+    r.step();
+    let floor = s.controller.d_min.min(gap(&r));
+    let mut closest = gap(&r);
+    for _ in 0..60 {
+        r.step();
+        let g = gap(&r);
+        assert!(
+            g >= floor - 1e-9,
+            "closer to a standing robot than min(d_min, the gap after the surprise): {g:.4} m"
+        );
+        closest = closest.min(g);
+    }
+    assert!(closest >= 0.2, "closest {closest:.4} m");
+}
+
 /// A goal another robot occupies cannot be reached: the run says so (`blocked`), for that robot
 /// only, and the controller names the robot in the way.
 #[test]
