@@ -34,7 +34,7 @@ struct Args {
     startup_timeout_s: u64,
     /// How long the simulator's liveliness token may be gone before the agent exits, seconds: a
     /// token also vanishes while only this agent's link is down, and comes back with it.
-    #[arg(long, default_value_t = 5.0, value_parser = grace_seconds)]
+    #[arg(long, default_value_t = 5.0, value_parser = common::zenoh_args::seconds)]
     simulator_grace_s: f64,
     #[command(flatten)]
     zenoh: ZenohArgs,
@@ -84,15 +84,5 @@ async fn main() -> ExitCode {
         ExitCode::from(2)
     } else {
         ExitCode::SUCCESS
-    }
-}
-
-/// A grace period in seconds: finite, 0 to an hour.
-fn grace_seconds(s: &str) -> Result<f64, String> {
-    let v: f64 = s.parse().map_err(|e| format!("{e}"))?;
-    if v.is_finite() && (0.0..=3600.0).contains(&v) {
-        Ok(v)
-    } else {
-        Err(format!("must be between 0 and 3600 seconds, got {s}"))
     }
 }

@@ -72,6 +72,17 @@ impl ZenohArgs {
     }
 }
 
+/// A duration flag in seconds, for every binary's clap `value_parser`: a finite number from 0 to
+/// a day (`Duration::from_secs_f64` panics on NaN, negative or huge values).
+pub fn seconds(text: &str) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|e| format!("{e}"))?;
+    if v.is_finite() && (0.0..=86_400.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{text} is not a number of seconds from 0 to 86400"))
+    }
+}
+
 /// Opens a session from the flags.
 pub async fn open(args: &ZenohArgs) -> anyhow::Result<zenoh::Session> {
     let config = args.to_config()?;

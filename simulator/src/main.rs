@@ -26,7 +26,7 @@ struct Args {
     #[command(flatten)]
     output: common::config::OutputArgs,
     /// Longest wait for the scenario's agents at start-up, seconds (0 to a day).
-    #[arg(long, default_value_t = 20.0, value_parser = seconds)]
+    #[arg(long, default_value_t = 20.0, value_parser = common::zenoh_args::seconds)]
     startup_timeout_s: f64,
     /// Wait for this many observers (loggers, scripts holding an `alive/observer/*` token)
     /// before the first tick.
@@ -96,16 +96,5 @@ async fn main() -> ExitCode {
             eprintln!("simulator: {e:#}");
             ExitCode::from(2)
         }
-    }
-}
-
-/// A duration flag in seconds: a finite number from 0 to a day (`Duration::from_secs_f64`
-/// panics on NaN, negative or huge values).
-fn seconds(text: &str) -> Result<f64, String> {
-    let v: f64 = text.parse().map_err(|e| format!("{e}"))?;
-    if v.is_finite() && (0.0..=86_400.0).contains(&v) {
-        Ok(v)
-    } else {
-        Err(format!("{text} is not a number of seconds from 0 to 86400"))
     }
 }

@@ -686,31 +686,52 @@ fn killing_the_simulator_ends_every_agent_cleanly() {
 #[test]
 fn a_router_killed_and_restarted_costs_time_not_safety() {
     let port = fleet::launcher::free_port().unwrap();
+    let (router, mut run, summary) =
+        real_time_fleet_through_zenohd(port, "crossing2", "it-rt-router");
+    std::thread::sleep(Duration::from_secs(6));
+    drop(router);
+    std::thread::sleep(Duration::from_secs(2));
+    let _router =
+        fleet_tests::start_zenohd(&router_args(port).each_ref().map(|a| a.as_ref()), port);
+    fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(120), 2);
+}
+
+/// zenohd's arguments for a plain TCP router on loopback `port`.
+fn router_args(port: u16) -> [String; 3] {
+    [
+        "-l".into(),
+        format!("tcp/127.0.0.1:{port}"),
+        "--no-multicast-scouting".into(),
+    ]
+}
+
+/// A zenohd on `port` and `fleet run scenarios/SCENE.toml --processes --realtime --until arrived`
+/// with every role its client; returns the router, the run and its summary's path.
+fn real_time_fleet_through_zenohd(
+    port: u16,
+    scene: &str,
+    fleet: &str,
+) -> (
+    fleet_tests::ChildGuard,
+    fleet_tests::ChildGuard,
+    std::path::PathBuf,
+) {
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let args: [&std::ffi::OsStr; 3] = [
-        "-l".as_ref(),
-        endpoint.as_ref(),
-        "--no-multicast-scouting".as_ref(),
-    ];
-    let router = fleet_tests::start_zenohd(&args, port);
-    let summary = tmp("rt-router-restart.json");
-    let mut run = fleet_tests::ChildGuard(
+    let router = fleet_tests::start_zenohd(&router_args(port).each_ref().map(|a| a.as_ref()), port);
+    let summary = tmp(&format!("{fleet}.json"));
+    let run = fleet_tests::ChildGuard(
         std::process::Command::new(fleet_tests::binary("fleet"))
             .arg("run")
-            .arg(fleet_tests::repo().join("scenarios/crossing2.toml"))
+            .arg(fleet_tests::repo().join(format!("scenarios/{scene}.toml")))
             .args(["--processes", "--realtime", "--until", "arrived"])
-            .args(["--fleet", "it-rt-router", "-m", "client", "-e", &endpoint])
+            .args(["--fleet", fleet, "-m", "client", "-e", &endpoint])
             .args(["--no-multicast-scouting", "--summary"])
             .arg(&summary)
             .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap(),
     );
-    std::thread::sleep(Duration::from_secs(6));
-    drop(router);
-    std::thread::sleep(Duration::from_secs(2));
-    let _router = fleet_tests::start_zenohd(&args, port);
-    fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(120), 2);
+    (router, run, summary)
 }
 
 /// Resets (`ss -K`, as root) one established TCP link to the router at `port`, the `n`-th in
@@ -759,26 +780,8 @@ fn links_reset_under_a_running_fleet_cost_time_not_robots() {
         eprintln!("SKIPPED: cannot reset TCP links here ({why})");
         return;
     }
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let args: [&std::ffi::OsStr; 3] = [
-        "-l".as_ref(),
-        endpoint.as_ref(),
-        "--no-multicast-scouting".as_ref(),
-    ];
-    let _router = fleet_tests::start_zenohd(&args, port);
-    let summary = tmp("rt-link-resets.json");
-    let mut run = fleet_tests::ChildGuard(
-        std::process::Command::new(fleet_tests::binary("fleet"))
-            .arg("run")
-            .arg(fleet_tests::repo().join("scenarios/intersection4.toml"))
-            .args(["--processes", "--realtime", "--until", "arrived"])
-            .args(["--fleet", "it-rt-resets", "-m", "client", "-e", &endpoint])
-            .args(["--no-multicast-scouting", "--summary"])
-            .arg(&summary)
-            .stdout(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let (_router, mut run, summary) =
+        real_time_fleet_through_zenohd(port, "intersection4", "it-rt-resets");
     std::thread::sleep(Duration::from_secs(2));
     let mut resets = 0;
     for n in 0..10 {

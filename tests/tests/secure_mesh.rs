@@ -202,6 +202,20 @@ fn encrypted_mesh(name: &str, fleet: &str, scheme: &str, mtls: bool) -> (PathBuf
     (dir, router)
 }
 
+/// The two outside checks of mutual TLS passed: no client certificate, refused; agent 0's password
+/// with agent 1's certificate, cannot put agent 0's plan.
+fn passed_the_mtls_checks(report: &str) {
+    for check in [
+        "a client without a client certificate is refused (mTLS)",
+        "agent 0's password with agent 1's certificate cannot put agent 0's plan (mTLS)",
+    ] {
+        assert!(
+            report.contains(&format!("ok   {check}")),
+            "{check}:\n{report}"
+        );
+    }
+}
+
 /// The same identities over TLS over TCP, with mutual TLS (as the QUIC test below): the outside
 /// checks, the two of mTLS, and a run equal to the reference. zenoh 1.10.2's own TLS link read and
 /// wrote one rustls stream from two tasks at once (eclipse-zenoh/zenoh#2557): links closed under
@@ -212,12 +226,7 @@ fn encrypted_mesh(name: &str, fleet: &str, scheme: &str, mtls: bool) -> (PathBuf
 fn the_same_identities_work_over_tls_with_client_certificates() {
     let (dir, _router) = encrypted_mesh("secure-tls", "it-secure-tls", "tls", true);
     let text = check_from_outside(&dir, "it-secure-tls");
-    for check in [
-        "a client without a client certificate is refused (mTLS)",
-        "agent 0's password with agent 1's certificate cannot put agent 0's plan (mTLS)",
-    ] {
-        assert!(text.contains(&format!("ok   {check}")), "{check}:\n{text}");
-    }
+    passed_the_mtls_checks(&text);
     fleet_through(&dir, "it-secure-tls", true);
 }
 
@@ -231,11 +240,6 @@ fn the_same_identities_work_over_quic_with_client_certificates() {
     let (dir, _router) = encrypted_mesh("secure-quic", "it-secure-quic", "quic", true);
     assert!(dir.join("agent-0.pem").exists() && dir.join("agent-0.key").exists());
     let text = check_from_outside(&dir, "it-secure-quic");
-    for check in [
-        "a client without a client certificate is refused (mTLS)",
-        "agent 0's password with agent 1's certificate cannot put agent 0's plan (mTLS)",
-    ] {
-        assert!(text.contains(&format!("ok   {check}")), "{check}:\n{text}");
-    }
+    passed_the_mtls_checks(&text);
     fleet_through(&dir, "it-secure-quic", true);
 }
