@@ -203,16 +203,8 @@ impl Controller {
         self.last_pose = Some(obs.pose);
         let nominal_inputs = self.nominal_inputs(obs.tick);
         let nominal = rollout_exact(&obs.pose, &nominal_inputs, self.dt);
-        // What the filter falls back to: the shifted plan, or standing still where a neighbour
-        // that left its plan makes the shifted plan unsafe (`safety::safe_reference`).
-        let (reference_inputs, reference) = safe_reference(
-            &obs.pose,
-            &nominal_inputs,
-            &nominal,
-            obs.neighbours,
-            self.settings.d_min,
-            self.dt,
-        );
+        let (reference_inputs, reference) =
+            self.reference(&obs.pose, &nominal_inputs, &nominal, obs);
         let bounds = ClearanceBounds::new(
             &reference,
             obs.neighbours,
@@ -244,7 +236,7 @@ impl Controller {
         }
         let active = local.active;
         let Some((proposal, violation)) = accepted else {
-            return self.fall_back_to_nominal(
+            return self.fall_back_to_reference(
                 obs,
                 reference_inputs,
                 reference,
@@ -302,7 +294,7 @@ impl Controller {
     /// No acceptable solve: send the safe reference — the shifted previous plan, which every
     /// neighbour was checked against and which runs out at rest, or standing still where a
     /// neighbour left its plan (`safety::safe_reference`).
-    fn fall_back_to_nominal(
+    fn fall_back_to_reference(
         &mut self,
         obs: &Observation,
         nominal_inputs: Vec<Input>,
@@ -338,15 +330,7 @@ impl Controller {
             self.last_seen()
         };
         let nominal = rollout_exact(&pose, &nominal_inputs, self.dt);
-        // Unless a neighbour has left its plan: then stand (`safety::safe_reference`).
-        let (nominal_inputs, poses) = safe_reference(
-            &pose,
-            &nominal_inputs,
-            &nominal,
-            obs.neighbours,
-            self.settings.d_min,
-            self.dt,
-        );
+        let (nominal_inputs, poses) = self.reference(&pose, &nominal_inputs, &nominal, obs);
         self.fallbacks += 1;
         let out = Certified {
             inputs: nominal_inputs,
@@ -354,6 +338,26 @@ impl Controller {
             alpha: 0.0,
         };
         self.finish(obs, out, ControlStatus::Held, vec![], started, 0.0, 0)
+    }
+
+    /// What the filter measures against and falls back to: the shifted plan (`nominal`), or
+    /// standing still where a neighbour that left its plan makes it unsafe
+    /// (`safety::safe_reference`).
+    fn reference(
+        &self,
+        pose: &Pose,
+        nominal_inputs: &[Input],
+        nominal: &[Pose],
+        obs: &Observation,
+    ) -> (Vec<Input>, Vec<Pose>) {
+        safe_reference(
+            pose,
+            nominal_inputs,
+            nominal,
+            obs.neighbours,
+            self.settings.d_min,
+            self.dt,
+        )
     }
 
     /// The last finite measured pose, or the spec's start before any.
