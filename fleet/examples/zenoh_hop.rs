@@ -2,7 +2,9 @@
 //! code runs: the one-way time of a plan-sized (2.5 kB) message, as a put to a subscriber and as
 //! the reply to a query that was held until the plan existed (the sequence barrier's way), over
 //! loopback TCP and over a Unix socket, each with zenoh's default unicast transport and with its
-//! `lowlatency` transport.
+//! `lowlatency` transport — beside two floors measured the same way in the same rounds: plain
+//! loopback TCP between two tokio tasks (a reader task that wakes the waiting one, as zenoh's
+//! subscriber callback does), and the wake of a parked task through a channel alone.
 //!
 //! `cargo run -p fleet --example zenoh_hop [-- SAMPLES [IDLE_US]]` (peer sessions in one process,
 //! multicast off; the cases interleaved so the machine's noise hits them alike). The fleet's measured hop is in `cargo bench -p fleet --bench barrier`.
@@ -119,6 +121,53 @@ async fn measure(
     Ok([puts, replies])
 }
 
+/// The floors under any transport, measured like a put: `samples` one-way times of a 2.5 kB
+/// write on plain loopback TCP read by another task that then wakes the waiting one, and of a
+/// wake through channels alone: a parked task woken, and its answer waking the waiting one (two
+/// wakes, a round trip).
+async fn floors(samples: usize, idle: Duration) -> anyhow::Result<[Vec<u64>; 2]> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let mut client = tokio::net::TcpStream::connect(listener.local_addr()?).await?;
+    client.set_nodelay(true)?;
+    let (mut server, _) = listener.accept().await?;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let reader = tokio::spawn(async move {
+        let mut buf = vec![0u8; PLAN_BYTES];
+        while server.read_exact(&mut buf).await.is_ok() {
+            if tx.send(()).is_err() {
+                break;
+            }
+        }
+    });
+    let (ping, mut pinged) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let (pong_tx, mut pong) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let echo = tokio::spawn(async move {
+        while pinged.recv().await.is_some() {
+            if pong_tx.send(()).is_err() {
+                break;
+            }
+        }
+    });
+    let payload = vec![b'x'; PLAN_BYTES];
+    let (mut tcp, mut wake) = (Vec::new(), Vec::new());
+    for _ in 0..samples {
+        let t0 = Instant::now();
+        client.write_all(&payload).await?;
+        rx.recv().await;
+        tcp.push(t0.elapsed().as_micros() as u64);
+        tokio::time::sleep(idle).await;
+        let t0 = Instant::now();
+        ping.send(())?;
+        pong.recv().await;
+        wake.push(t0.elapsed().as_micros() as u64);
+        tokio::time::sleep(idle).await;
+    }
+    reader.abort();
+    echo.abort();
+    Ok([tcp, wake])
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> anyhow::Result<()> {
     let arg = |i: usize, default: u64| -> anyhow::Result<u64> {
@@ -139,6 +188,7 @@ async fn main() -> anyhow::Result<()> {
         ("unix lowlatency", pair(true, true).await?),
     ];
     let mut all: Vec<[Vec<u64>; 2]> = vec![Default::default(); cases.len()];
+    let mut floor: [Vec<u64>; 2] = Default::default();
     // Interleaved in rounds of 100, so a noisy moment hits every transport alike.
     for _ in 0..samples.div_ceil(100) {
         for (i, (_, (a, b))) in cases.iter().enumerate() {
@@ -146,6 +196,9 @@ async fn main() -> anyhow::Result<()> {
             all[i][0].extend(p);
             all[i][1].extend(r);
         }
+        let [t, w] = floors(100, idle).await?;
+        floor[0].extend(t);
+        floor[1].extend(w);
     }
     println!(
         "one-way, {PLAN_BYTES} B, two peer sessions in one process, {samples} samples each, {} us idle before each",
@@ -170,6 +223,18 @@ async fn main() -> anyhow::Result<()> {
                 p50 as f64 / base
             );
         }
+    }
+    for (v, name, what) in [
+        (&floor[0], "plain tcp", "write -> reader task"),
+        (&floor[1], "no transport", "two wakes (ping-pong)"),
+    ] {
+        let p50 = percentile(v, 50.0);
+        println!(
+            "{name:>16} {what:>22} {:>6} us {:>6} us  ({:.2}x the tcp put)",
+            p50,
+            percentile(v, 99.0),
+            p50 as f64 / base
+        );
     }
     Ok(())
 }
