@@ -49,9 +49,6 @@ pub enum GoalError {
         "need {{x, y}}, {{x, y, theta}}, {{waypoints: [[x, y], ...]}} or {{cancel: true}}: {0}"
     )]
     Shape(String),
-    /// The robot cannot take it now (its goal queue is full, or it is shutting down).
-    #[error("not accepted now: {0}")]
-    Busy(String),
 }
 
 #[derive(Deserialize)]

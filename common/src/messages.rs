@@ -70,7 +70,7 @@ pub struct PlanMsg {
     pub fallbacks: u64,
     #[serde(default)]
     pub detours: u64,
-    /// This agent's running total of inbound messages it refused (ticks, plans).
+    /// This agent's running total of inbound messages it refused (ticks, plans, goals).
     #[serde(default)]
     pub rejected_inbound: u64,
     /// This agent's running total of neighbours it predicted from their state because the plan
@@ -296,7 +296,7 @@ pub struct Summary {
     #[serde(default)]
     pub rejected_commands: u64,
     /// Inbound messages the agents refused (sim/tick out of range or broken, plans no cycle can
-    /// use), summed over agents (each agent's latest running total).
+    /// use, goals that are not valid), summed over agents (each agent's latest running total).
     #[serde(default)]
     pub rejected_by_agents: u64,
     /// Neighbour predictions made from a state because the plan the cycle needed had not come

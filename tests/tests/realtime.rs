@@ -453,6 +453,156 @@ async fn sim_stop_ends_a_run_with_a_summary() {
     );
 }
 
+/// An operator's client gone wrong: thousands of goals a second to every robot of a real-time
+/// fleet, junk among them. Each goal is a whole route, so a cycle applies the latest one and puts
+/// one event however many came, and rejections are events at a bounded rate: the control loop
+/// keeps its clock. Before (every goal queued, up to 64 a robot, and an event put inside the
+/// cycle; past 64, every refused goal an event of its own), from Python at ~1300 goals a second:
+/// the clock stretched by 18–22 s, 124–164 barrier timeouts, 293–319 late commands, and a `get`
+/// right after the flood went unanswered for 5 s.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_flood_of_goals_costs_the_control_loop_nothing() {
+    let fleet = "it-goal-flood";
+    let summary = tmp("goal-flood.json");
+    let RunningFleet {
+        child: run,
+        endpoint,
+    } = spawn_fleet("yard4.toml", fleet, &summary, &["--realtime"]);
+    let keys = Keys::new(fleet);
+    let session = connect(&endpoint).await;
+    let (_states, seen) = record_states(&session, &keys).await;
+    let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
+    let events_cb = events.clone();
+    let _events = session
+        .declare_subscriber(keys.events())
+        .callback(move |s| {
+            if let Ok(e) = serde_json::from_slice::<EventMsg>(&s.payload().to_bytes()) {
+                events_cb.lock().unwrap().push(e);
+            }
+        })
+        .await
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while seen.lock().unwrap().len() < 20 {
+        assert!(Instant::now() < deadline, "no states from the fleet");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    // 4 s of goals: four valid ones to every robot each millisecond or so (thousands a second,
+    // over the 64 a robot could queue before), and a malformed one to robot 1 every tenth round
+    // (goals inside ±1.2 m, so every robot can reach every one).
+    let mut publishers = Vec::new();
+    for id in 0..4 {
+        publishers.push(session.declare_publisher(keys.goal(id)).await.unwrap());
+    }
+    let flood = Duration::from_secs(4);
+    let (started, mut sent, mut junk) = (Instant::now(), 0u64, 0u64);
+    let mut round = 0u64;
+    while started.elapsed() < flood {
+        for (id, p) in publishers.iter().enumerate() {
+            for burst in 0..4 {
+                let r = (4 * round + burst) as f64;
+                let a = (r * 0.37 + id as f64 * 1.7).sin();
+                let b = (r * 0.23 + id as f64 * 0.9).cos();
+                let goal = serde_json::json!({"x": 1.2 * a, "y": 1.2 * b});
+                p.put(goal.to_string()).await.unwrap();
+                sent += 1;
+            }
+        }
+        if round.is_multiple_of(10) {
+            publishers[1].put("{\"x\": ").await.unwrap();
+            junk += 1;
+        }
+        round += 1;
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    let flood_s = started.elapsed().as_secs_f64();
+
+    // Right after it, each robot's final goal by `get`: answered at once.
+    let finals = [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]];
+    let sent_finals_at = Instant::now();
+    for (id, g) in finals.iter().enumerate() {
+        let replies = session
+            .get(keys.goal(id as u32))
+            .payload(serde_json::json!({"x": g[0], "y": g[1]}).to_string())
+            .timeout(Duration::from_secs(5))
+            .await
+            .unwrap();
+        let reply = replies.recv_async().await.expect("no reply to the goal");
+        assert!(reply.result().is_ok(), "robot {id}'s final goal refused");
+    }
+    let answered_in = sent_finals_at.elapsed();
+    let first_tick_after = seen.lock().unwrap().keys().next_back().copied().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while (0..4u32)
+        .any(|id| reached(&seen, id, finals[id as usize], TOL, first_tick_after).is_none())
+    {
+        assert!(
+            Instant::now() < deadline,
+            "not every robot reached its final goal after the flood"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    run.interrupt();
+    let status = exit_of(run, Duration::from_secs(20))
+        .await
+        .expect("no exit");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    let ev = events.lock().unwrap().clone();
+    let of = |id: u32, kind: &str| {
+        ev.iter()
+            .filter(|e| e.id == id && e.kind.to_string() == kind)
+            .collect::<Vec<_>>()
+    };
+    let accepted: usize = (0..4).map(|id| of(id, "goal_accepted").len()).sum();
+    let superseded: u64 = (0..4)
+        .flat_map(|id| of(id, "goal_accepted"))
+        .filter_map(|e| e.detail["superseded"].as_u64())
+        .sum();
+    let rejected = of(1, "goal_rejected");
+    eprintln!(
+        "flood: {sent} goals and {junk} junk in {flood_s:.1} s; {accepted} goal_accepted events \
+         ({superseded} goals superseded), {} goal_rejected; finals answered in {answered_in:?}; \
+         barrier timeouts {}, late commands {}, stretch {:.2} s, rejected by agents {}, min {:.3} m",
+        rejected.len(),
+        sum.barrier_timeouts,
+        sum.late_commands,
+        sum.stretch_s,
+        sum.rejected_by_agents,
+        sum.min_distance
+    );
+    // The control loop kept its clock and nothing was late.
+    assert_eq!(sum.barrier_timeouts, 0, "{}", sum.table());
+    assert_eq!(sum.late_commands, 0, "{}", sum.table());
+    assert!(sum.stretch_s < 2.0, "{}", sum.table());
+    assert!(answered_in < Duration::from_secs(2), "{answered_in:?}");
+    assert!(sum.min_distance >= D_SAFE, "{}", sum.table());
+    // One applied goal per robot and cycle at most; the rest were superseded, and said so.
+    assert!(
+        accepted as u64 <= 4 * (sum.ticks + 1),
+        "{accepted} accepted"
+    );
+    assert!(
+        superseded > 0 && superseded + accepted as u64 >= sent / 2,
+        "{superseded}"
+    );
+    // Every malformed goal counted; its events at most 10 a second, the rest said in them.
+    assert!(sum.rejected_by_agents >= junk, "{}", sum.table());
+    assert!(
+        rejected.len() as f64 <= 10.0 * (flood_s + 2.0) && !rejected.is_empty(),
+        "{} goal_rejected events",
+        rejected.len()
+    );
+    assert!(
+        rejected.iter().any(|e| e
+            .detail
+            .as_str()
+            .is_some_and(|t| t.contains("more rejected goals"))),
+        "{rejected:?}"
+    );
+}
+
 /// The pid of the process whose program name ends with `/{program}` and whose command line
 /// contains `needle` (Linux /proc).
 fn pid_of(program: &str, needle: &str) -> Option<i32> {

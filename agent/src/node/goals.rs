@@ -3,6 +3,14 @@
 //! Validated where they arrive (`common::goal::parse_goal`); accepted ones are handed to the
 //! control loop, which applies them at the start of its next cycle. A rejected goal also becomes a
 //! `goal_rejected` event.
+//!
+//! A flood costs the control loop nothing. Each goal is a whole route, so only the latest one
+//! accepted before a cycle matters: it replaces the one waiting ([`PendingGoal`]), and the cycle
+//! applies one goal and puts one event, however many came (the event says how many it
+//! superseded). Rejections become events at most [`REJECTION_EVENTS_PER_S`] a second, the next
+//! one saying how many were not reported one by one. Measured before (yard4, real time, a Python
+//! client putting 1250 goals a second for 25 s): every goal was an event put in the control
+//! loop's cycle, the clock stretched by 22 s, 164 barrier timeouts, 319 late commands.
 
 use super::events::Events;
 use common::goal::{parse_goal, GoalError, GoalRequest};
@@ -10,19 +18,122 @@ use common::keys::Keys;
 use common::messages::EventKind;
 use common::scenario::Arena;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
-use tokio::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use tokio::task::JoinHandle;
 use zenoh::bytes::Encoding;
 use zenoh::Session;
 
-/// How many accepted goals may wait for the next cycle (the control loop takes them all each
-/// cycle): a goal beyond that, from an operator sending far faster than the control rate, is
-/// refused like a malformed one, with its reason.
-pub const GOALS_QUEUED: usize = 64;
+/// Rejected goals reported as events per second at most; the rest are counted and said in the
+/// next event that is sent (`... (and N more rejected goals not reported one by one)`).
+pub const REJECTION_EVENTS_PER_S: u32 = 10;
 
-/// Declares the goal queryable and subscriber of robot `id` and serves them. Returns the
-/// receiver of accepted goals and the two serving tasks (for the caller to abort).
+/// The goal waiting for the control loop's next cycle: the latest accepted, and how many accepted
+/// goals it replaced before any cycle applied them.
+#[derive(Debug, Default)]
+pub struct PendingGoal {
+    latest: Option<GoalRequest>,
+    superseded: u64,
+}
+
+/// Where the goal intake leaves goals for the control loop, and what it refused.
+#[derive(Clone, Default)]
+pub struct GoalIntake {
+    pending: Arc<Mutex<PendingGoal>>,
+    rejected: Arc<AtomicU64>,
+}
+
+impl GoalIntake {
+    /// The goal to apply this cycle, if one came, and how many goals it superseded.
+    pub fn take(&self) -> Option<(GoalRequest, u64)> {
+        let mut p = self.pending.lock().unwrap();
+        let superseded = std::mem::take(&mut p.superseded);
+        p.latest.take().map(|g| (g, superseded))
+    }
+
+    /// Goals refused since the start (malformed, out of the arena, ...), puts and gets.
+    pub fn rejected(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed)
+    }
+
+    /// Leaves a valid goal for the next cycle, replacing one waiting.
+    fn offer(&self, g: GoalRequest) -> Result<GoalRequest, GoalError> {
+        let mut p = self.pending.lock().unwrap();
+        if p.latest.replace(g.clone()).is_some() {
+            p.superseded += 1;
+        }
+        Ok(g)
+    }
+}
+
+/// Rejections turned into events at a bounded rate.
+struct RejectionEvents {
+    events: Events,
+    tick: Arc<AtomicU64>,
+    rejected: Arc<AtomicU64>,
+    limiter: Mutex<RateLimit>,
+}
+
+impl RejectionEvents {
+    async fn report(&self, error: &GoalError) {
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+        let unreported = self.limiter.lock().unwrap().admit(Instant::now());
+        let Some(unreported) = unreported else {
+            return;
+        };
+        let mut text = error.to_string();
+        if unreported > 0 {
+            text.push_str(&format!(
+                " (and {unreported} more rejected goals not reported one by one)"
+            ));
+        }
+        let tick = self.tick.load(Ordering::Relaxed);
+        self.events
+            .put(tick, EventKind::GoalRejected, serde_json::json!(text))
+            .await;
+    }
+}
+
+/// At most `per_second` admissions in any window of one second from its first admission.
+#[derive(Debug)]
+struct RateLimit {
+    per_second: u32,
+    window_start: Option<Instant>,
+    admitted: u32,
+    held_back: u64,
+}
+
+impl RateLimit {
+    fn new(per_second: u32) -> Self {
+        RateLimit {
+            per_second,
+            window_start: None,
+            admitted: 0,
+            held_back: 0,
+        }
+    }
+
+    /// `Some(held back since the last admission)` when this one may go, `None` when it is held
+    /// back (and counted).
+    fn admit(&mut self, now: Instant) -> Option<u64> {
+        let fresh = self
+            .window_start
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1));
+        if fresh {
+            self.window_start = Some(now);
+            self.admitted = 0;
+        }
+        if self.admitted >= self.per_second {
+            self.held_back += 1;
+            return None;
+        }
+        self.admitted += 1;
+        Some(std::mem::take(&mut self.held_back))
+    }
+}
+
+/// Declares the goal queryable and subscriber of robot `id` and serves them. Returns where
+/// accepted goals wait for the control loop, and the two serving tasks (for the caller to abort).
 pub async fn serve(
     session: &Session,
     keys: &Keys,
@@ -31,8 +142,14 @@ pub async fn serve(
     margin: f64,
     events: Events,
     tick: Arc<AtomicU64>,
-) -> anyhow::Result<(mpsc::Receiver<GoalRequest>, [JoinHandle<()>; 2])> {
-    let (tx, rx) = mpsc::channel::<GoalRequest>(GOALS_QUEUED);
+) -> anyhow::Result<(GoalIntake, [JoinHandle<()>; 2])> {
+    let intake = GoalIntake::default();
+    let rejections = Arc::new(RejectionEvents {
+        events,
+        tick,
+        rejected: intake.rejected.clone(),
+        limiter: Mutex::new(RateLimit::new(REJECTION_EVENTS_PER_S)),
+    });
     // Complete: a get's default target (BestMatching) then always reaches this agent, never only
     // the simulator's catch-all for unknown ids (seen: every other get went unanswered).
     let queryable = session
@@ -45,14 +162,14 @@ pub async fn serve(
         .await
         .map_err(|e| anyhow::anyhow!("goal subscriber: {e}"))?;
     let reply_key = keys.goal(id);
-    let (tx1, ev1, t1) = (tx.clone(), events.clone(), tick.clone());
+    let (in1, rej1) = (intake.clone(), rejections.clone());
     let get_task = tokio::spawn(async move {
         while let Ok(q) = queryable.recv_async().await {
             let payload = q
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
-            match parse_goal(&payload, &arena, margin).and_then(|g| offer(&tx1, g)) {
+            match parse_goal(&payload, &arena, margin).and_then(|g| in1.offer(g)) {
                 Ok(g) => {
                     let body = serde_json::json!({"ok": true, "id": id, "goal": g});
                     let _ = q
@@ -66,47 +183,58 @@ pub async fn serve(
                         .reply_err(body.to_string())
                         .encoding(Encoding::APPLICATION_JSON)
                         .await;
-                    let tick = t1.load(Ordering::Relaxed);
-                    ev1.put(
-                        tick,
-                        EventKind::GoalRejected,
-                        serde_json::json!(e.to_string()),
-                    )
-                    .await;
+                    rej1.report(&e).await;
                 }
             }
         }
     });
+    let in2 = intake.clone();
     let put_task = tokio::spawn(async move {
         while let Ok(sample) = subscriber.recv_async().await {
-            match parse_goal(&sample.payload().to_bytes(), &arena, margin)
-                .and_then(|g| offer(&tx, g))
+            if let Err(e) =
+                parse_goal(&sample.payload().to_bytes(), &arena, margin).and_then(|g| in2.offer(g))
             {
-                Ok(_) => {}
-                Err(e) => {
-                    let tick = tick.load(Ordering::Relaxed);
-                    events
-                        .put(
-                            tick,
-                            EventKind::GoalRejected,
-                            serde_json::json!(e.to_string()),
-                        )
-                        .await
-                }
+                rejections.report(&e).await;
             }
         }
     });
-    Ok((rx, [get_task, put_task]))
+    Ok((intake, [get_task, put_task]))
 }
 
-/// Queues a valid goal for the control loop, or says why it cannot.
-fn offer(tx: &mpsc::Sender<GoalRequest>, g: GoalRequest) -> Result<GoalRequest, GoalError> {
-    tx.try_send(g.clone()).map(|()| g).map_err(|e| match e {
-        mpsc::error::TrySendError::Full(_) => GoalError::Busy(format!(
-            "{GOALS_QUEUED} goals already wait for the next control cycle"
-        )),
-        mpsc::error::TrySendError::Closed(_) => {
-            GoalError::Busy("the agent is shutting down".into())
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn goal(x: f64) -> GoalRequest {
+        GoalRequest::Route {
+            waypoints: vec![[x, 0.0]],
+            heading: None,
         }
-    })
+    }
+
+    #[test]
+    fn the_latest_goal_wins_and_says_how_many_it_superseded() {
+        let intake = GoalIntake::default();
+        assert!(intake.take().is_none());
+        for i in 0..1000 {
+            intake.offer(goal(i as f64 / 1000.0)).unwrap();
+        }
+        assert_eq!(intake.take(), Some((goal(0.999), 999)));
+        assert!(intake.take().is_none(), "one goal per flood, applied once");
+        intake.offer(GoalRequest::Cancel).unwrap();
+        assert_eq!(intake.take(), Some((GoalRequest::Cancel, 0)));
+    }
+
+    #[test]
+    fn rejection_events_are_bounded_per_second_and_count_the_rest() {
+        let mut limit = RateLimit::new(3);
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let admitted: Vec<Option<u64>> = (0..10).map(|i| limit.admit(at(i))).collect();
+        assert_eq!(&admitted[..3], &[Some(0), Some(0), Some(0)]);
+        assert!(admitted[3..].iter().all(Option::is_none));
+        // A new window: the first event says how many were held back.
+        assert_eq!(limit.admit(at(1000)), Some(7));
+        assert_eq!(limit.admit(at(1001)), Some(0));
+    }
 }

@@ -34,7 +34,7 @@ use events::Events;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tokio::sync::{mpsc, Notify};
+use tokio::sync::Notify;
 use zenoh::bytes::Encoding;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
@@ -83,7 +83,8 @@ pub struct AgentReport {
     /// Cycles in which a late neighbour made the agent keep its previous plan.
     pub holds: u64,
     pub fallbacks: u64,
-    /// Inbound messages refused (ticks out of range or broken, plans no cycle can use).
+    /// Inbound messages refused (ticks out of range or broken, plans no cycle can use, goals
+    /// that are not valid).
     pub rejected_inbound: u64,
     /// Alive neighbours predicted from their state because the plan the cycle needed had not
     /// come (late ones excepted: those make the agent hold).
@@ -138,7 +139,7 @@ struct AgentNode {
     /// Subscriptions on the plan keys of this agent's neighbours.
     plan_subs: PlanSubscriptions,
     events: Events,
-    goals: mpsc::Receiver<GoalRequest>,
+    goals: goals::GoalIntake,
     alive: AliveSet,
     /// The latest cycle's tick, shared with the plan cache and the goal intake.
     current_tick: Arc<AtomicU64>,
@@ -191,7 +192,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
     let horizon = scenario.controller.horizon;
     let cache = PlanCache::new(horizon, scenario.ids(), current_tick.clone());
     let events = Events::new(&session, &keys, id);
-    let (goal_rx, goal_tasks) = goals::serve(
+    let (goal_intake, goal_tasks) = goals::serve(
         &session,
         &keys,
         id,
@@ -239,7 +240,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         cache,
         plan_subs: PlanSubscriptions::default(),
         events,
-        goals: goal_rx,
+        goals: goal_intake,
         alive,
         current_tick,
         cmd_pub,
@@ -315,7 +316,8 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             next = ticks.try_recv().ok().flatten();
         }
         let Some(tick) = newest else { continue };
-        node.report.rejected_inbound = tick_gate.rejected_total() + node.cache.rejected();
+        node.report.rejected_inbound =
+            tick_gate.rejected_total() + node.cache.rejected() + node.goals.rejected();
         if tick.done {
             node.last_progress(&tick).await;
             break;
@@ -404,22 +406,30 @@ impl AgentNode {
         self.publish(out).await
     }
 
-    /// Operators' goals that arrived since the last cycle, in order.
+    /// The latest operator's goal that arrived since the last cycle (each replaces the whole
+    /// route, so the ones it superseded are only counted, in its event's `superseded`).
     async fn apply_goals(&mut self, k: u64) {
-        while let Ok(g) = self.goals.try_recv() {
-            match g {
-                GoalRequest::Route { waypoints, heading } => {
-                    self.controller.set_route(waypoints.clone(), heading);
-                    self.reached = 0;
-                    let detail = serde_json::json!({ "waypoints": waypoints, "heading": heading });
-                    self.events.put(k, EventKind::GoalAccepted, detail).await;
+        let Some((g, superseded)) = self.goals.take() else {
+            return;
+        };
+        match g {
+            GoalRequest::Route { waypoints, heading } => {
+                self.controller.set_route(waypoints.clone(), heading);
+                self.reached = 0;
+                let mut detail = serde_json::json!({ "waypoints": waypoints, "heading": heading });
+                if superseded > 0 {
+                    detail["superseded"] = superseded.into();
                 }
-                GoalRequest::Cancel => {
-                    self.controller.set_route(vec![], None);
-                    self.events
-                        .put(k, EventKind::Cancelled, serde_json::Value::Null)
-                        .await;
-                }
+                self.events.put(k, EventKind::GoalAccepted, detail).await;
+            }
+            GoalRequest::Cancel => {
+                self.controller.set_route(vec![], None);
+                let detail = if superseded > 0 {
+                    serde_json::json!({ "superseded": superseded })
+                } else {
+                    serde_json::Value::Null
+                };
+                self.events.put(k, EventKind::Cancelled, detail).await;
             }
         }
     }
