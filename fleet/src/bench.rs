@@ -258,9 +258,19 @@ pub fn run_mpc(scenario: &Scenario) -> MpcRun {
     }
 }
 
+/// The disc radius of the ORCA baseline.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum OrcaRadius {
+    /// The scene's robot footprint (0.105 m): ORCA as RVO2 is usually run, touching at contact.
+    Footprint,
+    /// A given radius, e.g. `d_min / 2` = 0.125 m for ORCA at the spacing our controller keeps.
+    Metres(f64),
+}
+
 /// Runs every scene on `jobs` threads (largest first, so the long ones do not come last),
-/// reporting progress on stderr. Results come back in the scenes' order.
-pub fn run_all(scenes: &[Scene], jobs: usize, with_orca: bool) -> Vec<SceneResult> {
+/// reporting progress on stderr. Results come back in the scenes' order. `orca`: run the ORCA
+/// baseline too, with discs of the scene's footprint radius (`Footprint`) or of a given one.
+pub fn run_all(scenes: &[Scene], jobs: usize, orca: Option<OrcaRadius>) -> Vec<SceneResult> {
     let mut order: Vec<usize> = (0..scenes.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(scenes[i].scenario.agents.len()));
     let next = AtomicUsize::new(0);
@@ -274,7 +284,13 @@ pub fn run_all(scenes: &[Scene], jobs: usize, with_orca: bool) -> Vec<SceneResul
                 let Some(&i) = order.get(k) else { break };
                 let scene = &scenes[i];
                 let mpc = run_mpc(&scene.scenario);
-                let orca = with_orca.then(|| orca::run(&scene.scenario));
+                let orca = orca.map(|r| {
+                    let radius = match r {
+                        OrcaRadius::Footprint => scene.scenario.robot_radius,
+                        OrcaRadius::Metres(m) => m,
+                    };
+                    orca::run(&scene.scenario, radius)
+                });
                 let result = SceneResult {
                     suite: scene.suite.clone(),
                     scene: scene.scenario.name.clone(),

@@ -127,6 +127,10 @@ struct BenchArgs {
     /// Skip the ORCA baseline.
     #[arg(long)]
     no_orca: bool,
+    /// Disc radius of the ORCA baseline [default: the robots' footprint, 0.105 m]; 0.125 (half
+    /// of d_min) makes ORCA keep the spacing our controller keeps.
+    #[arg(long, value_name = "M", value_parser = orca_radius)]
+    orca_radius: Option<f64>,
     /// Write one line per scene here.
     #[arg(long, value_name = "FILE.csv")]
     csv: Option<PathBuf>,
@@ -166,6 +170,16 @@ impl std::fmt::Display for BadInput {
     }
 }
 impl std::error::Error for BadInput {}
+
+/// `--orca-radius`: a finite radius in (0, 1] m.
+fn orca_radius(text: &str) -> Result<f64, String> {
+    let r: f64 = text.parse().map_err(|e| format!("{e}"))?;
+    if r.is_finite() && r > 0.0 && r <= 1.0 {
+        Ok(r)
+    } else {
+        Err(format!("must be in (0, 1] m, got {text}"))
+    }
+}
 
 fn load(args: &ScenarioArgs) -> anyhow::Result<Scenario> {
     let mut s = Scenario::load(&args.scenario).map_err(|e| BadInput(e.to_string()))?;
@@ -304,7 +318,13 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     eprintln!("fleet bench: {} scenes on {jobs} threads", scenes.len());
-    let results = fleet::bench::run_all(&scenes, jobs, !args.no_orca);
+    let orca = (!args.no_orca).then(|| {
+        args.orca_radius.map_or(
+            fleet::bench::OrcaRadius::Footprint,
+            fleet::bench::OrcaRadius::Metres,
+        )
+    });
+    let results = fleet::bench::run_all(&scenes, jobs, orca);
     let rows = fleet::bench::suite_rows(&results);
     print!("{}", fleet::bench::table(&rows));
     if let Some(path) = &args.csv {

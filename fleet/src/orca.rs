@@ -1,6 +1,7 @@
 //! The ORCA baseline of `fleet bench`: the RVO2 algorithm (the `dodgy_2d` crate), on exactly the
 //! scenario's starts and goals. **Holonomic discs**, not unicycles: radius = the scenario's robot
-//! radius, speed ≤ `v_max`, no heading, no arena walls. Scored like our runs (d_safe pairs,
+//! radius (or the bench's `--orca-radius`, e.g. `d_min / 2` to keep our spacing), speed ≤ `v_max`,
+//! no heading, no arena walls. Scored like our runs (d_safe pairs,
 //! contacts, arrival within the goal tolerance, makespan), so the two columns compare.
 //!
 //! Each tick every disc computes its velocity from everyone's current position and velocity
@@ -30,8 +31,9 @@ pub struct OrcaRun {
     pub path_ratio: f64,
 }
 
-/// Runs ORCA on `scenario` until every disc is home or `max_time`.
-pub fn run(scenario: &Scenario) -> OrcaRun {
+/// Runs ORCA on `scenario` until every disc is home or `max_time`, with discs of `radius` (the
+/// scoring — d_safe, contact at two footprint radii — is the scenario's whatever the radius).
+pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
     let s = &scenario.controller;
     let dt = scenario.dt;
     let n = scenario.agents.len();
@@ -53,7 +55,7 @@ pub fn run(scenario: &Scenario) -> OrcaRun {
     let max_ticks = scenario.max_ticks();
     let mut tick = 0;
     while tick < max_ticks {
-        vel = avoiding_velocities(&pos, &vel, &goals, scenario.robot_radius, s, dt);
+        vel = avoiding_velocities(&pos, &vel, &goals, radius, s, dt);
         for i in 0..n {
             let p = [pos[i][0] + vel[i][0] * dt, pos[i][1] + vel[i][1] * dt];
             path[i] += dist(&pos[i], &p);
@@ -187,4 +189,40 @@ fn avoiding_velocities(
             [v.x as f64, v.y as f64]
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two discs swapping head on: ORCA keeps them about two radii apart, so the radius is what
+    /// sets the spacing the baseline keeps (`--orca-radius`).
+    #[test]
+    fn the_disc_radius_sets_the_spacing_orca_keeps() {
+        let scenario = Scenario::parse(
+            r#"
+            name = "swap"
+            arena = { min = [-2.0, -2.0], max = [2.0, 2.0] }
+            [[agents]]
+            id = 0
+            start = [-1.0, 0.0, 0.0]
+            goal = [1.0, 0.0]
+            [[agents]]
+            id = 1
+            start = [1.0, 0.0, 3.14159]
+            goal = [-1.0, 0.0]
+            "#,
+            "swap.toml",
+            "swap",
+        )
+        .unwrap();
+        let footprint = run(&scenario, scenario.robot_radius);
+        let wider = run(&scenario, 0.125);
+        for r in [&footprint, &wider] {
+            assert_eq!(r.arrived, 2, "{r:?}");
+        }
+        assert!(footprint.min_distance < 0.24, "{footprint:?}");
+        assert!(wider.min_distance > 0.245, "{wider:?}");
+        assert!(wider.min_distance > footprint.min_distance + 0.03);
+    }
 }
