@@ -603,6 +603,54 @@ async fn a_flood_of_goals_costs_the_control_loop_nothing() {
     );
 }
 
+/// A second agent started for a robot that an agent already serves (an operator's slip) is
+/// refused with the reason, after the lease a dead predecessor's token would need to go; the
+/// fleet runs on. Before: the second `agent --id 0` joined the running fleet, and two controllers
+/// commanded robot 0 and published its plans until the end.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_second_agent_for_a_served_robot_is_refused() {
+    let fleet = "it-rt-duplicate";
+    let summary = tmp("rt-duplicate.json");
+    let RunningFleet {
+        child: run,
+        endpoint,
+    } = spawn_fleet(
+        "crossing2.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--until", "arrived"],
+    );
+    let keys = Keys::new(fleet);
+    let session = connect(&endpoint).await;
+    let (_states, seen) = record_states(&session, &keys).await;
+    wait_until_under_way(&seen, 0).await;
+    let started = Instant::now();
+    let second = std::process::Command::new(fleet_tests::binary("agent"))
+        .args(["--id", "0", "--fleet", fleet])
+        .args(["-e", &endpoint, "--no-multicast-scouting"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = tokio::task::spawn_blocking(move || second.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    let took = started.elapsed();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the second agent ran: {stderr}");
+    assert!(
+        stderr.contains("already served by another agent"),
+        "{stderr}"
+    );
+    assert!(took < Duration::from_secs(15), "refused after {took:?}");
+    let status = exit_of(run, Duration::from_secs(90))
+        .await
+        .expect("the run did not end");
+    assert_eq!(status.code(), Some(0));
+    let sum = read_summary(&summary);
+    assert_eq!((sum.arrived, sum.collisions), (2, 0), "{}", sum.table());
+}
+
 /// The pid of the process whose program name ends with `/{program}` and whose command line
 /// contains `needle` (Linux /proc).
 fn pid_of(program: &str, needle: &str) -> Option<i32> {

@@ -159,6 +159,56 @@ struct AgentNode {
     silent: std::collections::BTreeMap<u32, u64>,
 }
 
+/// How long a token of our id may linger before the agent takes it for another agent serving the
+/// robot: zenoh's default lease, after which a session that died without closing its links (a
+/// host gone) is dropped.
+const PREDECESSOR_LINGER: Duration = Duration::from_secs(10);
+
+/// Refuses to serve a robot that another agent already serves (its liveliness token is there):
+/// two controllers for one robot would each send it commands and publish plans for it, and a
+/// neighbour planning against one while the robot follows the other is outside every safety
+/// argument. Seen before this check: a second `agent --id 0` joined a running fleet and ran to
+/// its end. A token that goes within [`PREDECESSOR_LINGER`] was a dead predecessor's (an agent
+/// restarted after its host died). The check sees the tokens this session can see when it starts
+/// (through a router: all; peer to peer: those its links carry by then, after the scenario
+/// fetch), so two agents started for one id at the same instant are not caught.
+async fn refuse_if_served(session: &Session, keys: &Keys, id: u32) -> anyhow::Result<()> {
+    let key = keys.alive("agent", &id.to_string());
+    let (started, mut warned) = (Instant::now(), false);
+    loop {
+        let replies = session
+            .liveliness()
+            .get(&key)
+            .timeout(Duration::from_secs(1))
+            .await
+            .map_err(|e| anyhow!("liveliness get {key}: {e}"))?;
+        let mut served = false;
+        while let Ok(reply) = replies.recv_async().await {
+            served |= reply.result().is_ok();
+        }
+        if !served {
+            return Ok(());
+        }
+        if started.elapsed() >= PREDECESSOR_LINGER {
+            anyhow::bail!(
+                "robot {id} is already served by another agent on this mesh (its token {key} \
+                 stayed declared for {} s): stop that agent first, or start this one with \
+                 another --id",
+                PREDECESSOR_LINGER.as_secs()
+            );
+        }
+        if !std::mem::replace(&mut warned, true) {
+            tracing::warn!(
+                id,
+                "robot {id}'s token is declared by another agent: waiting up to {} s for it to \
+                 go (a predecessor whose host died) before giving up",
+                PREDECESSOR_LINGER.as_secs()
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+}
+
 /// Runs one agent until the simulator says the run is over (or disappears).
 ///
 /// Long, on purpose: a flat sequence of declarations whose order is the contract (the barrier
@@ -182,6 +232,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         scenario.arena,
         scenario.robot_radius,
     );
+    refuse_if_served(&session, &keys, id).await?;
     let (barrier, barrier_task) = Barrier::serve(&session, &keys, id).await?;
     // Aborted when this function returns, however it returns.
     let mut tasks = Tasks::new();
