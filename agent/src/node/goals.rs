@@ -9,8 +9,9 @@
 //! applies one goal and puts one event, however many came (the event says how many it
 //! superseded). Rejections become events at most [`REJECTION_EVENTS_PER_S`] a second, the next
 //! one saying how many were not reported one by one. Measured before (yard4, real time, a Python
-//! client putting 1250 goals a second for 25 s): every goal was an event put in the control
-//! loop's cycle, the clock stretched by 22 s, 164 barrier timeouts, 319 late commands.
+//! client putting ~1300 goals a second): up to 64 goals queued per robot and each an event put in
+//! the control loop's cycle, the clock stretched by 18–22 s, 124–164 barrier timeouts, 293–319
+//! late commands, and goals past 64 refused.
 
 use super::events::Events;
 use common::goal::{parse_goal, GoalError, GoalRequest};
@@ -56,13 +57,13 @@ impl GoalIntake {
         self.rejected.load(Ordering::Relaxed)
     }
 
-    /// Leaves a valid goal for the next cycle, replacing one waiting.
-    fn offer(&self, g: GoalRequest) -> Result<GoalRequest, GoalError> {
+    /// Leaves a valid goal for the next cycle, replacing one waiting; returns it (for the reply).
+    fn offer(&self, g: GoalRequest) -> GoalRequest {
         let mut p = self.pending.lock().unwrap();
         if p.latest.replace(g.clone()).is_some() {
             p.superseded += 1;
         }
-        Ok(g)
+        g
     }
 }
 
@@ -169,7 +170,7 @@ pub async fn serve(
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
-            match parse_goal(&payload, &arena, margin).and_then(|g| in1.offer(g)) {
+            match parse_goal(&payload, &arena, margin).map(|g| in1.offer(g)) {
                 Ok(g) => {
                     let body = serde_json::json!({"ok": true, "id": id, "goal": g});
                     let _ = q
@@ -192,7 +193,7 @@ pub async fn serve(
     let put_task = tokio::spawn(async move {
         while let Ok(sample) = subscriber.recv_async().await {
             if let Err(e) =
-                parse_goal(&sample.payload().to_bytes(), &arena, margin).and_then(|g| in2.offer(g))
+                parse_goal(&sample.payload().to_bytes(), &arena, margin).map(|g| in2.offer(g))
             {
                 rejections.report(&e).await;
             }
@@ -217,11 +218,11 @@ mod tests {
         let intake = GoalIntake::default();
         assert!(intake.take().is_none());
         for i in 0..1000 {
-            intake.offer(goal(i as f64 / 1000.0)).unwrap();
+            intake.offer(goal(i as f64 / 1000.0));
         }
         assert_eq!(intake.take(), Some((goal(0.999), 999)));
         assert!(intake.take().is_none(), "one goal per flood, applied once");
-        intake.offer(GoalRequest::Cancel).unwrap();
+        intake.offer(GoalRequest::Cancel);
         assert_eq!(intake.take(), Some((GoalRequest::Cancel, 0)));
     }
 
