@@ -164,16 +164,24 @@ struct AgentNode {
 /// host gone) is dropped.
 const PREDECESSOR_LINGER: Duration = Duration::from_secs(10);
 
-/// Refuses to serve a robot that another agent already serves (its liveliness token is there):
-/// two controllers for one robot would each send it commands and publish plans for it, and a
-/// neighbour planning against one while the robot follows the other is outside every safety
-/// argument. Seen before this check: a second `agent --id 0` joined a running fleet and ran to
-/// its end. A token that goes within [`PREDECESSOR_LINGER`] was a dead predecessor's (an agent
-/// restarted after its host died). The check sees the tokens this session can see when it starts
-/// (through a router: all; peer to peer: those its links carry by then, after the scenario
-/// fetch), so two agents started for one id at the same instant are not caught.
+/// Refuses to serve a robot that another agent already serves: two controllers for one robot
+/// would each send it commands and publish plans for it, and a neighbour planning against one
+/// while the robot follows the other is outside every safety argument. Seen before this check: a
+/// second `agent --id 0` joined a running fleet and ran to its end.
+///
+/// Served means: its liveliness token is visible (through a router: always; peer to peer: only
+/// over the links this session has by then, which was not enough under load), or a running
+/// world's `sim/tick` — the simulator links to every agent — lists it alive (a tick is waited for
+/// [`FIRST_TICK_WAIT`]; a lockstep world that has not started publishes none, and there nobody
+/// can be serving the robot yet). A robot still served after [`PREDECESSOR_LINGER`] is refused:
+/// a token that goes by then was a dead predecessor's (an agent restarted after its host died).
+/// Two agents started for one id at the same instant are not caught.
 async fn refuse_if_served(session: &Session, keys: &Keys, id: u32) -> anyhow::Result<()> {
     let key = keys.alive("agent", &id.to_string());
+    let ticks = session
+        .declare_subscriber(keys.sim_tick())
+        .await
+        .map_err(|e| anyhow!("tick subscriber: {e}"))?;
     let (started, mut warned) = (Instant::now(), false);
     loop {
         let replies = session
@@ -187,26 +195,55 @@ async fn refuse_if_served(session: &Session, keys: &Keys, id: u32) -> anyhow::Re
             served |= reply.result().is_ok();
         }
         if !served {
+            served = latest_tick_lists(&ticks, id, FIRST_TICK_WAIT).await;
+        }
+        if !served {
             return Ok(());
         }
         if started.elapsed() >= PREDECESSOR_LINGER {
             anyhow::bail!(
-                "robot {id} is already served by another agent on this mesh (its token {key} \
-                 stayed declared for {} s): stop that agent first, or start this one with \
-                 another --id",
+                "robot {id} is already served by another agent on this mesh (its token {key}, \
+                 and the simulator's ticks, said so for {} s): stop that agent first, or start \
+                 this one with another --id",
                 PREDECESSOR_LINGER.as_secs()
             );
         }
         if !std::mem::replace(&mut warned, true) {
             tracing::warn!(
                 id,
-                "robot {id}'s token is declared by another agent: waiting up to {} s for it to \
-                 go (a predecessor whose host died) before giving up",
+                "robot {id} is served by another agent: waiting up to {} s for it to go (a \
+                 predecessor whose host died) before giving up",
                 PREDECESSOR_LINGER.as_secs()
             );
         }
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
+}
+
+/// How long [`refuse_if_served`] waits for a tick of a running world.
+const FIRST_TICK_WAIT: Duration = Duration::from_millis(500);
+
+/// Whether the newest `sim/tick` that comes within `wait` (after those already queued) lists
+/// `id` among the agents alive.
+async fn latest_tick_lists(
+    ticks: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    id: u32,
+    wait: Duration,
+) -> bool {
+    let mut newest: Option<TickMsg> = None;
+    while let Ok(Some(s)) = ticks.try_recv() {
+        newest = serde_json::from_slice(&s.payload().to_bytes())
+            .ok()
+            .or(newest);
+    }
+    if newest.is_none() {
+        if let Ok(Ok(s)) = tokio::time::timeout(wait, ticks.recv_async()).await {
+            newest = serde_json::from_slice(&s.payload().to_bytes()).ok();
+        }
+    }
+    newest
+        .and_then(|t| t.alive)
+        .is_some_and(|alive| alive.contains(&id))
 }
 
 /// Runs one agent until the simulator says the run is over (or disappears).
