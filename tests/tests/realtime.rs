@@ -92,6 +92,37 @@ async fn record_states(
     (sub, seen)
 }
 
+/// Every agent's event, in arrival order, for as long as the subscriber lives.
+async fn record_events(
+    session: &zenoh::Session,
+    keys: &Keys,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Vec<EventMsg>>>) {
+    let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
+    let sink = events.clone();
+    let sub = session
+        .declare_subscriber(keys.events())
+        .callback(move |s| {
+            if let Ok(e) = serde_json::from_slice::<EventMsg>(&s.payload().to_bytes()) {
+                sink.lock().unwrap().push(e);
+            }
+        })
+        .await
+        .unwrap();
+    (sub, events)
+}
+
+/// Waits (at most 30 s) until states of `n` ticks have been seen.
+async fn wait_for_ticks(seen: &Seen, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while seen.lock().unwrap().len() < n {
+        assert!(
+            Instant::now() < deadline,
+            "no states from the real-time fleet"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 /// Waits (off the async runtime) at most `limit` for a child to exit.
 async fn exit_of(
     mut child: fleet_tests::ChildGuard,
@@ -145,27 +176,10 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
     let keys = Keys::new(fleet);
     let session = connect(&endpoint).await;
     let (_states, seen) = record_states(&session, &keys).await;
-    let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
-    let events_cb = events.clone();
-    let _events = session
-        .declare_subscriber(keys.events())
-        .callback(move |s| {
-            if let Ok(e) = serde_json::from_slice::<EventMsg>(&s.payload().to_bytes()) {
-                events_cb.lock().unwrap().push(e);
-            }
-        })
-        .await
-        .unwrap();
+    let (_events, events) = record_events(&session, &keys).await;
 
     // Without goals the fleet idles: the clock runs, nobody moves.
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while seen.lock().unwrap().len() < 20 {
-        assert!(
-            Instant::now() < deadline,
-            "no states from the real-time fleet"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    wait_for_ticks(&seen, 20).await;
     let start_tick = {
         let s = seen.lock().unwrap();
         let (&k, last) = s.iter().next_back().unwrap();
@@ -471,22 +485,8 @@ async fn a_flood_of_goals_costs_the_control_loop_nothing() {
     let keys = Keys::new(fleet);
     let session = connect(&endpoint).await;
     let (_states, seen) = record_states(&session, &keys).await;
-    let events: Arc<Mutex<Vec<EventMsg>>> = Arc::default();
-    let events_cb = events.clone();
-    let _events = session
-        .declare_subscriber(keys.events())
-        .callback(move |s| {
-            if let Ok(e) = serde_json::from_slice::<EventMsg>(&s.payload().to_bytes()) {
-                events_cb.lock().unwrap().push(e);
-            }
-        })
-        .await
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while seen.lock().unwrap().len() < 20 {
-        assert!(Instant::now() < deadline, "no states from the fleet");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    let (_events, events) = record_events(&session, &keys).await;
+    wait_for_ticks(&seen, 20).await;
 
     // 4 s of goals: four valid ones to every robot each millisecond or so (thousands a second,
     // over the 64 a robot could queue before), and a malformed one to robot 1 every tenth round
