@@ -209,25 +209,14 @@ async fn main() -> anyhow::Result<()> {
         "transport", "message", "p50", "p99"
     );
     let base = percentile(&all[0][0], 50.0) as f64;
+    let mut rows: Vec<(&str, &str, &Vec<u64>)> = Vec::new();
     for (t, (name, _)) in cases.iter().enumerate() {
-        for (m, what) in ["put -> subscriber", "held query's reply"]
-            .iter()
-            .enumerate()
-        {
-            let v = &all[t][m];
-            let p50 = percentile(v, 50.0);
-            println!(
-                "{name:>16} {what:>22} {:>6} us {:>6} us  ({:.2}x the tcp put)",
-                p50,
-                percentile(v, 99.0),
-                p50 as f64 / base
-            );
-        }
+        rows.push((name, "put -> subscriber", &all[t][0]));
+        rows.push((name, "held query's reply", &all[t][1]));
     }
-    for (v, name, what) in [
-        (&floor[0], "plain tcp", "write -> reader task"),
-        (&floor[1], "no transport", "two wakes (ping-pong)"),
-    ] {
+    rows.push(("plain tcp", "write -> reader task", &floor[0]));
+    rows.push(("no transport", "two wakes (ping-pong)", &floor[1]));
+    for (name, what, v) in rows {
         let p50 = percentile(v, 50.0);
         println!(
             "{name:>16} {what:>22} {:>6} us {:>6} us  ({:.2}x the tcp put)",
