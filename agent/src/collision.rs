@@ -15,11 +15,17 @@
 //!   positions satisfy it with `a_x = max(|dx|, d_min)`, `a_y = |dy|`, `s = 0`: it restricts
 //!   nothing.
 //!
+//! A QP linearised about a turn-then-drive guess instead of the nominal (see
+//! `crate::controller`) gets rows square to the line from the neighbour to the guess's position,
+//! `n·(p − q) ≥ min(d, ‖p̄ − q‖)` (`row_about_guess`; half-planes in either convex mode):
+//! unturned, and still never asking more than the distance the nominal keeps.
+//!
 //! In the two convex modes the right-hand side is capped by the nominal's own value, so the
 //! nominal satisfies every row: the QP is feasible without any slack (recursive feasibility, see
 //! [`crate::safety`]). `d_margin` absorbs the linearisation error of the QP's positions, so that
 //! the exact rollout of its solution passes the safety filter's `d_min` as it is.
 
+use crate::formulation::Problem;
 use crate::qp::{QpBuilder, VarLayout};
 use common::messages::Pose;
 use common::model::dist;
@@ -105,16 +111,16 @@ pub fn step_is_active(s: &MpcSettings, dt: f64, t: usize, nominal: Pose, other: 
     (nominal[0] - other[0]).hypot(nominal[1] - other[1]) < s.d_min + s.d_margin + reach
 }
 
-/// Appends every collision row (and, in mode `paper`, its slacks and auxiliaries) to `b`.
+/// Appends every collision row (and, in mode `paper`, its slacks and auxiliaries) to `b`: rows
+/// about the nominal, or, for a QP linearised about a guess ([`Problem::guess`]), rows about
+/// the guess.
 pub fn add_collision_rows(
     b: &mut QpBuilder,
-    s: &MpcSettings,
-    dt: f64,
     layout: &VarLayout,
-    nominal: &[Pose],
-    pose: &Pose,
+    p: &Problem,
     pairs: &[CollisionPair],
 ) {
+    let (s, dt, nominal, pose) = (p.settings, p.dt, p.nominal, &p.pose);
     for (j, pair) in pairs.iter().enumerate() {
         for t in 1..=s.horizon {
             let active = step_is_active(s, dt, t, nominal[t], pair.poses[t]);
@@ -124,13 +130,15 @@ pub fn add_collision_rows(
                 // A step that needs no row still gets one that restricts nothing (`0·p ≤ 1`):
                 // every pair then has a row per step, and the QP's sparsity pattern depends on
                 // the number of pairs only, which lets `qp::SolverCache` reuse its solver.
-                let row = if active {
-                    separating_row(s, dt, nominal, pose, pair, t)
-                } else {
+                let row = if !active {
                     PositionRow {
                         a: [0.0, 0.0],
                         b: 1.0,
                     }
+                } else if let Some((_, about)) = p.guess {
+                    row_about_guess(s, nominal, about, pose, pair, t)
+                } else {
+                    separating_row(s, dt, nominal, pose, pair, t)
                 };
                 b.at_most(
                     &[(xi(layout, t, 0), row.a[0]), (xi(layout, t, 1), row.a[1])],
@@ -194,6 +202,34 @@ fn separating_row(
     };
     let at_nominal = normal[0] * (nom[0] - q[0]) + normal[1] * (nom[1] - q[1]);
     let rhs = want.min(at_nominal);
+    PositionRow {
+        a: [-normal[0], -normal[1]],
+        b: -(rhs + normal[0] * q[0] + normal[1] * q[1]),
+    }
+}
+
+/// The row at step `t` of a QP linearised about another trajectory than the nominal (`about`,
+/// a turn-then-drive guess): the half-plane square to the line from the neighbour's prediction to
+/// `about`'s position, `n·(p − q) ≥ min(d, ‖p̄ − q‖)`. Any position on its side keeps at least the
+/// distance the nominal keeps (capped at `d`), which is what the safety filter asks; unturned,
+/// since this QP is only tried for a robot that stands.
+fn row_about_guess(
+    s: &MpcSettings,
+    nominal: &[Pose],
+    about: &[Pose],
+    pose: &Pose,
+    pair: &CollisionPair,
+    t: usize,
+) -> PositionRow {
+    let d = s.d_min + s.d_margin;
+    let q = pair.poses[t];
+    let normal = separation_direction(
+        [about[t][0], about[t][1]],
+        [q[0], q[1]],
+        [pose[0], pose[1]],
+        [pair.poses[0][0], pair.poses[0][1]],
+    );
+    let rhs = d.min(dist(&nominal[t], &q));
     PositionRow {
         a: [-normal[0], -normal[1]],
         b: -(rhs + normal[0] * q[0] + normal[1] * q[1]),

@@ -74,6 +74,13 @@ struct PreviousPlan {
     inputs: Vec<Input>,
 }
 
+/// [`Controller::try_turning_first`]: a plan that moves the robot less than this (m) over the
+/// horizon is also tried linearised about turning first, towards these headings (degrees from
+/// the target's bearing), then driving at this fraction of `v_max`.
+const TURN_FIRST_BELOW_M: f64 = 0.1;
+const TURN_FIRST_HEADINGS_DEG: [f64; 5] = [0.0, -45.0, 45.0, -90.0, 90.0];
+const TURN_FIRST_SPEED: f64 = 0.5;
+
 /// One robot's controller state between cycles.
 #[derive(Debug, Clone)]
 pub struct Controller {
@@ -230,6 +237,15 @@ impl Controller {
         self.steering_for = Some(target);
         let local = formulation::build(&self.problem(obs, target, &nominal_inputs, &nominal));
         let (solution, accepted) = self.solve(&local.qp);
+        let accepted = self.try_turning_first(
+            obs,
+            target,
+            &nominal_inputs,
+            &nominal,
+            &reference_inputs,
+            &bounds,
+            accepted,
+        );
         let iterations = solution.as_ref().map_or(0, |s| s.iterations);
         if self.keep_last_qp {
             self.last_qp = Some((local.clone(), solution));
@@ -268,6 +284,75 @@ impl Controller {
             violation,
             iterations,
         )
+    }
+
+    /// Linearised about a plan at rest, the QP sees only the line the robot faces (the heading
+    /// may move `trust_heading` off the nominal's, and turning changes no predicted position):
+    /// a robot pressed head-on against a neighbour cannot see that turning and then driving past
+    /// it gets it closer. When the robot's plan barely moves, the same QP is also linearised
+    /// about turn-then-drive guesses towards the target and ±45°, ±90° off it; each proposal is
+    /// certified by the safety filter, and the one whose exact rollout costs least is sent
+    /// (the cycle's own proposal among them; `last_qp` keeps the cycle's own QP).
+    #[allow(clippy::too_many_arguments)]
+    fn try_turning_first(
+        &mut self,
+        obs: &Observation,
+        target: [f64; 2],
+        nominal_inputs: &[Input],
+        nominal: &[Pose],
+        reference_inputs: &[Input],
+        bounds: &ClearanceBounds,
+        accepted: Option<(Vec<Input>, f64)>,
+    ) -> Option<(Vec<Input>, f64)> {
+        let s = &self.settings;
+        // Mode `paper` runs without the safety filter that every candidate must pass.
+        if !s.turn_first || s.collision == CollisionMode::Paper {
+            return accepted;
+        }
+        let planned = accepted.as_ref().map_or(nominal_inputs, |a| &a.0[..]);
+        let travel: f64 = planned.iter().map(|u| u[0].abs() * self.dt).sum();
+        if travel > TURN_FIRST_BELOW_M
+            || common::model::dist(&obs.pose, &target) < 2.0 * s.goal_tolerance
+        {
+            return accepted;
+        }
+        let bearing = (target[1] - obs.pose[1]).atan2(target[0] - obs.pose[0]);
+        let qps: Vec<QpProblem> = {
+            let problem = self.problem(obs, target, nominal_inputs, nominal);
+            TURN_FIRST_HEADINGS_DEG
+                .iter()
+                .map(|deg| {
+                    let guess_inputs = formulation::turn_then_drive(
+                        &obs.pose,
+                        bearing + deg.to_radians(),
+                        TURN_FIRST_SPEED * s.v_max,
+                        s,
+                        self.dt,
+                    );
+                    let guess = rollout_exact(&obs.pose, &guess_inputs, self.dt);
+                    formulation::build(&Problem {
+                        guess: Some((&guess_inputs, &guess)),
+                        ..problem
+                    })
+                    .qp
+                })
+                .collect()
+        };
+        let proposals: Vec<(Vec<Input>, f64)> =
+            qps.iter().filter_map(|qp| self.solve_quickly(qp)).collect();
+        let problem = self.problem(obs, target, nominal_inputs, nominal);
+        let score = |inputs: &[Input]| {
+            let out = certify(&obs.pose, reference_inputs, inputs, bounds, self.dt);
+            formulation::rollout_cost(&problem, &out.poses, &out.inputs)
+        };
+        let mut best = accepted.map(|a| (score(&a.0), a));
+        for a in proposals {
+            let c = score(&a.0);
+            if best.as_ref().is_none_or(|b| c < b.0 - 1e-9) {
+                best = Some((c, a));
+            }
+        }
+        best.map(|b| b.1)
     }
 
     /// Nothing sensible can be planned from a broken state: stop, and tell the neighbours the
@@ -416,6 +501,7 @@ impl Controller {
             neighbours: obs.neighbours,
             nominal_inputs,
             nominal,
+            guess: None,
             target,
             facing: self.supervisor.facing(target),
         }
@@ -455,6 +541,20 @@ impl Controller {
             accepted = solution.as_ref().and_then(|sol| self.accept(qp, sol));
         }
         (solution, accepted)
+    }
+
+    /// One solve, no second try: the structured method (or, with `solver = clarabel`, a kept
+    /// Clarabel solver), for QPs that are only worth a try (a candidate of
+    /// [`Self::try_turning_first`]) — Clarabel's retries there put a step's p99 at 10 ms.
+    fn solve_quickly(&mut self, qp: &QpProblem) -> Option<(Vec<Input>, f64)> {
+        let max_iter = self.settings.max_iter;
+        if self.settings.solver == QpSolver::Riccati {
+            let staged = StagedQp::from_qp(qp)?;
+            let solution = staged.solve(max_iter.min(StagedQp::ITERATION_CAP));
+            return self.accept(qp, &solution);
+        }
+        let solution = self.solvers.solve(qp, max_iter)?;
+        self.accept(qp, &solution)
     }
 
     /// The previous plan's inputs shifted to `tick` and padded with zeros (every plan ends at

@@ -2,11 +2,14 @@
 //! arena, terminal guiding box, collision rows ([`crate::collision`]). Every part writes through
 //! the same [`VarLayout`]; [`build`] puts them together.
 //!
-//! Everything is linearised about the *nominal*: the robot's previous plan shifted to this tick
-//! (padded at rest) and rolled out with the exact unicycle from the measured state. The nominal
-//! satisfies every hard row (dynamics exactly through the affine term; bounds and collision rows
-//! because their right-hand sides are capped by the nominal's own values), so the QP is always
-//! feasible; only the terminal box is soft.
+//! The cycle's own QP is linearised about the *nominal*: the robot's previous plan shifted to
+//! this tick (padded at rest) and rolled out with the exact unicycle from the measured state. The
+//! nominal satisfies every hard row (dynamics exactly through the affine term; bounds and
+//! collision rows because their right-hand sides are capped by the nominal's own values), so that
+//! QP is always feasible; only the terminal box is soft. A robot whose plan barely moves also
+//! tries the QP linearised about turn-then-drive guesses ([`Problem::guess`],
+//! [`turn_then_drive`]): those may be infeasible and are then dropped; their rows still keep the
+//! nominal's distances, and every answer goes through the same safety filter.
 
 use crate::collision::{add_collision_rows, step_is_active, CollisionPair};
 use crate::controller::Neighbour;
@@ -31,6 +34,12 @@ pub struct Problem<'a> {
     /// The nominal: `T` inputs and their exact rollout (`T + 1` poses, `nominal[0] = pose`).
     pub nominal_inputs: &'a [Input],
     pub nominal: &'a [Pose],
+    /// A turn-then-drive guess to linearise the model about instead of the nominal (dynamics,
+    /// look-ahead point, heading pull, heading trust region, collision rows): `(inputs, their
+    /// exact rollout)`. It gives the QP back the turns a model linearised at rest cannot see (see
+    /// `crate::controller`); the rows still never ask more than the distance the nominal keeps.
+    /// `None`: the cycle's own QP, about the nominal.
+    pub guess: Option<(&'a [Input], &'a [Pose])>,
     /// The point the cost and the terminal box pull the look-ahead point towards.
     pub target: [f64; 2],
     /// A heading to face (the operator's, once at the final goal).
@@ -95,6 +104,13 @@ fn lookahead_terms(
     ]
 }
 
+impl Problem<'_> {
+    /// The trajectory the model is linearised about: the guess, else the nominal.
+    pub fn about(&self) -> (&[Input], &[Pose]) {
+        self.guess.unwrap_or((self.nominal_inputs, self.nominal))
+    }
+}
+
 /// Which neighbours get collision rows: usable predictions with at least one step that could be
 /// violated ([`step_is_active`]).
 pub fn active_pairs<'a>(p: &Problem<'a>) -> Vec<CollisionPair<'a>> {
@@ -121,7 +137,7 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     let t_len = s.horizon;
     for t in 1..=t_len {
         let w = if t == t_len { s.terminal_weight } else { 1.0 };
-        let nom = p.nominal[t];
+        let nom = p.about().1[t];
         for (k, (terms, constant)) in lookahead_terms(l, t, &nom, s.lookahead)
             .into_iter()
             .enumerate()
@@ -189,9 +205,10 @@ pub fn add_dynamics(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
         b.equal(&[(xi(l, 0, k), 1.0)], p.pose[k]);
     }
     for t in 0..p.settings.horizon {
-        let (xb, ub) = (p.nominal[t], p.nominal_inputs[t]);
+        let (inputs, poses) = p.about();
+        let (xb, ub) = (poses[t], inputs[t]);
         let (a, bm) = jacobians_midpoint(&xb, &ub, p.dt);
-        let f = p.nominal[t + 1];
+        let f = poses[t + 1];
         for r in 0..3 {
             let c = f[r]
                 - (0..3).map(|j| a[r][j] * xb[j]).sum::<f64>()
@@ -214,7 +231,7 @@ pub fn add_input_bounds(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
         b.bounds(ui(l, t, 1), -s.omega_max, s.omega_max);
     }
     for t in 1..=s.horizon {
-        let th = p.nominal[t][2];
+        let th = p.about().1[t][2];
         b.bounds(xi(l, t, 2), th - s.trust_heading, th + s.trust_heading);
     }
 }
@@ -286,7 +303,7 @@ pub fn add_terminal_box(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     let s = p.settings;
     let t_len = s.horizon;
     let (sub, eps) = terminal_box(p);
-    for (k, (terms, constant)) in lookahead_terms(l, t_len, &p.nominal[t_len], s.lookahead)
+    for (k, (terms, constant)) in lookahead_terms(l, t_len, &p.about().1[t_len], s.lookahead)
         .into_iter()
         .enumerate()
     {
@@ -304,6 +321,54 @@ pub fn add_terminal_box(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     b.at_most(&[(l.s_terminal, -1.0)], 0.0);
 }
 
+/// The cost of a plan as the robot would drive it: the QP's cost terms evaluated on the exact
+/// rollout `poses` of `inputs` (no linearisation), the terminal box's violation at its penalty.
+/// What plans from QPs linearised about different trajectories are compared by.
+pub fn rollout_cost(p: &Problem, poses: &[Pose], inputs: &[Input]) -> f64 {
+    let s = p.settings;
+    let t_len = s.horizon;
+    let mut cost = 0.0;
+    for (t, pose) in poses.iter().enumerate().take(t_len + 1).skip(1) {
+        let w = if t == t_len { s.terminal_weight } else { 1.0 };
+        let h = lookahead_point(pose, s.lookahead);
+        cost += w * (s.q[0] * (h[0] - p.target[0]).powi(2) + s.q[1] * (h[1] - p.target[1]).powi(2));
+        let (heading_w, heading_ref) = heading_reference(pose, p.target, p.facing, s);
+        cost += w * heading_w * (pose[2] - heading_ref).powi(2);
+    }
+    cost += inputs
+        .iter()
+        .map(|u| s.r[0] * u[0] * u[0] + s.r[1] * u[1] * u[1])
+        .sum::<f64>();
+    let (sub, eps) = terminal_box(p);
+    let h = lookahead_point(&poses[t_len.min(poses.len() - 1)], s.lookahead);
+    let outside = (0..2)
+        .map(|k| (h[k] - sub[k]).abs() - eps)
+        .fold(0.0, f64::max);
+    cost + s.lambda_terminal * outside
+}
+
+/// Inputs that turn the robot on the spot towards `heading` (as fast as `omega_max` allows),
+/// then drive it straight at `speed`: a trajectory to linearise about where the robot stands
+/// still, so that the QP sees what turning first and then driving reaches.
+pub fn turn_then_drive(
+    pose: &Pose,
+    heading: f64,
+    speed: f64,
+    s: &MpcSettings,
+    dt: f64,
+) -> Vec<Input> {
+    let mut th = pose[2];
+    (0..s.horizon)
+        .map(|_| {
+            let e = wrap_angle(heading - th);
+            let w = (e / dt).clamp(-s.omega_max, s.omega_max);
+            let v = if e.abs() < 0.3 { speed } else { 0.0 };
+            th += w * dt;
+            [v, w]
+        })
+        .collect()
+}
+
 /// The whole QP of one cycle.
 pub fn build(p: &Problem) -> LocalQp {
     let pairs = active_pairs(p);
@@ -314,7 +379,7 @@ pub fn build(p: &Problem) -> LocalQp {
     add_input_bounds(&mut b, &l, p);
     add_arena_rows(&mut b, &l, p);
     add_terminal_box(&mut b, &l, p);
-    add_collision_rows(&mut b, p.settings, p.dt, &l, p.nominal, &p.pose, &pairs);
+    add_collision_rows(&mut b, &l, p, &pairs);
     LocalQp {
         active: pairs.iter().map(|c| c.id).collect(),
         qp: b.finish(),
@@ -329,6 +394,59 @@ mod tests {
 
     fn close(a: f64, b: f64) -> bool {
         wrap_angle(a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn turn_then_drive_turns_on_the_spot_then_drives_straight() {
+        let s = MpcSettings::default();
+        let u = turn_then_drive(&[0.0, 0.0, 0.0], FRAC_PI_2, 0.1, &s, 0.1);
+        assert_eq!(u.len(), s.horizon);
+        let poses = common::model::rollout_exact(&[0.0, 0.0, 0.0], &u, 0.1);
+        // A quarter turn at 2.84 rad/s takes 6 steps; it drives only once nearly facing the way.
+        assert!(
+            u[..4].iter().all(|u| u[0] == 0.0 && u[1] == s.omega_max),
+            "{u:?}"
+        );
+        assert!(close(poses[s.horizon][2], FRAC_PI_2));
+        assert!(u[8..].iter().all(|u| u[0] == 0.1), "{u:?}");
+        let end = poses[s.horizon];
+        assert!(end[0].abs() < 0.01 && end[1] > 0.1, "{end:?}");
+    }
+
+    #[test]
+    fn the_rollout_cost_prefers_the_plan_that_gets_closer() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [-3.0, -3.0],
+            max: [3.0, 3.0],
+        };
+        let x0 = [0.0, 0.0, 0.0];
+        let rest = vec![[0.0, 0.0]; s.horizon];
+        let rest_poses = common::model::rollout_exact(&x0, &rest, 0.1);
+        let p = Problem {
+            id: 0,
+            settings: &s,
+            dt: 0.1,
+            arena: &arena,
+            robot_radius: 0.105,
+            pose: x0,
+            neighbours: &[],
+            nominal_inputs: &rest,
+            nominal: &rest_poses,
+            guess: None,
+            target: [0.0, 1.0],
+            facing: None,
+        };
+        let cost = |u: &[Input]| rollout_cost(&p, &common::model::rollout_exact(&x0, u, 0.1), u);
+        let turning = turn_then_drive(&x0, FRAC_PI_2, 0.2, &s, 0.1);
+        let away = turn_then_drive(&x0, -FRAC_PI_2, 0.2, &s, 0.1);
+        assert!(
+            cost(&turning) < cost(&rest),
+            "{} {}",
+            cost(&turning),
+            cost(&rest)
+        );
+        assert!(cost(&away) > cost(&rest), "{} {}", cost(&away), cost(&rest));
     }
 
     #[test]

@@ -22,7 +22,9 @@
 //! and stays inside the arena wherever its nominal does. (C) always has a solution, the nominal
 //! itself: [`certify`] tries the QP's inputs `u*`, then `ū + α(u* − ū)` for shrinking `α`, and
 //! ends at `α = 0`, which reproduces `p̄ᵢ` bit for bit. So the filter never fails and never needs a
-//! slack.
+//! slack. Nothing here depends on where `u*` came from: the cycle's own QP, or one of the QPs
+//! linearised about a turn-then-drive guess (`Controller::try_turning_first`), each certified
+//! by (C) against the same nominal before the cheapest is chosen.
 //!
 //! Sequential order (Algorithm 1): in cycle `k` the robots solve one after the other; robot `i`
 //! is given the cycle-`k` plan of every neighbour before it and the cycle-`(k−1)` plan (shifted)

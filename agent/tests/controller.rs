@@ -418,3 +418,50 @@ fn a_robot_parked_beside_its_goal_still_arrives() {
         );
     }
 }
+
+/// Linearised about a plan at rest, the QP sees only the line the robot faces: pressed head-on
+/// against a neighbour that creeps across its way, a robot whose target lies straight beyond it
+/// cannot see that turning and then driving past gets it closer, and waits (in dense scenes, for
+/// seconds, in knots of three or four). `turn_first` also linearises the QP about turning first
+/// and then driving, and sends the certified plan whose exact rollout costs least: the robot
+/// turns off the line and drives past, never closer to the neighbour than `d_min`.
+#[test]
+fn a_robot_pressed_head_on_turns_off_the_line_and_drives_past() {
+    let run = |turn_first: bool| {
+        let settings = MpcSettings {
+            turn_first,
+            ..MpcSettings::default()
+        };
+        let d_min = settings.d_min;
+        let goal = [1.5, 0.0];
+        let mut c = controller([0.0, 0.0, 0.0], goal, settings);
+        let mut x = [0.0, 0.0, 0.0];
+        let mut closest = f64::INFINITY;
+        // The neighbour creeps north across the way at 1 cm/s, 0.27 m ahead (on its way
+        // somewhere, so neither standing nor oncoming).
+        let creep = |tick: u64| [0.27, 0.01 * 0.1 * tick as f64, std::f64::consts::FRAC_PI_2];
+        for tick in 0..40 {
+            let poses: Vec<[f64; 3]> = (0..=20).map(|t| creep(tick + t)).collect();
+            let n = [Neighbour {
+                id: 1,
+                poses,
+                heading_for: Some([0.27, 3.0]),
+                parked: false,
+            }];
+            let out = c.step(&Observation {
+                tick,
+                pose: x,
+                neighbours: &n,
+            });
+            x = common::model::step_exact(&x, &[out.cmd.v, out.cmd.omega], 0.1);
+            let q = creep(tick + 1);
+            closest = closest.min((x[0] - q[0]).hypot(x[1] - q[1]));
+        }
+        ((x[0] - goal[0]).hypot(x[1] - goal[1]), closest, d_min)
+    };
+    let (waited, closest_waiting, d_min) = run(false);
+    let (passed, closest_passing, _) = run(true);
+    println!("after 4 s: {waited:.3} m to go without turn_first (closest {closest_waiting:.3} m), {passed:.3} m with it (closest {closest_passing:.3} m)");
+    assert!(closest_waiting >= d_min - 1e-6 && closest_passing >= d_min - 1e-6);
+    assert!(passed < waited - 0.3, "{passed} against {waited}");
+}

@@ -258,6 +258,12 @@ pub struct MpcSettings {
     /// dense random scenes detour too often (tuning seeds 1000–1009, README "How jams are
     /// resolved").
     pub pass_range: f64,
+    /// Where the cycle's plan barely moves (under 10 cm over the horizon), also linearise the QP
+    /// about turn-then-drive guesses (towards the target, ±45°, ±90° off it) and send the
+    /// certified plan whose exact rollout costs least: about a plan at rest the QP cannot see
+    /// that turning first and then driving gets the robot past a neighbour it is pressed against
+    /// (see `agent::controller`, `Controller::try_turning_first`).
+    pub turn_first: bool,
     /// Deadlock resolution: a robot that gained less than `stall_progress` metres towards its goal
     /// over its stall window while constrained by a robot of higher priority detours to its right
     /// for `detour_ticks` (see `agent::supervisor`). The window is `stall_window` ticks plus a
@@ -305,6 +311,7 @@ impl Default for MpcSettings {
             neighbour_radius: 2.5,
             yield_angle_deg: 45.0,
             pass_range: 1.6,
+            turn_first: true,
             stall_window: 30,
             stall_progress: 0.05,
             detour_ticks: 30,

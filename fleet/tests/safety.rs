@@ -216,7 +216,9 @@ fn a_solve_that_keeps_failing_ends_in_a_stop() {
 /// fail: once it sees the neighbour stand it comes no closer than `min(d_min, the gap then)`.
 #[test]
 fn a_robot_behind_a_held_neighbour_does_not_drive_into_it() {
-    let s = Scenario::parse("name='held'\nmax_time=30\narena={min=[-3,-3],max=[3,3]}\n[[agents]]\nstart=[-2.3,0,0]\ngoal=[2,0]\n[[agents]]\nstart=[-2.0,0,0]\ngoal=[2.6,0]\n", "x", "x").unwrap();
+    // The set-up needs a follower right behind its leader: with `turn_first` the follower,
+    // pressed against the leader at the start, turns off the line and overtakes instead.
+    let s = Scenario::parse("name='held'\nmax_time=30\narena={min=[-3,-3],max=[3,3]}\n[controller]\nturn_first=false\n[[agents]]\nstart=[-2.3,0,0]\ngoal=[2,0]\n[[agents]]\nstart=[-2.0,0,0]\ngoal=[2.6,0]\n", "x", "x").unwrap();
     let mut r = ReferenceLoop::new(&s);
     for _ in 0..30 {
         r.step();
