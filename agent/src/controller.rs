@@ -237,7 +237,7 @@ impl Controller {
         self.steering_for = Some(target);
         let local = formulation::build(&self.problem(obs, target, &nominal_inputs, &nominal));
         let (solution, accepted) = self.solve(&local.qp);
-        let accepted = self.try_turning_first(
+        let (accepted, certified) = self.try_turning_first(
             obs,
             target,
             &nominal_inputs,
@@ -270,7 +270,9 @@ impl Controller {
                 alpha: 1.0,
             }
         } else {
-            certify(&obs.pose, &reference_inputs, &proposal, &bounds, self.dt)
+            certified.unwrap_or_else(|| {
+                certify(&obs.pose, &reference_inputs, &proposal, &bounds, self.dt)
+            })
         };
         if out.alpha < 1.0 {
             self.filtered += 1;
@@ -292,7 +294,8 @@ impl Controller {
     /// it gets it closer. When the robot's plan barely moves, the same QP is also linearised
     /// about turn-then-drive guesses towards the target and ±45°, ±90° off it; each proposal is
     /// certified by the safety filter, and the one whose exact rollout costs least is sent
-    /// (the cycle's own proposal among them; `last_qp` keeps the cycle's own QP).
+    /// (the cycle's own proposal among them; `last_qp` keeps the cycle's own QP). Returns the
+    /// chosen proposal and, when candidates were tried, its certified plan.
     #[allow(clippy::too_many_arguments)]
     fn try_turning_first(
         &mut self,
@@ -303,18 +306,18 @@ impl Controller {
         reference_inputs: &[Input],
         bounds: &ClearanceBounds,
         accepted: Option<(Vec<Input>, f64)>,
-    ) -> Option<(Vec<Input>, f64)> {
+    ) -> (Option<(Vec<Input>, f64)>, Option<Certified>) {
         let s = &self.settings;
         // Mode `paper` runs without the safety filter that every candidate must pass.
         if !s.turn_first || s.collision == CollisionMode::Paper {
-            return accepted;
+            return (accepted, None);
         }
         let planned = accepted.as_ref().map_or(nominal_inputs, |a| &a.0[..]);
         let travel: f64 = planned.iter().map(|u| u[0].abs() * self.dt).sum();
         if travel > TURN_FIRST_BELOW_M
             || common::model::dist(&obs.pose, &target) < 2.0 * s.goal_tolerance
         {
-            return accepted;
+            return (accepted, None);
         }
         let bearing = (target[1] - obs.pose[1]).atan2(target[0] - obs.pose[0]);
         let qps: Vec<QpProblem> = {
@@ -343,16 +346,22 @@ impl Controller {
         let problem = self.problem(obs, target, nominal_inputs, nominal);
         let score = |inputs: &[Input]| {
             let out = certify(&obs.pose, reference_inputs, inputs, bounds, self.dt);
-            formulation::rollout_cost(&problem, &out.poses, &out.inputs)
+            (
+                formulation::rollout_cost(&problem, &out.poses, &out.inputs),
+                out,
+            )
         };
-        let mut best = accepted.map(|a| (score(&a.0), a));
-        for a in proposals {
-            let c = score(&a.0);
-            if best.as_ref().is_none_or(|b| c < b.0 - 1e-9) {
-                best = Some((c, a));
+        let mut best: Option<(f64, Certified, (Vec<Input>, f64))> = None;
+        for a in accepted.into_iter().chain(proposals) {
+            let (cost, out) = score(&a.0);
+            if best.as_ref().is_none_or(|b| cost < b.0 - 1e-9) {
+                best = Some((cost, out, a));
             }
         }
-        best.map(|b| b.1)
+        match best {
+            Some((_, out, a)) => (Some(a), Some(out)),
+            None => (None, None),
+        }
     }
 
     /// Nothing sensible can be planned from a broken state: stop, and tell the neighbours the
