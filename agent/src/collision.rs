@@ -159,6 +159,16 @@ struct PositionRow {
     b: f64,
 }
 
+impl PositionRow {
+    /// `normal·(p − q) ≥ rhs`, written `−normal·p ≤ −(rhs + normal·q)`.
+    fn half_plane(normal: [f64; 2], rhs: f64, q: Pose) -> Self {
+        PositionRow {
+            a: [-normal[0], -normal[1]],
+            b: -(rhs + normal[0] * q[0] + normal[1] * q[1]),
+        }
+    }
+}
+
 /// The convex modes' row at step `t` against `pair`:
 /// `normal·(p − q) ≥ min(want, normal·(p̄ − q))`, written `−normal·p ≤ −(rhs + normal·q)`.
 fn separating_row(
@@ -201,11 +211,7 @@ fn separating_row(
         _ => (dir, d),
     };
     let at_nominal = normal[0] * (nom[0] - q[0]) + normal[1] * (nom[1] - q[1]);
-    let rhs = want.min(at_nominal);
-    PositionRow {
-        a: [-normal[0], -normal[1]],
-        b: -(rhs + normal[0] * q[0] + normal[1] * q[1]),
-    }
+    PositionRow::half_plane(normal, want.min(at_nominal), q)
 }
 
 /// The row at step `t` of a QP linearised about another trajectory than the nominal (`about`,
@@ -229,11 +235,7 @@ fn row_about_guess(
         [pose[0], pose[1]],
         [pair.poses[0][0], pair.poses[0][1]],
     );
-    let rhs = d.min(dist(&nominal[t], &q));
-    PositionRow {
-        a: [-normal[0], -normal[1]],
-        b: -(rhs + normal[0] * q[0] + normal[1] * q[1]),
-    }
+    PositionRow::half_plane(normal, d.min(dist(&nominal[t], &q)), q)
 }
 
 /// Mode `paper`, eqs. (13)–(14) at step `t` against the `j`-th pair, with its slack and
