@@ -42,6 +42,16 @@ pub struct CollisionPair<'a> {
     pub standing: bool,
 }
 
+impl CollisionPair<'_> {
+    /// The unit separation direction at step `t` from this neighbour's prediction to `point` (our
+    /// nominal's or a guess's position), falling back to the offset now (`pose` against the
+    /// neighbour's current prediction) ([`separation_direction`]).
+    fn direction_to(&self, point: [f64; 2], t: usize, pose: &Pose) -> [f64; 2] {
+        let (q, q0) = (self.poses[t], self.poses[0]);
+        separation_direction(point, [q[0], q[1]], [pose[0], pose[1]], [q0[0], q0[1]])
+    }
+}
+
 /// The unit separation direction at one step: from the neighbour's prediction to our nominal,
 /// falling back to the current offset, then to +x, when the predictions coincide.
 pub fn separation_direction(
@@ -182,12 +192,7 @@ fn separating_row(
     let d = s.d_min + s.d_margin;
     let q = pair.poses[t];
     let nom = [nominal[t][0], nominal[t][1]];
-    let unit = separation_direction(
-        nom,
-        [q[0], q[1]],
-        [pose[0], pose[1]],
-        [pair.poses[0][0], pair.poses[0][1]],
-    );
+    let unit = pair.direction_to(nom, t, pose);
     let distance = dist(&nom, &q);
     // Turn only as much as the pair is closing in: full for a head-on encounter at full
     // speed, none for a robot that stands, follows or moves away.
@@ -229,12 +234,7 @@ fn row_about_guess(
 ) -> PositionRow {
     let d = s.d_min + s.d_margin;
     let q = pair.poses[t];
-    let normal = separation_direction(
-        [about[t][0], about[t][1]],
-        [q[0], q[1]],
-        [pose[0], pose[1]],
-        [pair.poses[0][0], pair.poses[0][1]],
-    );
+    let normal = pair.direction_to([about[t][0], about[t][1]], t, pose);
     PositionRow::half_plane(normal, d.min(dist(&nominal[t], &q)), q)
 }
 
