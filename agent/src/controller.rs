@@ -112,6 +112,12 @@ pub struct Controller {
     /// The last finite measured pose: where a broken (non-finite) measurement's stop plan is
     /// published, so that neighbours keep avoiding the robot where it was last seen.
     last_pose: Option<Pose>,
+    /// [`Self::try_turning_first`]: cycles to skip before the next try, and how many the next
+    /// try that finds nothing better skips (`turn_first_backoff`).
+    turn_first_wait: u32,
+    turn_first_backoff: u32,
+    /// QPs solved linearised about a turn-then-drive guess.
+    guess_solves: u64,
 }
 
 impl Controller {
@@ -141,6 +147,9 @@ impl Controller {
             riccati_declined: 0,
             last_pose: None,
             start: spec.start,
+            turn_first_wait: 0,
+            turn_first_backoff: 0,
+            guess_solves: 0,
         }
     }
 
@@ -317,8 +326,14 @@ impl Controller {
         if travel > TURN_FIRST_BELOW_M
             || common::model::dist(&obs.pose, &target) < 2.0 * s.goal_tolerance
         {
+            (self.turn_first_wait, self.turn_first_backoff) = (0, 0);
             return (accepted, None);
         }
+        if self.turn_first_wait > 0 {
+            self.turn_first_wait -= 1;
+            return (accepted, None);
+        }
+        let max_backoff = s.turn_first_backoff;
         let bearing = (target[1] - obs.pose[1]).atan2(target[0] - obs.pose[0]);
         let qps: Vec<QpProblem> = {
             let problem = self.problem(obs, target, nominal_inputs, nominal);
@@ -341,6 +356,7 @@ impl Controller {
                 })
                 .collect()
         };
+        self.guess_solves += qps.len() as u64;
         let proposals: Vec<(Vec<Input>, f64)> =
             qps.iter().filter_map(|qp| self.solve_quickly(qp)).collect();
         let problem = self.problem(obs, target, nominal_inputs, nominal);
@@ -352,12 +368,22 @@ impl Controller {
             )
         };
         let mut best: Option<(f64, Certified, (Vec<Input>, f64))> = None;
-        for a in accepted.into_iter().chain(proposals) {
+        let own = accepted.is_some();
+        let mut guess_won = false;
+        for (i, a) in accepted.into_iter().chain(proposals).enumerate() {
             let (cost, out) = score(&a.0);
             if best.as_ref().is_none_or(|b| cost < b.0 - 1e-9) {
                 best = Some((cost, out, a));
+                guess_won = i > 0 || !own;
             }
         }
+        // Back off while the tries find nothing: 1, 2, 4, … cycles, at most `max_backoff`.
+        self.turn_first_backoff = if guess_won {
+            0
+        } else {
+            (2 * self.turn_first_backoff).clamp(1, max_backoff.max(1))
+        };
+        self.turn_first_wait = self.turn_first_backoff.min(max_backoff);
         match best {
             Some((_, out, a)) => (Some(a), Some(out)),
             None => (None, None),
@@ -521,6 +547,12 @@ impl Controller {
     /// Riccati answers that were not accepted, so that Clarabel solved the QP instead.
     pub fn riccati_declined(&self) -> u64 {
         self.riccati_declined
+    }
+
+    /// QPs solved linearised about a turn-then-drive guess (the cost of turning first,
+    /// [`Self::try_turning_first`]).
+    pub fn guess_solves(&self) -> u64 {
+        self.guess_solves
     }
 
     pub fn solver_reuse(&self) -> (u64, u64) {

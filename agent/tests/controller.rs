@@ -457,11 +457,67 @@ fn a_robot_pressed_head_on_turns_off_the_line_and_drives_past() {
             let q = creep(tick + 1);
             closest = closest.min((x[0] - q[0]).hypot(x[1] - q[1]));
         }
-        ((x[0] - goal[0]).hypot(x[1] - goal[1]), closest, d_min)
+        (
+            (x[0] - goal[0]).hypot(x[1] - goal[1]),
+            closest,
+            d_min,
+            c.guess_solves(),
+        )
     };
-    let (waited, closest_waiting, d_min) = run(false);
-    let (passed, closest_passing, _) = run(true);
-    println!("after 4 s: {waited:.3} m to go without turn_first (closest {closest_waiting:.3} m), {passed:.3} m with it (closest {closest_passing:.3} m)");
+    let (waited, closest_waiting, d_min, no_guesses) = run(false);
+    let (passed, closest_passing, _, guesses) = run(true);
+    println!("after 4 s: {waited:.3} m to go without turn_first (closest {closest_waiting:.3} m), {passed:.3} m with it (closest {closest_passing:.3} m, {guesses} guess QPs)");
     assert!(closest_waiting >= d_min - 1e-6 && closest_passing >= d_min - 1e-6);
     assert!(passed < waited - 0.3, "{passed} against {waited}");
+    assert_eq!(no_guesses, 0);
+}
+
+/// The price of turning first: a robot boxed in by four parked neighbours, where no turn gets it
+/// anywhere, tries the guesses (five QPs) at once, then backs off — 1, 2, 4, 8, 8, … cycles
+/// between tries (`turn_first_backoff`) — instead of solving six QPs every cycle while the
+/// knot lasts. It never comes closer than `d_min` to any of them either way.
+#[test]
+fn a_boxed_in_robot_backs_off_from_turning_first() {
+    let run = |backoff: u32| {
+        let settings = MpcSettings {
+            turn_first_backoff: backoff,
+            ..MpcSettings::default()
+        };
+        let d_min = settings.d_min;
+        let mut c = controller([0.0, 0.0, 0.0], [1.5, 0.0], settings);
+        let box_at = [[0.27, 0.0], [0.0, 0.27], [-0.27, 0.0], [0.0, -0.27]];
+        let n: Vec<Neighbour> = box_at
+            .iter()
+            .enumerate()
+            .map(|(k, p)| Neighbour {
+                id: k as u32 + 1,
+                poses: vec![[p[0], p[1], 0.0]; 21],
+                heading_for: None,
+                parked: true,
+            })
+            .collect();
+        let mut x = [0.0, 0.0, 0.0];
+        let mut closest = f64::INFINITY;
+        for tick in 0..60 {
+            let out = c.step(&Observation {
+                tick,
+                pose: x,
+                neighbours: &n,
+            });
+            x = common::model::step_exact(&x, &[out.cmd.v, out.cmd.omega], 0.1);
+            for p in &box_at {
+                closest = closest.min((x[0] - p[0]).hypot(x[1] - p[1]));
+            }
+        }
+        assert!(closest >= d_min - 1e-6, "{closest}");
+        c.guess_solves()
+    };
+    let every_cycle = run(0);
+    let backing_off = run(8);
+    println!(
+        "60 cycles boxed in: {every_cycle} guess QPs trying every cycle, {backing_off} backing off"
+    );
+    assert!(every_cycle >= 5 * 50, "{every_cycle}");
+    // Tries at cycles 0, 2, 5, 10, 19, 28, 37, 46, 55: nine tries of five guesses.
+    assert!(backing_off <= 5 * 9, "{backing_off}");
 }

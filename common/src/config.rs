@@ -264,6 +264,13 @@ pub struct MpcSettings {
     /// that turning first and then driving gets the robot past a neighbour it is pressed against
     /// (see `agent::controller`, `Controller::try_turning_first`).
     pub turn_first: bool,
+    /// The price of turning first is up to five more QPs in each cycle that tries it. A robot
+    /// whose try found nothing better than its own plan skips the next 1, 2, 4, … cycles (at most
+    /// this many) before it tries again; one whose try won tries again the next cycle. It keeps
+    /// a knot that no turn undoes from costing its ring six QPs a cycle for as long as it lasts
+    /// (the 64-robot circle: 2.3× the reference loop's time; README "What turning first
+    /// costs"). 0: try every cycle.
+    pub turn_first_backoff: u32,
     /// Deadlock resolution: a robot that gained less than `stall_progress` metres towards its goal
     /// over its stall window while constrained by a robot of higher priority detours to its right
     /// for `detour_ticks` (see `agent::supervisor`). The window is `stall_window` ticks plus a
@@ -312,6 +319,7 @@ impl Default for MpcSettings {
             yield_angle_deg: 45.0,
             pass_range: 1.6,
             turn_first: true,
+            turn_first_backoff: 8,
             stall_window: 30,
             stall_progress: 0.05,
             detour_ticks: 30,
