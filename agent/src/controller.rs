@@ -378,12 +378,13 @@ impl Controller {
             }
         }
         // Back off while the tries find nothing: 1, 2, 4, … cycles, at most `max_backoff`.
+        // `max_backoff = 0` means a try every cycle: the wait is then always 0.
         self.turn_first_backoff = if guess_won {
             0
         } else {
-            (2 * self.turn_first_backoff).clamp(1, max_backoff.max(1))
+            (2 * self.turn_first_backoff).max(1).min(max_backoff)
         };
-        self.turn_first_wait = self.turn_first_backoff.min(max_backoff);
+        self.turn_first_wait = self.turn_first_backoff;
         match best {
             Some((_, out, a)) => (Some(a), Some(out)),
             None => (None, None),
