@@ -268,8 +268,8 @@ pub struct MpcSettings {
     /// whose try found nothing better than its own plan skips the next 1, 2, 4, … cycles (at most
     /// this many) before it tries again; one whose try won tries again the next cycle. It keeps
     /// a knot that no turn undoes from costing its ring six QPs a cycle for as long as it lasts
-    /// (the 64-robot circle's reference loop: 67 s instead of 106 s; README "What backing off
-    /// did"). 0: try every cycle.
+    /// (the 64-robot circle's reference loop: 67 s instead of 106 s; docs/benchmarks.md, "What
+    /// backing off did"). 0: try every cycle.
     pub turn_first_backoff: u32,
     /// Deadlock resolution: a robot that gained less than `stall_progress` metres towards its goal
     /// over its stall window while constrained by a robot of higher priority detours to its right
