@@ -35,6 +35,10 @@ pub struct Neighbour {
     /// neighbour when it is in its way, off the line to that point (see `crate::supervisor`).
     /// `None`: parked or idle.
     pub heading_for: Option<[f64; 2]>,
+    /// Its route's current waypoint, while it has one it has not reached (its plan says so; a
+    /// plan of an older agent may not): the way a parked robot gives way off, beside the line to
+    /// `heading_for`.
+    pub goal: Option<[f64; 2]>,
     /// It stands at its goal and gives way to a robot on its way that presses against it (its
     /// plan says so: at its goal, not idle), so a way through it is a way (`crate::planner`).
     pub parked: bool,
@@ -715,6 +719,7 @@ impl Controller {
             plans_received: 0,
             en_route,
             heading_for: self.steering_for.filter(|_| en_route),
+            goal: self.supervisor.current_goal().filter(|_| en_route),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

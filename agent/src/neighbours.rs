@@ -166,6 +166,7 @@ pub fn observe(
         id,
         poses: predict(plan, state, tick, horizon, dt),
         heading_for: plan.filter(|p| p.en_route).map(heading_for),
+        goal: plan.filter(|p| p.en_route).and_then(|p| p.goal),
         parked: plan.is_some_and(|p| !p.en_route && p.status != common::ControlStatus::Idle),
     }
 }
@@ -302,6 +303,7 @@ mod tests {
             plans_received: 0,
             en_route: true,
             heading_for: Some([0.0, 0.0]),
+            goal: None,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -541,6 +541,7 @@ mod tests {
             id,
             poses,
             heading_for: Some(to),
+            goal: None,
             parked: false,
         }
     }

@@ -249,6 +249,7 @@ mod tests {
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let other = Neighbour {
             heading_for: None,
+            goal: None,
             parked: false,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
@@ -274,6 +275,7 @@ mod tests {
         let nominal = rollout_exact(&x0, &nominal_inputs, dt);
         let held = [Neighbour {
             heading_for: None,
+            goal: None,
             parked: false,
             id: 1,
             poses: vec![[0.26, 0.0, 0.0]; 21],
@@ -304,6 +306,7 @@ mod tests {
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let nbrs = [Neighbour {
             heading_for: None,
+            goal: None,
             parked: false,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
@@ -345,7 +348,7 @@ mod properties {
                    .iter()
                    .enumerate()
                    .map(|(i, (s, u))| Neighbour {
-                       heading_for: Some([0.0, 0.0]),
+                       heading_for: Some([0.0, 0.0]), goal: None,
     parked: false,
                        id: i as u32 + 1,
                        poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),

@@ -387,8 +387,8 @@ fn detour_point(
 const GIVE_WAY_CLEARANCE: f64 = 0.1;
 
 /// Whether the robot `id` (one we gave way to) no longer needs our goal's place: gone from the
-/// neighbourhood, arrived, or its way (the line from it to the point it steers for, and its
-/// plan) keeps clear of `goal`.
+/// neighbourhood, arrived, or its way (the lines from it to the point it steers for and to its
+/// goal, and its plan) keeps clear of `goal`.
 fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSettings) -> bool {
     let Some(n) = neighbours.iter().find(|n| n.id == id) else {
         return true;
@@ -399,11 +399,14 @@ fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSet
     let room = s.d_min + GIVE_WAY_CLEARANCE;
     let from = [n.poses[0][0], n.poses[0][1]];
     planner::segment_distance(from, to, goal) >= room
+        && n.goal
+            .is_none_or(|g| planner::segment_distance(from, g, goal) >= room)
         && n.poses.iter().all(|q| dist(q, &goal) >= room)
 }
 
-/// Where a parked robot gives way to `traveller`: sideways off the traveller's way (the line
-/// from it to the point it steers for, `heading_for`), on the side the robot is already on, as little as clears it by
+/// Where a parked robot gives way to `traveller`: sideways off the traveller's way (the lines
+/// from it to the point it steers for, `heading_for`, and to its goal; to the first alone where
+/// no candidate clears both), on the side the robot is already on, as little as clears it by
 /// [`GIVE_WAY_CLEARANCE`] — not straight away from it, which, when the robot stands ahead of the
 /// traveller, is along its way and often onto its goal (measured: the robot that gave way parked
 /// on the traveller's goal and the two traded places for 15 s, tuning seed 1000). Candidates
@@ -437,26 +440,39 @@ fn off_the_way(
         let lo = [arena.min[0] + radius, arena.min[1] + radius];
         let hi = [arena.max[0] - radius, arena.max[1] - radius];
         let room = s.d_min + GIVE_WAY_CLEARANCE;
-        let mut best: Option<([f64; 2], f64)> = None;
-        for (rank, deg) in [0.0, 30.0, -30.0, 60.0, -60.0].iter().enumerate() {
-            let a = square + back * f64::to_radians(*deg);
-            for offset in [0.3, 0.45, 0.6] {
-                let p = [pose[0] + offset * a.cos(), pose[1] + offset * a.sin()];
-                let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
-                let clear_of_others = neighbours
-                    .iter()
-                    .filter(|n| n.id != traveller.id)
-                    .all(|n| dist(&p, &n.poses[0]) >= room);
-                let off_its_way =
-                    planner::segment_distance(from, to, p) >= room && dist(&p, &from) >= room;
-                let cost = offset + 0.15 * rank as f64;
-                if inside && clear_of_others && off_its_way && best.is_none_or(|b| cost < b.1) {
-                    best = Some((p, cost));
+        // Off the line to its goal as well, where its plan says which: the point it steers for
+        // may be a waypoint round standing robots or a detour, and a point off that line only
+        // was, measured, on the line to its goal 0.15 m from it (probe seed 23004, 16 robots,
+        // goals 0.4 m apart): the traveller then pressed against us there, standing on our goal,
+        // and the two waited for each other 6 s, twice. Without such a point, as before.
+        let ways: [&[[f64; 2]]; 2] = match traveller.goal {
+            Some(g) => [&[to, g], &[to]],
+            None => [&[to], &[]],
+        };
+        for ends in ways.iter().filter(|e| !e.is_empty()) {
+            let mut best: Option<([f64; 2], f64)> = None;
+            for (rank, deg) in [0.0, 30.0, -30.0, 60.0, -60.0].iter().enumerate() {
+                let a = square + back * f64::to_radians(*deg);
+                for offset in [0.3, 0.45, 0.6] {
+                    let p = [pose[0] + offset * a.cos(), pose[1] + offset * a.sin()];
+                    let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
+                    let clear_of_others = neighbours
+                        .iter()
+                        .filter(|n| n.id != traveller.id)
+                        .all(|n| dist(&p, &n.poses[0]) >= room);
+                    let off_its_way = ends
+                        .iter()
+                        .all(|&end| planner::segment_distance(from, end, p) >= room)
+                        && dist(&p, &from) >= room;
+                    let cost = offset + 0.15 * rank as f64;
+                    if inside && clear_of_others && off_its_way && best.is_none_or(|b| cost < b.1) {
+                        best = Some((p, cost));
+                    }
                 }
             }
-        }
-        if let Some((p, _)) = best {
-            return p;
+            if let Some((p, _)) = best {
+                return p;
+            }
         }
     }
     clear_point(pose, away, &GIVE_WAY, neighbours, arena, radius, s)
@@ -518,6 +534,7 @@ mod tests {
             id,
             poses: vec![[at[0], at[1], 0.0]; 21],
             heading_for: None,
+            goal: None,
             parked: false,
         }
     }
@@ -539,6 +556,7 @@ mod tests {
             id: 6,
             poses: vec![[1.05, 1.31, 0.2]; 21],
             heading_for: Some(goal_of_traveller),
+            goal: None,
             parked: false,
         };
         let others = [traveller.clone(), standing(4, [0.49, 1.60])];
@@ -554,6 +572,65 @@ mod tests {
         );
         assert!((0.105..=1.895).contains(&p[0]) && (0.105..=1.895).contains(&p[1]));
         assert!(dist(&pose, &p) <= 0.6 + 1e-9);
+    }
+
+    /// The knot of probe seed 23004 (16 robots, one per 0.4 m², goals 0.4 m apart), tick 99:
+    /// robot 2 parked at its goal, robot 11 pressing against it on its way to a goal 0.42 m
+    /// beyond, but steering this cycle for a waypoint round a standing robot. Off the line to
+    /// that waypoint only, robot 2 gave way to (2.25, 0.98): on the line to robot 11's goal,
+    /// 0.15 m from it; robot 11 then stood on robot 2's goal pressing against it, 6 s, twice.
+    #[test]
+    fn a_parked_robot_gives_way_off_the_line_to_the_travellers_goal_too() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [0.0, 0.0],
+            max: [2.53, 2.53],
+        };
+        let pose = [1.99, 0.83, -0.7];
+        let (from, to, goal_of_traveller) = ([1.76, 0.66], [1.89, 0.51], [2.33, 1.11]);
+        let mut traveller = Neighbour {
+            id: 11,
+            poses: vec![[from[0], from[1], 0.6]; 21],
+            heading_for: Some(to),
+            goal: Some(goal_of_traveller),
+            parked: false,
+        };
+        let others = [
+            traveller.clone(),
+            standing(9, [1.88, 0.40]),
+            standing(14, [1.87, 1.27]),
+        ];
+        let room = s.d_min + GIVE_WAY_CLEARANCE;
+        let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
+        for end in [to, goal_of_traveller] {
+            assert!(
+                planner::segment_distance(from, end, p) >= room - 1e-9,
+                "{p:?} is on the way to {end:?}"
+            );
+        }
+        assert!(dist(&pose, &p) <= 0.6 + 1e-9);
+        // What its plan did not say (an older agent's plan), it cannot keep off.
+        traveller.goal = None;
+        let blind = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
+        assert!(planner::segment_distance(from, goal_of_traveller, blind) < room);
+        // And it does not come back while the line to the traveller's goal passes its own.
+        let mine = [2.02, 0.82];
+        traveller.goal = Some(goal_of_traveller);
+        traveller.poses = vec![[1.6, 0.5, -1.2]; 21];
+        traveller.heading_for = Some([1.7, 0.2]);
+        assert!(!way_is_clear_of(
+            mine,
+            11,
+            std::slice::from_ref(&traveller),
+            &s
+        ));
+        traveller.goal = None;
+        assert!(way_is_clear_of(
+            mine,
+            11,
+            std::slice::from_ref(&traveller),
+            &s
+        ));
     }
 
     proptest::proptest! {
@@ -580,7 +657,7 @@ mod tests {
             let traveller = Neighbour {
                 id: 1,
                 poses: vec![[from[0], from[1], heading]; 21],
-                heading_for: Some(to),
+                heading_for: Some(to), goal: None,
                 parked: false,
             };
             let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);
@@ -604,6 +681,7 @@ mod tests {
             id: 3,
             poses: vec![[0.4, 1.0, 0.0]; 21],
             heading_for: Some([1.8, 1.1]),
+            goal: None,
             parked: false,
         };
         assert!(!way_is_clear_of(

@@ -145,12 +145,14 @@ fn accepted_solutions_satisfy_their_constraints() {
             // A neighbour parked on the straight path, and one crossing it.
             let parked = Neighbour {
                 heading_for: None,
+                goal: None,
                 parked: false,
                 id: 7,
                 poses: vec![[0.0, 0.02, 0.0]; 21],
             };
             let crossing = Neighbour {
                 heading_for: None,
+                goal: None,
                 parked: false,
                 id: 8,
                 poses: rollout_midpoint(
@@ -198,6 +200,7 @@ fn accepted_solutions_satisfy_their_constraints() {
 fn paper_constraint_leaves_positions_unrestricted() {
     let parked = Neighbour {
         heading_for: None,
+        goal: None,
         parked: false,
         id: 1,
         poses: vec![[0.0, 0.0, 0.0]; 21],
@@ -282,13 +285,13 @@ proptest! {
         let s = MpcSettings { collision: mode, ..Default::default() };
         let mut c = controller(pose, [goal.0, goal.1], s.clone());
         let mut nbrs: Vec<Neighbour> = others.iter().enumerate().map(|(i, (p, v, w))| Neighbour {
-            heading_for: None,
+            heading_for: None, goal: None,
  parked: false,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { heading_for: None,
+            nbrs.push(Neighbour { heading_for: None, goal: None,
  parked: false, id: 9, poses: vec![pose; 21] });
         }
         let mut x = pose;
@@ -334,12 +337,14 @@ fn broken_inputs_never_give_unsafe_commands() {
     let bad = [
         Neighbour {
             heading_for: None,
+            goal: None,
             parked: false,
             id: 1,
             poses: vec![[f64::NAN, 0.0, 0.0]; 21],
         },
         Neighbour {
             heading_for: None,
+            goal: None,
             parked: false,
             id: 2,
             poses: vec![[0.1, 0.0, 0.0]; 3],
@@ -446,6 +451,7 @@ fn a_robot_pressed_head_on_turns_off_the_line_and_drives_past() {
                 id: 1,
                 poses,
                 heading_for: Some([0.27, 3.0]),
+                goal: None,
                 parked: false,
             }];
             let out = c.step(&Observation {
@@ -493,6 +499,7 @@ fn a_boxed_in_robot_backs_off_from_turning_first() {
                 id: k as u32 + 1,
                 poses: vec![[p[0], p[1], 0.0]; 21],
                 heading_for: None,
+                goal: None,
                 parked: true,
             })
             .collect();

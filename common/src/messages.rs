@@ -90,6 +90,11 @@ pub struct PlanMsg {
     /// not onto it.
     #[serde(default)]
     pub heading_for: Option<[f64; 2]>,
+    /// Its route's current waypoint (its goal, or the next waypoint of a route), while
+    /// `en_route`: a parked robot giving way keeps off the line to it as well as off the line to
+    /// `heading_for`, which may be a waypoint round standing robots or a detour.
+    #[serde(default)]
+    pub goal: Option<[f64; 2]>,
     /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
     /// for measuring the barrier hop across processes on one host.
     #[serde(default)]
@@ -475,6 +480,7 @@ mod tests {
             plans_received: 0,
             en_route: false,
             heading_for: None,
+            goal: None,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

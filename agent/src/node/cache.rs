@@ -24,6 +24,7 @@ pub fn admissible(p: &PlanMsg, key_id: Option<u32>, horizon: usize, ids: &[u32],
         && p.inputs.len() == horizon
         && p.poses.iter().flatten().all(|v| v.is_finite())
         && p.heading_for.iter().flatten().all(|v| v.is_finite())
+        && p.goal.iter().flatten().all(|v| v.is_finite())
         && ids.contains(&p.id)
         && key_id == Some(p.id)
         && p.cycle.saturating_add(2) >= now
@@ -170,6 +171,9 @@ mod tests {
             !admissible(&q, Some(1), 20, &[0, 1], 10),
             "a waypoint at infinity"
         );
+        let mut q = p.clone();
+        q.goal = Some([0.0, f64::NAN]);
+        assert!(!admissible(&q, Some(1), 20, &[0, 1], 10), "a NaN goal");
     }
 
     proptest! {
