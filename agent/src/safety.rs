@@ -329,49 +329,50 @@ mod properties {
     }
 
     proptest! {
-           #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
-           /// Whatever the proposal (here: arbitrary inputs, including ones that drive straight into
-           /// a neighbour), the certified plan keeps every moving neighbour at least as far as the
-           /// nominal does (capped at d_min) at every step, and stays where the nominal allows in
-           /// the arena. A filter that passed proposals through would fail this.
-           #[test]
-           fn the_certified_plan_never_comes_closer_than_the_nominal(
-               x0 in (-1.0f64..1.0, -1.0f64..1.0, -std::f64::consts::PI..std::f64::consts::PI),
-               nominal_inputs in proptest::collection::vec(input(), 20),
-               proposal in proptest::collection::vec(input(), 20),
-               others in proptest::collection::vec(((-1.5f64..1.5, -1.5f64..1.5, -std::f64::consts::PI..std::f64::consts::PI), proptest::collection::vec(input(), 20)), 1..4),
-           ) {
-               let arena = Arena { min: [-1.6, -1.6], max: [1.6, 1.6] };
-               let x0 = [x0.0, x0.1, x0.2];
-               let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
-               let nbrs: Vec<Neighbour> = others
-                   .iter()
-                   .enumerate()
-                   .map(|(i, (s, u))| Neighbour {
-                       heading_for: Some([0.0, 0.0]), goal: None,
-    parked: false,
-                       id: i as u32 + 1,
-                       poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
-                   })
-                   .collect();
-               let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena, 0.105);
-               let c = certify(&x0, &nominal_inputs, &proposal, &bounds, 0.1);
-               prop_assert_eq!(c.poses.len(), 21);
-               for n in &nbrs {
-                   for t in 1..=20 {
-                       let want = 0.3f64.min(dist(&nominal[t], &n.poses[t]));
-                       prop_assert!(dist(&c.poses[t], &n.poses[t]) >= want, "step {} alpha {}", t, c.alpha);
-                   }
-               }
-               for t in 1..=20 {
-                   for k in 0..2 {
-                       prop_assert!(c.poses[t][k] >= (arena.min[k] + 0.105).min(nominal[t][k]));
-                       prop_assert!(c.poses[t][k] <= (arena.max[k] - 0.105).max(nominal[t][k]));
-                   }
-               }
-               if c.alpha == 0.0 {
-                   prop_assert_eq!(&c.poses, &nominal);
-               }
-           }
-       }
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+        /// Whatever the proposal (here: arbitrary inputs, including ones that drive straight into
+        /// a neighbour), the certified plan keeps every moving neighbour at least as far as the
+        /// nominal does (capped at d_min) at every step, and stays where the nominal allows in
+        /// the arena. A filter that passed proposals through would fail this.
+        #[test]
+        fn the_certified_plan_never_comes_closer_than_the_nominal(
+            x0 in (-1.0f64..1.0, -1.0f64..1.0, -std::f64::consts::PI..std::f64::consts::PI),
+            nominal_inputs in proptest::collection::vec(input(), 20),
+            proposal in proptest::collection::vec(input(), 20),
+            others in proptest::collection::vec(((-1.5f64..1.5, -1.5f64..1.5, -std::f64::consts::PI..std::f64::consts::PI), proptest::collection::vec(input(), 20)), 1..4),
+        ) {
+            let arena = Arena { min: [-1.6, -1.6], max: [1.6, 1.6] };
+            let x0 = [x0.0, x0.1, x0.2];
+            let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
+            let nbrs: Vec<Neighbour> = others
+                .iter()
+                .enumerate()
+                .map(|(i, (s, u))| Neighbour {
+                    heading_for: Some([0.0, 0.0]),
+                    goal: None,
+                    parked: false,
+                    id: i as u32 + 1,
+                    poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
+                })
+                .collect();
+            let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena, 0.105);
+            let c = certify(&x0, &nominal_inputs, &proposal, &bounds, 0.1);
+            prop_assert_eq!(c.poses.len(), 21);
+            for n in &nbrs {
+                for t in 1..=20 {
+                    let want = 0.3f64.min(dist(&nominal[t], &n.poses[t]));
+                    prop_assert!(dist(&c.poses[t], &n.poses[t]) >= want, "step {} alpha {}", t, c.alpha);
+                }
+            }
+            for t in 1..=20 {
+                for k in 0..2 {
+                    prop_assert!(c.poses[t][k] >= (arena.min[k] + 0.105).min(nominal[t][k]));
+                    prop_assert!(c.poses[t][k] <= (arena.max[k] - 0.105).max(nominal[t][k]));
+                }
+            }
+            if c.alpha == 0.0 {
+                prop_assert_eq!(&c.poses, &nominal);
+            }
+        }
+    }
 }

@@ -657,7 +657,8 @@ mod tests {
             let traveller = Neighbour {
                 id: 1,
                 poses: vec![[from[0], from[1], heading]; 21],
-                heading_for: Some(to), goal: None,
+                heading_for: Some(to),
+                goal: None,
                 parked: false,
             };
             let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);

@@ -285,14 +285,14 @@ proptest! {
         let s = MpcSettings { collision: mode, ..Default::default() };
         let mut c = controller(pose, [goal.0, goal.1], s.clone());
         let mut nbrs: Vec<Neighbour> = others.iter().enumerate().map(|(i, (p, v, w))| Neighbour {
-            heading_for: None, goal: None,
- parked: false,
+            heading_for: None,
+            goal: None,
+            parked: false,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { heading_for: None, goal: None,
- parked: false, id: 9, poses: vec![pose; 21] });
+            nbrs.push(Neighbour { heading_for: None, goal: None, parked: false, id: 9, poses: vec![pose; 21] });
         }
         let mut x = pose;
         for tick in 0..ticks {
@@ -527,4 +527,41 @@ fn a_boxed_in_robot_backs_off_from_turning_first() {
     assert!(every_cycle >= 5 * 50, "{every_cycle}");
     // Tries at cycles 0, 2, 5, 10, 19, 28, 37, 46, 55: nine tries of five guesses.
     assert!(backing_off <= 5 * 9, "{backing_off}");
+}
+
+/// Every plan says where its robot is going while it is on its way — the point it steers for
+/// and its route's current waypoint, which a parked neighbour gives way off — and says neither
+/// once it stands at its last waypoint (a parked robot is nobody's way).
+#[test]
+fn a_plan_carries_the_current_waypoint_while_en_route_and_none_once_parked() {
+    let (a, b) = ([0.6, 0.0], [0.6, 0.6]);
+    let mut c = controller([0.0, 0.0, 0.0], b, MpcSettings::default());
+    c.set_route(vec![a, b], None);
+    let mut pose = [0.0, 0.0, 0.0];
+    let mut seen = Vec::new();
+    for tick in 0..300 {
+        let out = c.step(&Observation {
+            tick,
+            pose,
+            neighbours: &[],
+        });
+        if out.plan.en_route {
+            assert!(out.plan.heading_for.is_some());
+            let goal = out.plan.goal.expect("en route without its waypoint");
+            assert!(goal == a || goal == b, "{goal:?}");
+            if seen.last() != Some(&goal) {
+                seen.push(goal);
+            }
+        } else {
+            assert_eq!((out.plan.goal, out.plan.heading_for), (None, None));
+        }
+        pose = common::model::step_exact(&pose, &[out.cmd.v, out.cmd.omega], 0.1);
+    }
+    assert_eq!(seen, vec![a, b], "the waypoints in turn");
+    let (reached, len) = c.route_progress(&pose);
+    assert_eq!(
+        (reached, len),
+        (2, 2),
+        "stands at its last waypoint: {pose:?}"
+    );
 }
