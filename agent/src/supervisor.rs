@@ -444,35 +444,37 @@ fn off_the_way(
         // may be a waypoint round standing robots or a detour, and a point off that line only
         // was, measured, on the line to its goal 0.15 m from it (probe seed 23004, 16 robots,
         // goals 0.4 m apart): the traveller then pressed against us there, standing on our goal,
-        // and the two waited for each other 6 s, twice. Without such a point, as before.
-        let ways: [&[[f64; 2]]; 2] = match traveller.goal {
-            Some(g) => [&[to, g], &[to]],
-            None => [&[to], &[]],
-        };
-        for ends in ways.iter().filter(|e| !e.is_empty()) {
-            let mut best: Option<([f64; 2], f64)> = None;
-            for (rank, deg) in [0.0, 30.0, -30.0, 60.0, -60.0].iter().enumerate() {
-                let a = square + back * f64::to_radians(*deg);
-                for offset in [0.3, 0.45, 0.6] {
-                    let p = [pose[0] + offset * a.cos(), pose[1] + offset * a.sin()];
-                    let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
-                    let clear_of_others = neighbours
-                        .iter()
-                        .filter(|n| n.id != traveller.id)
-                        .all(|n| dist(&p, &n.poses[0]) >= room);
-                    let off_its_way = ends
-                        .iter()
-                        .all(|&end| planner::segment_distance(from, end, p) >= room)
-                        && dist(&p, &from) >= room;
-                    let cost = offset + 0.15 * rank as f64;
-                    if inside && clear_of_others && off_its_way && best.is_none_or(|b| cost < b.1) {
-                        best = Some((p, cost));
+        // and the two waited for each other 6 s, twice. So: the nearest point off both lines, else
+        // (none such, or a plan that does not say its goal) the nearest off the first, as before.
+        let mut off_both: Option<([f64; 2], f64)> = None;
+        let mut off_first: Option<([f64; 2], f64)> = None;
+        for (rank, deg) in [0.0, 30.0, -30.0, 60.0, -60.0].iter().enumerate() {
+            let a = square + back * f64::to_radians(*deg);
+            for offset in [0.3, 0.45, 0.6] {
+                let p = [pose[0] + offset * a.cos(), pose[1] + offset * a.sin()];
+                let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
+                let clear_of_others = neighbours
+                    .iter()
+                    .filter(|n| n.id != traveller.id)
+                    .all(|n| dist(&p, &n.poses[0]) >= room);
+                let off_first_line =
+                    planner::segment_distance(from, to, p) >= room && dist(&p, &from) >= room;
+                if !(inside && clear_of_others && off_first_line) {
+                    continue;
+                }
+                let cost = offset + 0.15 * rank as f64;
+                let off_goal_line = traveller
+                    .goal
+                    .is_none_or(|g| planner::segment_distance(from, g, p) >= room);
+                for (best, ok) in [(&mut off_both, off_goal_line), (&mut off_first, true)] {
+                    if ok && best.is_none_or(|b| cost < b.1) {
+                        *best = Some((p, cost));
                     }
                 }
             }
-            if let Some((p, _)) = best {
-                return p;
-            }
+        }
+        if let Some((p, _)) = off_both.or(off_first) {
+            return p;
         }
     }
     clear_point(pose, away, &GIVE_WAY, neighbours, arena, radius, s)
