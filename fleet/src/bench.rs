@@ -10,6 +10,7 @@
 use crate::orca::{self, OrcaRun};
 use crate::reference::ReferenceLoop;
 use common::model::dist;
+use common::scenario::AgentSpec;
 use common::{CollisionMode, Scenario};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -68,6 +69,22 @@ pub struct SceneResult {
     pub bound_s: f64,
     pub mpc: MpcRun,
     pub orca: Option<OrcaRun>,
+    /// Our controller with every robot alone in the arena (`--alone`).
+    pub alone: Option<AloneRun>,
+}
+
+/// Our controller with each robot alone: its start, its route, the same arena and settings,
+/// nobody else. The makespan of a scene can be no better than its slowest robot alone; what the
+/// scene takes beyond that is what the robots cost each other (turning on the spot and braking
+/// to the goal are in both).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AloneRun {
+    /// Robots that reached their goal alone.
+    pub arrived: usize,
+    /// Robots with a route (an idle robot has nothing to do alone).
+    pub agents: usize,
+    /// The slowest robot's time alone (`max_time` for one that did not arrive).
+    pub makespan_s: f64,
 }
 
 fn parse(text: &str, name: &str) -> Scenario {
@@ -258,6 +275,34 @@ pub fn run_mpc(scenario: &Scenario) -> MpcRun {
     }
 }
 
+/// Every robot of `scenario` alone, through the reference loop (one single-robot run each).
+pub fn run_alone(scenario: &Scenario) -> AloneRun {
+    let mut run = AloneRun {
+        arrived: 0,
+        agents: 0,
+        makespan_s: 0.0,
+    };
+    for agent in scenario.agents.iter().filter(|a| !a.route.is_empty()) {
+        let mut one = scenario.clone();
+        one.name = format!("{} (robot {} alone)", scenario.name, agent.id);
+        one.agents = vec![AgentSpec {
+            id: 0,
+            ..agent.clone()
+        }];
+        let summary = ReferenceLoop::new(&one).run();
+        let arrived = summary.arrived == 1;
+        run.agents += 1;
+        run.arrived += usize::from(arrived);
+        let time = if arrived {
+            summary.makespan_s
+        } else {
+            summary.ticks as f64 * one.dt
+        };
+        run.makespan_s = run.makespan_s.max(time);
+    }
+    run
+}
+
 /// The disc radius of the ORCA baseline.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum OrcaRadius {
@@ -269,8 +314,14 @@ pub enum OrcaRadius {
 
 /// Runs every scene on `jobs` threads (largest first, so the long ones do not come last),
 /// reporting progress on stderr. Results come back in the scenes' order. `orca`: run the ORCA
-/// baseline too, with discs of the scene's footprint radius (`Footprint`) or of a given one.
-pub fn run_all(scenes: &[Scene], jobs: usize, orca: Option<OrcaRadius>) -> Vec<SceneResult> {
+/// baseline too, with discs of the scene's footprint radius (`Footprint`) or of a given one;
+/// `alone`: run every robot alone too.
+pub fn run_all(
+    scenes: &[Scene],
+    jobs: usize,
+    orca: Option<OrcaRadius>,
+    alone: bool,
+) -> Vec<SceneResult> {
     let mut order: Vec<usize> = (0..scenes.len()).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(scenes[i].scenario.agents.len()));
     let next = AtomicUsize::new(0);
@@ -291,6 +342,7 @@ pub fn run_all(scenes: &[Scene], jobs: usize, orca: Option<OrcaRadius>) -> Vec<S
                     };
                     orca::run(&scene.scenario, radius)
                 });
+                let alone = alone.then(|| run_alone(&scene.scenario));
                 let result = SceneResult {
                     suite: scene.suite.clone(),
                     scene: scene.scenario.name.clone(),
@@ -298,6 +350,7 @@ pub fn run_all(scenes: &[Scene], jobs: usize, orca: Option<OrcaRadius>) -> Vec<S
                     bound_s: straight_line_bound(&scene.scenario),
                     mpc,
                     orca,
+                    alone,
                 };
                 let finished = done.fetch_add(1, Ordering::SeqCst) + 1;
                 eprintln!(
@@ -383,6 +436,19 @@ impl SceneResult {
             min_distance: o.min_distance,
         })
     }
+
+    /// Alone nobody comes near: no contacts, no closest pair.
+    fn alone_outcome(&self) -> Option<Outcome> {
+        self.alone.map(|a| Outcome {
+            success: a.arrived == a.agents,
+            contacts: 0,
+            arrived: a.arrived,
+            agents: a.agents,
+            makespan_s: a.makespan_s,
+            bound_s: self.bound_s,
+            min_distance: f64::INFINITY,
+        })
+    }
 }
 
 /// One controller's row over the scenes of a group.
@@ -416,7 +482,8 @@ fn row(suite: &str, agents: usize, controller: &'static str, runs: &[Outcome]) -
 
 /// Per (suite, size, controller): success %, contact-free %, median and worst makespan / bound
 /// (over the scenes where everyone arrived). Sizes are told apart for the random and circle
-/// suites; ORCA's row is there when every scene of the group has an ORCA run.
+/// suites; ORCA's row is there when every scene of the group has an ORCA run, and the row of
+/// every robot alone (`alone`) when every scene has that.
 pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
     let mut keys: Vec<(String, usize)> = Vec::new();
     for r in results {
@@ -437,6 +504,10 @@ pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
         let orca: Vec<Outcome> = group.iter().filter_map(|r| r.orca_outcome()).collect();
         if orca.len() == group.len() {
             rows.push(row(&suite, n, "orca", &orca));
+        }
+        let alone: Vec<Outcome> = group.iter().filter_map(|r| r.alone_outcome()).collect();
+        if !alone.is_empty() && alone.len() == group.len() {
+            rows.push(row(&suite, n, "alone", &alone));
         }
     }
     rows
@@ -460,8 +531,13 @@ pub fn table(rows: &[SuiteRow]) -> String {
                 format!("{v:.2}×")
             }
         };
+        let closest = if r.min_distance.is_finite() {
+            format!("{:.3}", r.min_distance)
+        } else {
+            "—".to_string()
+        };
         out += &format!(
-            "| {} | {} | {} | {} | {:.0} % | {:.0} % | {:.1} % | {} | {} | {:.3} |\n",
+            "| {} | {} | {} | {} | {:.0} % | {:.0} % | {:.1} % | {} | {} | {} |\n",
             r.suite,
             n,
             r.scenes,
@@ -471,7 +547,7 @@ pub fn table(rows: &[SuiteRow]) -> String {
             r.arrived_pct,
             f(r.median_ratio),
             f(r.worst_ratio),
-            r.min_distance
+            closest
         );
     }
     out
@@ -479,7 +555,7 @@ pub fn table(rows: &[SuiteRow]) -> String {
 
 /// One CSV line per scene, both controllers.
 pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
-    let mut out = String::from("suite,scene,agents,bound_s,success,arrived,collisions,contacts,min_distance,makespan_s,makespan_ratio,path_ratio,solve_p50_us,solve_p99_us,fallbacks,filtered,detours,wall_s,orca_arrived,orca_collisions,orca_contacts,orca_min_distance,orca_makespan_s,orca_makespan_ratio,orca_path_ratio\n");
+    let mut out = String::from("suite,scene,agents,bound_s,success,arrived,collisions,contacts,min_distance,makespan_s,makespan_ratio,path_ratio,solve_p50_us,solve_p99_us,fallbacks,filtered,detours,wall_s,orca_arrived,orca_collisions,orca_contacts,orca_min_distance,orca_makespan_s,orca_makespan_ratio,orca_path_ratio,alone_arrived,alone_makespan_s,alone_makespan_ratio\n");
     for r in results {
         let m = &r.mpc;
         out += &format!(
@@ -506,7 +582,7 @@ pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
         match &r.orca {
             Some(o) => {
                 out += &format!(
-                    ",{},{},{},{:.4},{:.1},{:.3},{:.3}\n",
+                    ",{},{},{},{:.4},{:.1},{:.3},{:.3}",
                     o.arrived,
                     o.collisions,
                     o.contacts,
@@ -516,7 +592,18 @@ pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
                     o.path_ratio
                 )
             }
-            None => out += ",,,,,,,\n",
+            None => out += ",,,,,,,",
+        }
+        match &r.alone {
+            Some(a) => {
+                out += &format!(
+                    ",{},{:.1},{:.3}\n",
+                    a.arrived,
+                    a.makespan_s,
+                    a.makespan_s / r.bound_s
+                )
+            }
+            None => out += ",,,\n",
         }
     }
     std::fs::write(path, out)
@@ -556,6 +643,7 @@ mod tests {
                 makespan_s: 10.0,
                 path_ratio: 1.0,
             }),
+            alone: None,
         }
     }
 
@@ -580,5 +668,42 @@ mod tests {
         assert_eq!((o8.success_pct, o8.contact_free_pct), (100.0, 0.0));
         assert_eq!(rows[2].agents, 16);
         assert!(table(&rows).contains("| random-0.8 | 8 | 3 | dmpc | 67 % |"));
+    }
+
+    /// Alone, each robot of the 8-robot circle drives its diameter at about `v_max` (the floor
+    /// is the straight-line bound plus turning and braking); together they wait for each
+    /// other, so the scene takes longer than its slowest robot alone.
+    #[test]
+    fn every_robot_alone_drives_straight_and_the_circle_takes_longer_together() {
+        let scene = circle(8);
+        let bound = straight_line_bound(&scene);
+        let alone = run_alone(&scene);
+        assert_eq!((alone.arrived, alone.agents), (8, 8), "{alone:?}");
+        assert!(
+            alone.makespan_s >= bound - 0.5 && alone.makespan_s <= 1.1 * bound,
+            "alone {alone:?} against the bound {bound:.2} s"
+        );
+        let together = run_mpc(&scene);
+        assert!(together.success, "{together:?}");
+        assert!(
+            together.makespan_s > alone.makespan_s + 1.0,
+            "together {:.1} s, alone {:.1} s",
+            together.makespan_s,
+            alone.makespan_s
+        );
+        let result = SceneResult {
+            suite: "circles".into(),
+            scene: scene.name.clone(),
+            agents: 8,
+            bound_s: bound,
+            mpc: together,
+            orca: None,
+            alone: Some(alone),
+        };
+        let rows = suite_rows(&[result]);
+        assert_eq!(rows.len(), 2, "{rows:?}");
+        assert_eq!((rows[1].controller, rows[1].success_pct), ("alone", 100.0));
+        assert!(table(&rows).contains("| circles | 8 | 1 | alone | 100 % | 100 % | 100.0 % |"));
+        assert!(table(&rows).lines().last().unwrap().ends_with("| — |"));
     }
 }

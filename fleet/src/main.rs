@@ -131,6 +131,10 @@ struct BenchArgs {
     /// of d_min) makes ORCA keep the spacing our controller keeps.
     #[arg(long, value_name = "M", value_parser = orca_radius)]
     orca_radius: Option<f64>,
+    /// Also run every robot of every scene alone (its start and route, nobody else): a row
+    /// `alone` per suite, the makespan the robots would have without each other.
+    #[arg(long)]
+    alone: bool,
     /// Write one line per scene here.
     #[arg(long, value_name = "FILE.csv")]
     csv: Option<PathBuf>,
@@ -324,7 +328,7 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
             fleet::bench::OrcaRadius::Metres,
         )
     });
-    let results = fleet::bench::run_all(&scenes, jobs, orca);
+    let results = fleet::bench::run_all(&scenes, jobs, orca, args.alone);
     let rows = fleet::bench::suite_rows(&results);
     print!("{}", fleet::bench::table(&rows));
     if let Some(path) = &args.csv {
