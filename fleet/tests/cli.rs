@@ -96,6 +96,36 @@ fn a_bench_scene_reruns_alone() {
     );
 }
 
+/// `--alone` adds a row of every robot alone per suite, and its columns to the CSV.
+#[test]
+fn bench_alone_adds_a_row_and_csv_columns() {
+    let csv = tmp("alone.csv");
+    let r = fleet()
+        .args(["bench", "--suite", "paper", "--no-orca", "--alone", "--csv"])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let stdout = String::from_utf8_lossy(&r.stdout);
+    assert!(stdout.contains("| paper | — | 2 | dmpc |"), "{stdout}");
+    assert!(
+        stdout.contains("| paper | — | 2 | alone | 100 % | 100 % | 100.0 % |"),
+        "{stdout}"
+    );
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for line in lines {
+        let fields: Vec<&str> = line.split(',').collect();
+        assert_eq!(fields.len(), header.len(), "{line}");
+        assert_eq!(fields[column("alone_arrived")], fields[column("agents")]);
+        let alone: f64 = fields[column("alone_makespan_s")].parse().unwrap();
+        let together: f64 = fields[column("makespan_s")].parse().unwrap();
+        assert!(alone > 0.0 && alone <= together, "{line}");
+    }
+}
+
 #[test]
 fn paper_mode_failure_exits_three() {
     let r = fleet()
