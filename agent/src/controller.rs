@@ -16,7 +16,7 @@ use crate::formulation::{self, LocalQp, Problem};
 use crate::qp::{QpProblem, QpSolution, SolverCache};
 use crate::riccati::StagedQp;
 use crate::safety::{certify, safe_reference, Certified, ClearanceBounds};
-use crate::supervisor::Supervisor;
+use crate::supervisor::{Steering, Supervisor};
 use clarabel::solver::SolverStatus;
 use common::messages::{CmdMsg, ControlStatus, PlanMsg, Pose};
 use common::model::{rollout_exact, Input};
@@ -187,6 +187,14 @@ impl Controller {
     /// How many times the supervisor sent the robot on a detour.
     pub fn detours(&self) -> u64 {
         self.supervisor.detours()
+    }
+
+    /// What the last step steered for, and why.
+    pub fn steering(&self) -> (Steering, Option<[f64; 2]>) {
+        (
+            self.supervisor.steering(self.steering_for),
+            self.steering_for,
+        )
     }
     pub fn current_goal(&self) -> Option<[f64; 2]> {
         self.supervisor.current_goal()

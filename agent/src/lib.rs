@@ -29,3 +29,4 @@ pub mod supervisor;
 
 pub use controller::{Controller, Neighbour, Observation, StepOutput};
 pub use formulation::LocalQp;
+pub use supervisor::Steering;

@@ -35,6 +35,35 @@ struct Detour {
     giving_way_to: Option<u32>,
 }
 
+/// What a robot steers for in a cycle, and why (`fleet reference --steering` writes it per tick:
+/// where the time of a run went).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Steering {
+    /// No route, or nothing planned yet.
+    Idle,
+    /// Straight for the current waypoint.
+    Waypoint,
+    /// For a point that is not the waypoint: the way round standing robots, or keeping right.
+    Around,
+    /// A detour out of a jam.
+    OutOfJam,
+    /// Parked at its goal, making room for robot `to`.
+    GivingWay { to: u32 },
+}
+
+impl Steering {
+    /// The name in `--steering` files.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Steering::Idle => "idle",
+            Steering::Waypoint => "waypoint",
+            Steering::Around => "around",
+            Steering::OutOfJam => "out_of_jam",
+            Steering::GivingWay { .. } => "giving_way",
+        }
+    }
+}
+
 /// Route, progress and jam resolution for one robot.
 #[derive(Debug, Clone)]
 pub struct Supervisor {
@@ -92,6 +121,23 @@ impl Supervisor {
 
     pub fn detours(&self) -> u64 {
         self.detours
+    }
+
+    /// Why the robot steers for `target` this cycle (`None`: it has no target).
+    pub fn steering(&self, target: Option<[f64; 2]>) -> Steering {
+        match (self.detour, target) {
+            (_, None) => Steering::Idle,
+            (
+                Some(Detour {
+                    giving_way_to: Some(to),
+                    ..
+                }),
+                _,
+            ) => Steering::GivingWay { to },
+            (Some(_), _) => Steering::OutOfJam,
+            (None, Some(t)) if Some(t) == self.current_goal() => Steering::Waypoint,
+            (None, Some(_)) => Steering::Around,
+        }
     }
 
     /// The current detour point, if the robot is on a detour.
@@ -707,5 +753,23 @@ mod tests {
             "arrived"
         );
         assert!(way_is_clear_of(goal, 9, &[], &s), "gone");
+    }
+
+    /// What `--steering` reports follows the supervisor's state: no target, the waypoint, some
+    /// other point, a detour out of a jam, giving way to a robot.
+    #[test]
+    fn steering_says_why_the_robot_steers_where_it_does() {
+        let s = MpcSettings::default();
+        let goal = [1.0, 1.0];
+        let mut sup = Supervisor::new(2, vec![goal]);
+        assert_eq!(sup.steering(None), Steering::Idle);
+        assert_eq!(sup.steering(Some(goal)), Steering::Waypoint);
+        assert_eq!(sup.steering(Some([1.2, 0.8])), Steering::Around);
+        let p = sup.start_detour([0.5, 0.5], 10, &s, None);
+        assert_eq!(sup.steering(Some(p)), Steering::OutOfJam);
+        let p = sup.start_detour([0.6, 0.5], 11, &s, Some(7));
+        assert_eq!(sup.steering(Some(p)), Steering::GivingWay { to: 7 });
+        assert_eq!(Steering::GivingWay { to: 7 }.as_str(), "giving_way");
+        assert_eq!(sup.detours(), 2);
     }
 }

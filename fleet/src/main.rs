@@ -58,6 +58,11 @@ struct ReferenceArgs {
     scenario: ScenarioArgs,
     #[command(flatten)]
     output: common::config::OutputArgs,
+    /// Write what every robot steered for at every tick, and why, as CSV
+    /// (`tick,id,steering,giving_way_to,target_x,target_y`; steering: idle, waypoint, around,
+    /// out_of_jam, giving_way): with `--trace`, where the time of a run went.
+    #[arg(long, value_name = "FILE.csv")]
+    steering: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -239,6 +244,10 @@ fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
     write_summary(&args.output.summary, &result)?;
     if let Some(path) = args.output.trace {
         std::fs::write(&path, fleet::trace_csv(&s.ids(), &reference.trajectory))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = args.steering {
+        std::fs::write(&path, reference.steering_csv())
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(result.success)

@@ -5,7 +5,7 @@
 //! of the others, shifted to the current tick. The agents of one round solve on two threads.
 
 use agent::neighbours::SolveOrder;
-use agent::{neighbours, Controller, Neighbour, Observation, StepOutput};
+use agent::{neighbours, Controller, Neighbour, Observation, Steering, StepOutput};
 use common::messages::{PlanMsg, StateMsg, Summary};
 use common::metrics::LogHistogram;
 use common::Scenario;
@@ -21,6 +21,8 @@ pub struct ReferenceLoop {
     pub plans: BTreeMap<(u32, u64), PlanMsg>,
     /// Every robot's pose at every tick, by id order (index = tick).
     pub trajectory: Vec<Vec<[f64; 3]>>,
+    /// What every robot steered for at every tick, and why, by id order (index = tick).
+    pub steering: Vec<Vec<(Steering, Option<[f64; 2]>)>>,
     /// Robots the world holds (zero input) whatever their agents command, as the simulator's
     /// watchdog holds a robot whose commands stopped coming while its agent still plans (a lost
     /// link): for fault tests. Empty in every normal run.
@@ -51,6 +53,7 @@ impl ReferenceLoop {
             controllers,
             plans: BTreeMap::new(),
             trajectory,
+            steering: Vec::new(),
             held: Default::default(),
             solve_us: LogHistogram::default(),
             started: Instant::now(),
@@ -143,6 +146,8 @@ impl ReferenceLoop {
                 false => (o.cmd.id, [o.cmd.v, o.cmd.omega]),
             })
             .collect();
+        self.steering
+            .push(self.controllers.iter().map(|c| c.steering()).collect());
         self.world.step(&cmds);
         self.trajectory
             .push(self.world.states().iter().map(|s| s.pose).collect());
@@ -155,6 +160,27 @@ impl ReferenceLoop {
             self.step();
         }
         self.summary()
+    }
+
+    /// [`Self::steering`] as CSV, one line per robot per tick:
+    /// `tick,id,steering,giving_way_to,target_x,target_y` (`steering` as in
+    /// [`Steering::as_str`]; the last three empty where they do not apply).
+    pub fn steering_csv(&self) -> String {
+        let mut out = String::from("tick,id,steering,giving_way_to,target_x,target_y\n");
+        let ids: Vec<u32> = self.controllers.iter().map(|c| c.id()).collect();
+        for (tick, row) in self.steering.iter().enumerate() {
+            for (id, (steering, target)) in ids.iter().zip(row) {
+                let to = match steering {
+                    Steering::GivingWay { to } => to.to_string(),
+                    _ => String::new(),
+                };
+                let (x, y) = target.map_or((String::new(), String::new()), |t| {
+                    (t[0].to_string(), t[1].to_string())
+                });
+                out += &format!("{tick},{id},{},{to},{x},{y}\n", steering.as_str());
+            }
+        }
+        out
     }
 
     pub fn summary(&self) -> Summary {

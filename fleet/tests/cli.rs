@@ -126,6 +126,54 @@ fn bench_alone_adds_a_row_and_csv_columns() {
     }
 }
 
+/// `fleet reference --steering` says, per robot and tick, what the robot steered for and why;
+/// in this crowded scene (8 robots in 2 × 2 m, a tuning seed) a parked robot gives way.
+#[test]
+fn reference_writes_what_every_robot_steered_for() {
+    let scene = tmp("crowded8.toml");
+    std::fs::write(
+        &scene,
+        "name = \"crowded8\"\nmax_time = 98.6\narena = { min = [0, 0], max = [2, 2] }\n\
+         [random]\nn = 8\nseed = 1008\nmin_separation = 0.5\nmargin = 0.2\n",
+    )
+    .unwrap();
+    let (steering, trace) = (tmp("steering.csv"), tmp("steering-trace.csv"));
+    let r = fleet()
+        .arg("reference")
+        .arg(&scene)
+        .arg("--steering")
+        .arg(&steering)
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let text = std::fs::read_to_string(&steering).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("tick,id,steering,giving_way_to,target_x,target_y")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    // One line per robot per planned tick; the trace has one pose more per robot (the last).
+    let poses = std::fs::read_to_string(&trace).unwrap().lines().count() - 1;
+    assert_eq!(rows.len(), poses - 8);
+    let kinds = ["idle", "waypoint", "around", "out_of_jam", "giving_way"];
+    for row in &rows {
+        assert_eq!(row.len(), 6, "{row:?}");
+        assert!(kinds.contains(&row[2]), "{row:?}");
+        assert_eq!(row[3].is_empty(), row[2] != "giving_way", "{row:?}");
+        assert_eq!(row[4].is_empty(), row[2] == "idle", "{row:?}");
+    }
+    assert!(rows[..8].iter().all(|r| r[0] == "0" && r[2] != "idle"));
+    let giving_way: Vec<&Vec<&str>> = rows.iter().filter(|r| r[2] == "giving_way").collect();
+    assert!(!giving_way.is_empty(), "nobody gave way");
+    for r in giving_way {
+        let to: u32 = r[3].parse().unwrap();
+        assert!(to < 8 && r[1] != r[3], "{r:?}");
+    }
+}
+
 #[test]
 fn paper_mode_failure_exits_three() {
     let r = fleet()

@@ -1,0 +1,115 @@
+#!/usr/bin/env python3
+"""Where the makespan of a scene goes: the robot that arrives last, tick by tick.
+
+Runs `fleet reference SCENE --trace T --steering S` for every scenario file given (for example
+the files `fleet bench --write-scenes DIR` writes) and sums, over the scenes, the time of each
+scene's last robot by what it was doing:
+
+  after_home_giving_way   it had reached its goal once, and was giving way to another robot
+  after_home_back         it had reached its goal once, and was on its way back (or pushed)
+  giving_way              giving way before it first got within the tolerance (parked 5-10 cm off)
+  out_of_jam              a detour out of a jam
+  around                  steering for a point that is not its waypoint (round standing robots,
+                          or keeping right)
+  waypoint                straight for its waypoint
+
+and its time over its own straight line at v_max (`over_line`). Usage:
+
+  fleet bench --suite random --sizes 8 --seed-base 1000 --no-orca --write-scenes /tmp/s
+  scripts/where_time_goes.py /tmp/s/random8-a0.5-s10*.toml
+
+The fleet binary is $FLEET, else the one `cargo build` puts in $CARGO_TARGET_DIR (scripts/env.sh).
+"""
+import collections
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+
+
+def fleet_binary():
+    if os.environ.get("FLEET"):
+        return os.environ["FLEET"]
+    target = os.environ.get(
+        "CARGO_TARGET_DIR", os.path.expanduser("~/.cache/dmpc-fleet/target")
+    )
+    return os.path.join(target, "debug", "fleet")
+
+
+def last_robot_time(fleet, scene, tmp):
+    """(seconds by kind, seconds over the straight line) of the robot that arrives last."""
+    spec = json.loads(subprocess.check_output([fleet, "show", scene]))
+    dt = spec["dt"]
+    tolerance = spec["controller"]["goal_tolerance"]
+    v_max = spec["controller"]["v_max"]
+    goal = {a["id"]: a["route"][-1] for a in spec["agents"] if a["route"]}
+    start = {a["id"]: a["start"] for a in spec["agents"]}
+    trace, steering = os.path.join(tmp, "trace.csv"), os.path.join(tmp, "steering.csv")
+    run = subprocess.run(
+        [fleet, "reference", scene, "--trace", trace, "--steering", steering],
+        capture_output=True,
+        text=True,
+    )
+    if run.returncode not in (0, 3):
+        sys.exit(f"{scene}: fleet reference failed:\n{run.stderr}")
+    pos = collections.defaultdict(dict)
+    for row in csv.DictReader(open(trace)):
+        pos[int(row["id"])][int(row["tick"])] = (float(row["x"]), float(row["y"]))
+    kind = {}
+    for row in csv.DictReader(open(steering)):
+        kind[(int(row["id"]), int(row["tick"]))] = row["steering"]
+
+    def home(i, t):
+        return math.dist(pos[i][t], goal[i]) < tolerance
+
+    # Arrival: the first tick from which the robot stays within the tolerance to the end.
+    arrival = {}
+    for i in goal:
+        ticks = sorted(pos[i])
+        last = ticks[-1]
+        for t in reversed(ticks):
+            if not home(i, t):
+                break
+            last = t
+        arrival[i] = last
+    robot = max(arrival, key=lambda i: arrival[i])
+    first_home = next((t for t in sorted(pos[robot]) if home(robot, t)), None)
+    seconds = collections.Counter()
+    for t in range(arrival[robot]):
+        k = kind.get((robot, t), "idle")
+        if first_home is not None and t > first_home:
+            label = "after_home_giving_way" if k == "giving_way" else "after_home_back"
+        else:
+            label = k
+        seconds[label] += dt
+    line = math.dist(start[robot][:2], goal[robot]) / v_max
+    return seconds, arrival[robot] * dt - line
+
+
+def main():
+    scenes = sys.argv[1:]
+    if not scenes or scenes[0] in ("-h", "--help"):
+        print(__doc__)
+        sys.exit(0 if scenes else 2)
+    fleet = fleet_binary()
+    total = collections.Counter()
+    over_line = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in scenes:
+            seconds, over = last_robot_time(fleet, scene, tmp)
+            total.update(seconds)
+            over_line += over
+    print(f"the last robot of each of {len(scenes)} scenes, seconds summed:")
+    print(f"  {'over_line':24s} {over_line:8.1f}")
+    after_home = total["after_home_giving_way"] + total["after_home_back"]
+    share = 100 * after_home / over_line if over_line > 0 else float("nan")
+    print(f"  {'after_home (both)':24s} {after_home:8.1f}   ({share:.0f} % of over_line)")
+    for k, v in sorted(total.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:24s} {v:8.1f}")
+
+
+if __name__ == "__main__":
+    main()
