@@ -174,6 +174,63 @@ fn reference_writes_what_every_robot_steered_for() {
     }
 }
 
+/// `scripts/where_time_goes.py` reads `--trace` and `--steering` of the scenes it is given and
+/// accounts for the last robot's time: the parts add up to its arrival.
+#[test]
+fn where_time_goes_accounts_for_the_last_robots_time() {
+    let scene = tmp("where8.toml");
+    std::fs::write(
+        &scene,
+        "name = \"where8\"\nmax_time = 98.6\narena = { min = [0, 0], max = [2, 2] }\n\
+         [random]\nn = 8\nseed = 1008\nmin_separation = 0.5\nmargin = 0.2\n",
+    )
+    .unwrap();
+    let summary = tmp("where8.json");
+    let r = fleet()
+        .arg("reference")
+        .arg(&scene)
+        .arg("--summary")
+        .arg(&summary)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let s: common::messages::Summary =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let r = Command::new("python3")
+        .arg(manifest_dir().join("../scripts/where_time_goes.py"))
+        .arg(&scene)
+        .env("FLEET", env!("CARGO_BIN_EXE_fleet"))
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let out = String::from_utf8_lossy(&r.stdout);
+    let seconds = |name: &str| -> f64 {
+        out.lines()
+            .find(|l| l.split_whitespace().next() == Some(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .map_or(0.0, |v| v.parse().unwrap())
+    };
+    let parts: f64 = [
+        "waypoint",
+        "around",
+        "out_of_jam",
+        "giving_way",
+        "idle",
+        "after_home_giving_way",
+        "after_home_back",
+    ]
+    .iter()
+    .map(|k| seconds(k))
+    .sum();
+    assert!(
+        (parts - s.makespan_s).abs() < 0.05,
+        "{parts} vs {}: {out}",
+        s.makespan_s
+    );
+    assert!(seconds("over_line") > 0.0, "{out}");
+    assert!(out.contains("after_home (both)"), "{out}");
+}
+
 #[test]
 fn paper_mode_failure_exits_three() {
     let r = fleet()
