@@ -126,17 +126,25 @@ fn bench_alone_adds_a_row_and_csv_columns() {
     }
 }
 
+/// A crowded scene (8 robots in 2 × 2 m, tuning seed 1008) in which a parked robot gives way.
+fn crowded_scene(name: &str) -> PathBuf {
+    let scene = tmp(&format!("{name}.toml"));
+    std::fs::write(
+        &scene,
+        format!(
+            "name = \"{name}\"\nmax_time = 98.6\narena = {{ min = [0, 0], max = [2, 2] }}\n\
+             [random]\nn = 8\nseed = 1008\nmin_separation = 0.5\nmargin = 0.2\n"
+        ),
+    )
+    .unwrap();
+    scene
+}
+
 /// `fleet reference --steering` says, per robot and tick, what the robot steered for and why;
 /// in this crowded scene (8 robots in 2 × 2 m, a tuning seed) a parked robot gives way.
 #[test]
 fn reference_writes_what_every_robot_steered_for() {
-    let scene = tmp("crowded8.toml");
-    std::fs::write(
-        &scene,
-        "name = \"crowded8\"\nmax_time = 98.6\narena = { min = [0, 0], max = [2, 2] }\n\
-         [random]\nn = 8\nseed = 1008\nmin_separation = 0.5\nmargin = 0.2\n",
-    )
-    .unwrap();
+    let scene = crowded_scene("crowded8");
     let (steering, trace) = (tmp("steering.csv"), tmp("steering-trace.csv"));
     let r = fleet()
         .arg("reference")
@@ -178,13 +186,7 @@ fn reference_writes_what_every_robot_steered_for() {
 /// accounts for the last robot's time: the parts add up to its arrival.
 #[test]
 fn where_time_goes_accounts_for_the_last_robots_time() {
-    let scene = tmp("where8.toml");
-    std::fs::write(
-        &scene,
-        "name = \"where8\"\nmax_time = 98.6\narena = { min = [0, 0], max = [2, 2] }\n\
-         [random]\nn = 8\nseed = 1008\nmin_separation = 0.5\nmargin = 0.2\n",
-    )
-    .unwrap();
+    let scene = crowded_scene("where8");
     let summary = tmp("where8.json");
     let r = fleet()
         .arg("reference")
