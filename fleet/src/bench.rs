@@ -74,9 +74,9 @@ pub struct SceneResult {
 }
 
 /// Our controller with each robot alone: its start, its route, the same arena and settings,
-/// nobody else. The makespan of a scene can be no better than its slowest robot alone; what the
-/// scene takes beyond that is what the robots cost each other (turning on the spot and braking
-/// to the goal are in both).
+/// nobody else. What a scene takes beyond its slowest robot alone is what the robots cost each
+/// other (turning on the spot and braking to the goal are in both; others can also change a
+/// robot's way for the better, so the alone time is a baseline, not a proven bound).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AloneRun {
     /// Robots that reached their goal alone.
@@ -553,7 +553,8 @@ pub fn table(rows: &[SuiteRow]) -> String {
     out
 }
 
-/// One CSV line per scene, both controllers.
+/// One CSV line per scene: our controller, then ORCA's and the alone run's columns (empty where
+/// not run).
 pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
     let mut out = String::from("suite,scene,agents,bound_s,success,arrived,collisions,contacts,min_distance,makespan_s,makespan_ratio,path_ratio,solve_p50_us,solve_p99_us,fallbacks,filtered,detours,wall_s,orca_arrived,orca_collisions,orca_contacts,orca_min_distance,orca_makespan_s,orca_makespan_ratio,orca_path_ratio,alone_arrived,alone_makespan_s,alone_makespan_ratio\n");
     for r in results {
