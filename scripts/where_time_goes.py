@@ -6,7 +6,9 @@ the files `fleet bench --write-scenes DIR` writes) and sums, over the scenes, th
 scene's last robot by what it was doing:
 
   after_home_giving_way   it had reached its goal once, and was giving way to another robot
-  after_home_back         it had reached its goal once, and was on its way back (or pushed)
+  after_home_returning    it had reached its goal once, and was on its way back from giving way
+  after_home_nudged       it had reached its goal once, had not given way since, and was off
+                          the goal again (pushed out of the tolerance, creeping back)
   giving_way              giving way before it first got within the tolerance (parked 5-10 cm off)
   out_of_jam              a detour out of a jam
   around                  steering for a point that is not its waypoint (round standing robots,
@@ -78,10 +80,17 @@ def last_robot_time(fleet, scene, tmp):
     robot = max(arrival, key=lambda i: arrival[i])
     first_home = next((t for t in sorted(pos[robot]) if home(robot, t)), None)
     seconds = collections.Counter()
+    gave_way_since_home = False
     for t in range(arrival[robot]):
         k = kind.get((robot, t), "idle")
         if first_home is not None and t > first_home:
-            label = "after_home_giving_way" if k == "giving_way" else "after_home_back"
+            if k == "giving_way":
+                gave_way_since_home = True
+                label = "after_home_giving_way"
+            elif gave_way_since_home:
+                label = "after_home_returning"
+            else:
+                label = "after_home_nudged"
         else:
             label = k
         seconds[label] += dt
@@ -104,9 +113,9 @@ def main():
             over_line += over
     print(f"the last robot of each of {len(scenes)} scenes, seconds summed:")
     print(f"  {'over_line':24s} {over_line:8.1f}")
-    after_home = total["after_home_giving_way"] + total["after_home_back"]
+    after_home = sum(v for k, v in total.items() if k.startswith("after_home_"))
     share = 100 * after_home / over_line if over_line > 0 else float("nan")
-    print(f"  {'after_home (both)':24s} {after_home:8.1f}   ({share:.0f} % of over_line)")
+    print(f"  {'after_home (all)':24s} {after_home:8.1f}   ({share:.0f} % of over_line)")
     for k, v in sorted(total.items(), key=lambda kv: -kv[1]):
         print(f"  {k:24s} {v:8.1f}")
 

@@ -219,7 +219,8 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
         "giving_way",
         "idle",
         "after_home_giving_way",
-        "after_home_back",
+        "after_home_returning",
+        "after_home_nudged",
     ]
     .iter()
     .map(|k| seconds(k))
@@ -230,7 +231,7 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
         s.makespan_s
     );
     assert!(seconds("over_line") > 0.0, "{out}");
-    assert!(out.contains("after_home (both)"), "{out}");
+    assert!(out.contains("after_home (all)"), "{out}");
 }
 
 #[test]
