@@ -196,6 +196,114 @@ fn oncoming(n: &Neighbour, p: [f64; 2], e: [f64; 2], rho: f64) -> bool {
     lateral.abs() < rho
 }
 
+/// Two ways meet at their crossing when both robots would reach it within this many seconds of
+/// each other at full speed.
+const MEETING_WINDOW_S: f64 = 1.5;
+/// Crossings of our way this close to each other are one meeting point (m).
+const MEETING_CLUSTER: f64 = 0.4;
+/// A roundabout needs this many other ways crossing ours near one point: four robots meeting.
+/// With two (three robots), the dense random scenes of the tuning seeds got no faster and the
+/// circles less so (docs/benchmarks.md, "The roundabout").
+const MEETING_OTHERS: usize = 3;
+/// Room between robots on a roundabout beyond `d_min` (m).
+const ROUNDABOUT_SPACING: f64 = 0.05;
+
+/// A roundabout where four or more ways meet: when the ways of at least three other robots on
+/// their way somewhere (from where they stand to their goals) cross ours near one point ahead,
+/// within `range`, at about the time we would get there, the way to the target turns clockwise
+/// onto the right tangent of a disc round that point, wide enough for all of them to circle it
+/// `d_min` apart. Everyone of the meeting turns the same way, so they circle it counter-clockwise
+/// and each leaves when its goal comes out from behind the disc. Without it the robots of a
+/// circle drive straight for its centre; their rows with their neighbours on the ring are tight
+/// at the horizon's end from radius 0.77 m on (eight robots), and round a ring no robot can turn
+/// further than its right-hand neighbour's last plan showed: a wedge lock that only stall
+/// windows undo (docs/benchmarks.md). The turn has to come before the rows tighten, so it is
+/// decided on the ways, not on the plans. It moves a target only, so safety never depends on it.
+pub fn round_the_meeting_point(
+    pose: &Pose,
+    steer: [f64; 2],
+    neighbours: &[Neighbour],
+    d_min: f64,
+    range: f64,
+    v_max: f64,
+) -> [f64; 2] {
+    let p = [pose[0], pose[1]];
+    let to = [steer[0] - p[0], steer[1] - p[1]];
+    let len = to[0].hypot(to[1]);
+    let rho = d_min + PASS_CLEARANCE;
+    if len < rho {
+        return steer;
+    }
+    let mut crossings: Vec<[f64; 2]> = neighbours
+        .iter()
+        .filter(|n| n.en_route() && !is_standing(n))
+        .filter(|n| n.poses.iter().flatten().all(|v| v.is_finite()))
+        .filter_map(|n| {
+            let q = [n.poses[0][0], n.poses[0][1]];
+            let g = n.goal?;
+            let (s, t) = segment_crossing(p, steer, q, g)?;
+            let (ours, theirs) = (s * len, t * dist(&q, &g));
+            (ours < range && (ours - theirs).abs() < v_max * MEETING_WINDOW_S)
+                .then(|| [p[0] + s * to[0], p[1] + s * to[1]])
+        })
+        .collect();
+    crossings.sort_by(|a, b| dist(&p, a).total_cmp(&dist(&p, b)));
+    // The nearest crossing that enough others' ways cross near. (A way head on to ours runs
+    // along it and crosses nowhere: keep-right passes that robot.)
+    let Some(meeting) = crossings.iter().find_map(|c| {
+        let near: Vec<&[f64; 2]> = crossings
+            .iter()
+            .filter(|o| dist(c, *o) < MEETING_CLUSTER)
+            .collect();
+        (near.len() >= MEETING_OTHERS).then(|| {
+            let k = near.len() as f64;
+            let centre = [
+                near.iter().map(|o| o[0]).sum::<f64>() / k,
+                near.iter().map(|o| o[1]).sum::<f64>() / k,
+            ];
+            let radius =
+                ((k + 1.0) * (d_min + ROUNDABOUT_SPACING) / std::f64::consts::TAU).max(rho);
+            (centre, radius)
+        })
+    }) else {
+        return steer;
+    };
+    let (m, radius) = meeting;
+    let c = [m[0] - p[0], m[1] - p[1]];
+    let dc = c[0].hypot(c[1]);
+    let e = [to[0] / len, to[1] / len];
+    let ahead = c[0] * e[0] + c[1] * e[1];
+    let lateral = e[0] * c[1] - e[1] * c[0];
+    // Our goal on the disc is ours to reach; a disc behind us or beside our way is passed.
+    if dist(&steer, &m) < radius || ahead <= 0.0 || lateral.abs() >= radius || dc > len + radius {
+        return steer;
+    }
+    let half_width = if dc > radius {
+        (radius / dc).asin()
+    } else {
+        FRAC_PI_2
+    };
+    let straight = to[1].atan2(to[0]);
+    let right = c[1].atan2(c[0]) - half_width;
+    let turn = wrap_angle(straight - right).clamp(0.0, FRAC_PI_2);
+    let heading = straight - turn;
+    [p[0] + len * heading.cos(), p[1] + len * heading.sin()]
+}
+
+/// Where the segments `a → b` and `c → d` cross, as the fractions along each, if they do.
+fn segment_crossing(a: [f64; 2], b: [f64; 2], c: [f64; 2], d: [f64; 2]) -> Option<(f64, f64)> {
+    let r = [b[0] - a[0], b[1] - a[1]];
+    let q = [d[0] - c[0], d[1] - c[1]];
+    let den = r[0] * q[1] - r[1] * q[0];
+    if den.abs() < 1e-9 {
+        return None;
+    }
+    let ac = [c[0] - a[0], c[1] - a[1]];
+    let s = (ac[0] * q[1] - ac[1] * q[0]) / den;
+    let t = (ac[0] * r[1] - ac[1] * r[0]) / den;
+    ((0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&t)).then_some((s, t))
+}
+
 /// Whether the straight way from `pose` to `point` keeps `d_min + 1 cm` from every standing
 /// robot (the planner's narrowest clearance): a waypoint it chose is still worth driving to.
 pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: f64) -> bool {
@@ -610,6 +718,122 @@ mod tests {
         assert_eq!(
             pass_on_the_right(&p, [0.4, 0.0], &[behind_target], 0.3, 1.2),
             [0.4, 0.0]
+        );
+    }
+
+    /// A robot on its way from `from` to `goal`, predicted to drive 0.44 m of it over its horizon.
+    fn heading_to(id: u32, from: [f64; 2], goal: [f64; 2]) -> Neighbour {
+        let d = dist(&from, &goal);
+        let f = 0.44 / d;
+        let mut n = driving(
+            id,
+            from,
+            [
+                from[0] + f * (goal[0] - from[0]),
+                from[1] + f * (goal[1] - from[1]),
+            ],
+        );
+        n.goal = Some(goal);
+        n
+    }
+
+    /// `n` robots on a circle of radius `r`, each bound for the antipode.
+    fn circle(n: usize, r: f64) -> Vec<([f64; 2], [f64; 2])> {
+        (0..n)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / n as f64;
+                ([r * a.cos(), r * a.sin()], [-r * a.cos(), -r * a.sin()])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn robots_whose_ways_meet_at_a_point_all_turn_right_onto_one_roundabout() {
+        let robots = circle(8, 1.2);
+        let turns: Vec<f64> = (0..robots.len())
+            .map(|i| {
+                let (p, goal) = robots[i];
+                let others: Vec<Neighbour> = (0..robots.len())
+                    .filter(|&j| j != i)
+                    .map(|j| heading_to(j as u32, robots[j].0, robots[j].1))
+                    .collect();
+                let pose = [p[0], p[1], (goal[1] - p[1]).atan2(goal[0] - p[0])];
+                let steer = round_the_meeting_point(&pose, goal, &others, 0.25, 1.6, 0.22);
+                assert!(
+                    (dist(&p, &steer) - dist(&p, &goal)).abs() < 1e-9,
+                    "only the direction"
+                );
+                // Along the right tangent of a disc round the centre that seven robots circle
+                // `d_min` + 5 cm apart: six ways cross ours there, the antipode's runs along it
+                // (keep-right passes that one).
+                let radius = 7.0 * 0.30 / std::f64::consts::TAU;
+                assert!((segment_distance(p, steer, [0.0, 0.0]) - radius).abs() < 1e-6);
+                turn(p, goal, steer)
+            })
+            .collect();
+        // Every robot turns right, by the same angle: they circle it counter-clockwise.
+        assert!(
+            turns.iter().all(|t| (t - turns[0]).abs() < 1e-9),
+            "{turns:?}"
+        );
+        assert!(turns[0] < -0.25 && turns[0] > -FRAC_PI_2, "{turns:?}");
+    }
+
+    #[test]
+    fn fewer_ways_or_ways_met_at_different_times_are_no_roundabout() {
+        let pose = [-1.0, 0.0, 0.0];
+        let goal = [1.0, 0.0];
+        let from_below = heading_to(1, [0.0, -1.0], [0.0, 1.0]);
+        let from_above = heading_to(2, [0.0, 1.0], [0.0, -1.0]);
+        let diagonal = heading_to(3, [0.7, -0.7], [-0.7, 0.7]);
+        let three = [from_below.clone(), from_above.clone(), diagonal.clone()];
+        // Three ways crossing ours at the centre: four robots meet, a roundabout.
+        let steer = round_the_meeting_point(&pose, goal, &three, 0.25, 1.6, 0.22);
+        assert!(turn([-1.0, 0.0], goal, steer) < -0.2, "{steer:?}");
+        // Two: left to the rows and keep-right.
+        let two = [from_below.clone(), from_above.clone()];
+        assert_eq!(
+            round_the_meeting_point(&pose, goal, &two, 0.25, 1.6, 0.22),
+            goal
+        );
+        // One of the three gets there 1 m later than we do: it has not met us.
+        let late = heading_to(2, [0.0, 2.0], [0.0, -1.0]);
+        let with_late = [from_below.clone(), late, diagonal.clone()];
+        assert_eq!(
+            round_the_meeting_point(&pose, goal, &with_late, 0.25, 1.6, 0.22),
+            goal
+        );
+        // A meeting beyond `range`, or behind our target, is not ours yet.
+        assert_eq!(
+            round_the_meeting_point(&pose, goal, &three, 0.25, 0.8, 0.22),
+            goal
+        );
+        assert_eq!(
+            round_the_meeting_point(&pose, [-0.5, 0.0], &three, 0.25, 1.6, 0.22),
+            [-0.5, 0.0]
+        );
+        // Parked robots have no way.
+        let mut parked = from_above.clone();
+        parked.heading_for = None;
+        let with_parked = [from_below, parked, diagonal];
+        assert_eq!(
+            round_the_meeting_point(&pose, goal, &with_parked, 0.25, 1.6, 0.22),
+            goal
+        );
+    }
+
+    #[test]
+    fn a_goal_at_the_meeting_point_is_driven_straight_to() {
+        let pose = [-1.0, 0.0, 0.0];
+        let goal = [0.05, 0.0];
+        let three = [
+            heading_to(1, [0.0, -1.0], [0.0, 1.0]),
+            heading_to(2, [0.0, 1.0], [0.0, -1.0]),
+            heading_to(3, [0.7, -0.7], [-0.7, 0.7]),
+        ];
+        assert_eq!(
+            round_the_meeting_point(&pose, goal, &three, 0.25, 1.6, 0.22),
+            goal
         );
     }
 }

@@ -3,8 +3,9 @@
 //!
 //! Jams. The collision rows keep robots apart but do not make them pass each other: in a
 //! symmetric scene every robot can end up pressed against its neighbours' half-planes, each
-//! cost pulling it into the others. The rows' turn (everyone leans right) resolves most of them
-//! before contact; what is left is resolved by *priority*: robots are totally ordered (a lower id
+//! cost pulling it into the others. Keeping right, roundabouts where four or more ways meet
+//! (`crate::planner`) and the rows' turn (everyone leans right) resolve most of them before
+//! contact; what is left is resolved by *priority*: robots are totally ordered (a lower id
 //! goes first). A robot that made less than `stall_progress` towards its target over its stall
 //! window while constrained gives way — it detours to its right for `detour_ticks` — if one of
 //! the robots constraining it has priority over it. The robot with the highest priority in a jam
@@ -43,7 +44,8 @@ pub enum Steering {
     Idle,
     /// Straight for the current waypoint.
     Waypoint,
-    /// For a point that is not the waypoint: the way round standing robots, or keeping right.
+    /// For a point that is not the waypoint: the way round standing robots, keeping right, or
+    /// round a roundabout.
     Around,
     /// A detour out of a jam.
     OutOfJam,
@@ -263,6 +265,18 @@ impl Supervisor {
             return self.start_detour(point, tick, s, Some(id));
         }
         let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
+        let steer = if s.roundabout {
+            planner::round_the_meeting_point(
+                pose,
+                steer,
+                obs.neighbours,
+                s.d_min,
+                s.pass_range,
+                s.v_max,
+            )
+        } else {
+            steer
+        };
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
         if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;

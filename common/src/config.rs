@@ -258,6 +258,11 @@ pub struct MpcSettings {
     /// dense random scenes detour too often (tuning seeds 1000–1009, README "How jams are
     /// resolved").
     pub pass_range: f64,
+    /// A roundabout where the ways of three or more robots meet within `pass_range`: the way to
+    /// the target turns onto the right tangent of a disc round the meeting point, so that they
+    /// circle it instead of driving into a wedge lock at its centre (see
+    /// `agent::planner::round_the_meeting_point`).
+    pub roundabout: bool,
     /// Where the cycle's plan barely moves (under 10 cm over the horizon), also linearise the QP
     /// about turn-then-drive guesses (towards the target, ±45°, ±90° off it) and send the
     /// certified plan whose exact rollout costs least: about a plan at rest the QP cannot see
@@ -318,6 +323,7 @@ impl Default for MpcSettings {
             neighbour_radius: 2.5,
             yield_angle_deg: 45.0,
             pass_range: 1.6,
+            roundabout: true,
             turn_first: true,
             turn_first_backoff: 8,
             stall_window: 30,

@@ -134,6 +134,29 @@ fn a_traveller_goes_through_a_parked_robot_rather_than_far_round() {
     succeeds_within(fleet::bench::random(16, 0.5, 1007), 20.0);
 }
 
+/// Robots of a circle drive for its centre. Without a roundabout they met there as a ring whose
+/// rows with their neighbours are tight at the horizon's end, and round a ring no robot could turn
+/// further than its right-hand neighbour's last plan showed (the wedge lock, docs/benchmarks.md):
+/// the bench's 8-robot circle took 22.2 s, 2.04× its straight-line bound of 10.9 s, until stall
+/// windows broke the ring. Where four or more ways meet the robots now circle the meeting point:
+/// 11.6 s (1.06×).
+#[test]
+fn an_eight_robot_circle_circulates_instead_of_locking() {
+    let circle = fleet::bench::circle(8);
+    let bound = 2.4 / circle.controller.v_max;
+    let run = |roundabout: bool| {
+        let mut s = circle.clone();
+        s.controller.roundabout = roundabout;
+        let sum = ReferenceLoop::new(&s).run();
+        println!("roundabout {roundabout}: {}", sum.table());
+        assert!(sum.success, "{}", sum.table());
+        sum.makespan_s
+    };
+    let (with, without) = (run(true), run(false));
+    assert!(with <= 1.3 * bound, "{with} s against a bound of {bound} s");
+    assert!(without > with + 3.0, "without {without} s, with {with} s");
+}
+
 /// The reference loop is deterministic: two runs, identical summaries and trajectories (bitwise).
 #[test]
 fn reference_loop_is_deterministic() {
