@@ -671,15 +671,16 @@ mod tests {
         assert!(table(&rows).contains("| random-0.8 | 8 | 3 | dmpc | 67 % |"));
     }
 
-    /// Alone, each robot of the 8-robot circle drives its diameter at about `v_max` (the floor
+    /// Alone, each robot of the 16-robot circle drives its diameter at about `v_max` (the floor
     /// is the straight-line bound plus turning and braking); together they wait for each
-    /// other, so the scene takes longer than its slowest robot alone.
+    /// other, so the scene takes longer than its slowest robot alone. (Not the 8-robot circle:
+    /// round its roundabout it is home 0.7 s after its slowest robot alone.)
     #[test]
     fn every_robot_alone_drives_straight_and_the_circle_takes_longer_together() {
-        let scene = circle(8);
+        let scene = circle(16);
         let bound = straight_line_bound(&scene);
         let alone = run_alone(&scene);
-        assert_eq!((alone.arrived, alone.agents), (8, 8), "{alone:?}");
+        assert_eq!((alone.arrived, alone.agents), (16, 16), "{alone:?}");
         assert!(
             alone.makespan_s >= bound - 0.5 && alone.makespan_s <= 1.1 * bound,
             "alone {alone:?} against the bound {bound:.2} s"
@@ -695,7 +696,7 @@ mod tests {
         let result = SceneResult {
             suite: "circles".into(),
             scene: scene.name.clone(),
-            agents: 8,
+            agents: 16,
             bound_s: bound,
             mpc: together,
             orca: None,
@@ -704,7 +705,7 @@ mod tests {
         let rows = suite_rows(&[result]);
         assert_eq!(rows.len(), 2, "{rows:?}");
         assert_eq!((rows[1].controller, rows[1].success_pct), ("alone", 100.0));
-        assert!(table(&rows).contains("| circles | 8 | 1 | alone | 100 % | 100 % | 100.0 % |"));
+        assert!(table(&rows).contains("| circles | 16 | 1 | alone | 100 % | 100 % | 100.0 % |"));
         assert!(table(&rows).lines().last().unwrap().ends_with("| — |"));
     }
 }
