@@ -13,6 +13,7 @@ scene's last robot by what it was doing:
   out_of_jam              a detour out of a jam
   around                  steering for a point that is not its waypoint (round standing robots,
                           or keeping right)
+  roundabout              round a roundabout where four or more ways meet
   waypoint                straight for its waypoint
 
 and its time over its own straight line at v_max (`over_line`). Usage:

@@ -44,9 +44,10 @@ pub enum Steering {
     Idle,
     /// Straight for the current waypoint.
     Waypoint,
-    /// For a point that is not the waypoint: the way round standing robots, keeping right, or
-    /// round a roundabout.
+    /// For a point that is not the waypoint: the way round standing robots, or keeping right.
     Around,
+    /// Round a roundabout where four or more ways meet (`crate::planner::round_the_meeting_point`).
+    Roundabout,
     /// A detour out of a jam.
     OutOfJam,
     /// Parked at its goal, making room for robot `to`.
@@ -60,6 +61,7 @@ impl Steering {
             Steering::Idle => "idle",
             Steering::Waypoint => "waypoint",
             Steering::Around => "around",
+            Steering::Roundabout => "roundabout",
             Steering::OutOfJam => "out_of_jam",
             Steering::GivingWay { .. } => "giving_way",
         }
@@ -92,6 +94,8 @@ pub struct Supervisor {
     detours: u64,
     /// The waypoint around standing robots the planner chose, held until reached.
     waypoint_around: Option<[f64; 2]>,
+    /// This cycle's target was turned onto a roundabout (what `steering` reports).
+    on_roundabout: bool,
 }
 
 impl Supervisor {
@@ -109,6 +113,7 @@ impl Supervisor {
             pressed_by_traveller: None,
             detours: 0,
             waypoint_around: None,
+            on_roundabout: false,
         }
     }
 
@@ -138,6 +143,7 @@ impl Supervisor {
             ) => Steering::GivingWay { to },
             (Some(_), _) => Steering::OutOfJam,
             (None, Some(t)) if Some(t) == self.current_goal() => Steering::Waypoint,
+            (None, Some(_)) if self.on_roundabout => Steering::Roundabout,
             (None, Some(_)) => Steering::Around,
         }
     }
@@ -242,6 +248,7 @@ impl Supervisor {
         s: &MpcSettings,
     ) -> [f64; 2] {
         let (tick, pose) = (obs.tick, &obs.pose);
+        self.on_roundabout = false;
         if let Some(d) = self.detour {
             let over = match d.giving_way_to {
                 None => dist(pose, &d.point) < 0.1,
@@ -264,19 +271,20 @@ impl Supervisor {
             self.pressed_by_traveller = None;
             return self.start_detour(point, tick, s, Some(id));
         }
-        let steer = self.way_around_standing(pose, goal, obs, arena, radius, s);
+        let around = self.way_around_standing(pose, goal, obs, arena, radius, s);
         let steer = if s.roundabout {
             planner::round_the_meeting_point(
                 pose,
-                steer,
+                around,
                 obs.neighbours,
                 s.d_min,
                 s.pass_range,
                 s.v_max,
             )
         } else {
-            steer
+            around
         };
+        self.on_roundabout = steer != around;
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
         if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
@@ -779,6 +787,9 @@ mod tests {
         assert_eq!(sup.steering(None), Steering::Idle);
         assert_eq!(sup.steering(Some(goal)), Steering::Waypoint);
         assert_eq!(sup.steering(Some([1.2, 0.8])), Steering::Around);
+        sup.on_roundabout = true;
+        assert_eq!(sup.steering(Some([1.2, 0.8])), Steering::Roundabout);
+        assert_eq!(sup.steering(Some(goal)), Steering::Waypoint);
         let p = sup.start_detour([0.5, 0.5], 10, &s, None);
         assert_eq!(sup.steering(Some(p)), Steering::OutOfJam);
         let p = sup.start_detour([0.6, 0.5], 11, &s, Some(7));

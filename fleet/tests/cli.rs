@@ -166,7 +166,14 @@ fn reference_writes_what_every_robot_steered_for() {
     // One line per robot per planned tick; the trace has one pose more per robot (the last).
     let poses = std::fs::read_to_string(&trace).unwrap().lines().count() - 1;
     assert_eq!(rows.len(), poses - 8);
-    let kinds = ["idle", "waypoint", "around", "out_of_jam", "giving_way"];
+    let kinds = [
+        "idle",
+        "waypoint",
+        "around",
+        "roundabout",
+        "out_of_jam",
+        "giving_way",
+    ];
     for row in &rows {
         assert_eq!(row.len(), 6, "{row:?}");
         assert!(kinds.contains(&row[2]), "{row:?}");
@@ -215,6 +222,7 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
     let parts: f64 = [
         "waypoint",
         "around",
+        "roundabout",
         "out_of_jam",
         "giving_way",
         "idle",

@@ -1,6 +1,7 @@
 //! The reference loop on the shipped scenarios and on symmetric swaps invented here: every robot
 //! arrives, no pair ever comes closer than d_safe, in both separating modes.
 
+use agent::Steering;
 use common::{CollisionMode, Scenario};
 use fleet::reference::ReferenceLoop;
 use std::path::PathBuf;
@@ -147,9 +148,18 @@ fn an_eight_robot_circle_circulates_instead_of_locking() {
     let run = |roundabout: bool| {
         let mut s = circle.clone();
         s.controller.roundabout = roundabout;
-        let sum = ReferenceLoop::new(&s).run();
+        let mut r = ReferenceLoop::new(&s);
+        let sum = r.run();
         println!("roundabout {roundabout}: {}", sum.table());
         assert!(sum.success, "{}", sum.table());
+        // `--steering` says so: every robot steered round the roundabout for a while.
+        let rounding = |id: usize| {
+            r.steering
+                .iter()
+                .filter(|tick| tick.get(id).is_some_and(|s| s.0 == Steering::Roundabout))
+                .count()
+        };
+        assert!((0..8).all(|id| (rounding(id) > 0) == roundabout));
         sum.makespan_s
     };
     let (with, without) = (run(true), run(false));
