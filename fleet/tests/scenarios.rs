@@ -46,6 +46,18 @@ fn intersection4_hyperplane() {
 fn intersection4_manhattan() {
     check(shipped("intersection4.toml"), CollisionMode::Manhattan);
 }
+/// Scenes invented after the roundabout was chosen (docs/benchmarks.md, "The roundabout"): two
+/// platoons crossing square to each other (the roundabout's case: 21.8 s, 27.4 s without it) and
+/// two swapping head on in lanes 0.3 m apart (26.8 s, seven detours). Manhattan mode does not
+/// finish either (see the README, "Results"), so only the default mode is held to them.
+#[test]
+fn platoons_cross8_hyperplane() {
+    check(shipped("platoons_cross8.toml"), CollisionMode::Hyperplane);
+}
+#[test]
+fn platoons_swap8_hyperplane() {
+    check(shipped("platoons_swap8.toml"), CollisionMode::Hyperplane);
+}
 #[test]
 fn circle8_hyperplane() {
     check(shipped("circle8.toml"), CollisionMode::Hyperplane);
