@@ -219,6 +219,22 @@ const ROUNDABOUT_SPACING: f64 = 0.05;
 /// further than its right-hand neighbour's last plan showed: a wedge lock that only stall
 /// windows undo (docs/benchmarks.md). The turn has to come before the rows tighten, so it is
 /// decided on the ways, not on the plans. It moves a target only, so safety never depends on it.
+///
+/// A roundabout, once entered (`held`), is kept until the way to the target clears its disc;
+/// only then is a new one looked for. Why (the argument, and the test
+/// `a_symmetric_circle_that_follows_its_targets_keeps_apart_and_arrives` that can break it): in
+/// a symmetric circle of N robots every robot finds the same disc, the centre, radius
+/// `R = (N − 1)(d_min + 5 cm) / 2π` (N − 2 ways cross there, plus ours), and the same turn, so
+/// robots that follow their targets stay rotated copies of each other. Along the right tangent
+/// and then round the disc, none comes nearer the centre than `R`, so neighbours keep
+/// `2 R sin(π/N)` ≥ `d_min` for N ≥ 5 (0.256 m at 8); each leaves when its goal is in sight past
+/// the disc, after at most half a turn, so every robot arrives. Looked for afresh every cycle,
+/// the meeting moved: as the robots turned, their ways no longer crossed at one point, the disc
+/// shrank or vanished, and the followers cut across the centre, 0.18 m apart with five robots.
+/// What the argument leaves out: the QP tracks the target only approximately and the
+/// sequential solve order breaks the symmetry; in closed loop the rows keep the spacing, and
+/// the benchmark measures the rest. It needs the meeting seen before the ring tightens,
+/// `range` ≥ `d_min / (2 sin(π/N))`: up to 40 robots at `pass_range` 1.6 m.
 pub fn round_the_meeting_point(
     pose: &Pose,
     steer: [f64; 2],
@@ -226,13 +242,77 @@ pub fn round_the_meeting_point(
     d_min: f64,
     range: f64,
     v_max: f64,
+    held: &mut Option<Roundabout>,
 ) -> [f64; 2] {
+    if held.is_none() {
+        *held = meeting_point(pose, steer, neighbours, d_min, range, v_max);
+    }
+    match held.and_then(|r| r.way_round(pose, steer)) {
+        Some(way) => way,
+        None => {
+            *held = None;
+            steer
+        }
+    }
+}
+
+/// A disc round a meeting point that robots circle counter-clockwise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Roundabout {
+    pub centre: [f64; 2],
+    pub radius: f64,
+}
+
+impl Roundabout {
+    /// The way to `steer` round the disc, on its right tangent (along the disc when on it);
+    /// `None` once the way to `steer` clears the disc, the disc is behind or beyond it, or
+    /// `steer` is on the disc (ours to reach).
+    pub fn way_round(&self, pose: &Pose, steer: [f64; 2]) -> Option<[f64; 2]> {
+        let (m, radius) = (self.centre, self.radius);
+        let p = [pose[0], pose[1]];
+        let to = [steer[0] - p[0], steer[1] - p[1]];
+        let len = to[0].hypot(to[1]);
+        let c = [m[0] - p[0], m[1] - p[1]];
+        let dc = c[0].hypot(c[1]);
+        if len < 1e-9 {
+            return None;
+        }
+        let e = [to[0] / len, to[1] / len];
+        let ahead = c[0] * e[0] + c[1] * e[1];
+        let lateral = e[0] * c[1] - e[1] * c[0];
+        if dist(&steer, &m) < radius || ahead <= 0.0 || lateral.abs() >= radius || dc > len + radius
+        {
+            return None;
+        }
+        let half_width = if dc > radius {
+            (radius / dc).asin()
+        } else {
+            FRAC_PI_2
+        };
+        let straight = to[1].atan2(to[0]);
+        let right = c[1].atan2(c[0]) - half_width;
+        let turn = wrap_angle(straight - right).clamp(0.0, FRAC_PI_2);
+        let heading = straight - turn;
+        Some([p[0] + len * heading.cos(), p[1] + len * heading.sin()])
+    }
+}
+
+/// Where four or more ways meet ahead of us, the roundabout round it (see
+/// [`round_the_meeting_point`]).
+pub fn meeting_point(
+    pose: &Pose,
+    steer: [f64; 2],
+    neighbours: &[Neighbour],
+    d_min: f64,
+    range: f64,
+    v_max: f64,
+) -> Option<Roundabout> {
     let p = [pose[0], pose[1]];
     let to = [steer[0] - p[0], steer[1] - p[1]];
     let len = to[0].hypot(to[1]);
     let rho = d_min + PASS_CLEARANCE;
     if len < rho {
-        return steer;
+        return None;
     }
     let mut crossings: Vec<[f64; 2]> = neighbours
         .iter()
@@ -250,7 +330,7 @@ pub fn round_the_meeting_point(
     crossings.sort_by(|a, b| dist(&p, a).total_cmp(&dist(&p, b)));
     // The nearest crossing that enough others' ways cross near. (A way head on to ours runs
     // along it and crosses nowhere: keep-right passes that robot.)
-    let Some(meeting) = crossings.iter().find_map(|c| {
+    crossings.iter().find_map(|c| {
         let near: Vec<&[f64; 2]> = crossings
             .iter()
             .filter(|o| dist(c, *o) < MEETING_CLUSTER)
@@ -263,31 +343,9 @@ pub fn round_the_meeting_point(
             ];
             let radius =
                 ((k + 1.0) * (d_min + ROUNDABOUT_SPACING) / std::f64::consts::TAU).max(rho);
-            (centre, radius)
+            Roundabout { centre, radius }
         })
-    }) else {
-        return steer;
-    };
-    let (m, radius) = meeting;
-    let c = [m[0] - p[0], m[1] - p[1]];
-    let dc = c[0].hypot(c[1]);
-    let e = [to[0] / len, to[1] / len];
-    let ahead = c[0] * e[0] + c[1] * e[1];
-    let lateral = e[0] * c[1] - e[1] * c[0];
-    // Our goal on the disc is ours to reach; a disc behind us or beside our way is passed.
-    if dist(&steer, &m) < radius || ahead <= 0.0 || lateral.abs() >= radius || dc > len + radius {
-        return steer;
-    }
-    let half_width = if dc > radius {
-        (radius / dc).asin()
-    } else {
-        FRAC_PI_2
-    };
-    let straight = to[1].atan2(to[0]);
-    let right = c[1].atan2(c[0]) - half_width;
-    let turn = wrap_angle(straight - right).clamp(0.0, FRAC_PI_2);
-    let heading = straight - turn;
-    [p[0] + len * heading.cos(), p[1] + len * heading.sin()]
+    })
 }
 
 /// Where the segments `a → b` and `c → d` cross, as the fractions along each, if they do.
@@ -758,7 +816,8 @@ mod tests {
                     .map(|j| heading_to(j as u32, robots[j].0, robots[j].1))
                     .collect();
                 let pose = [p[0], p[1], (goal[1] - p[1]).atan2(goal[0] - p[0])];
-                let steer = round_the_meeting_point(&pose, goal, &others, 0.25, 1.6, 0.22);
+                let steer =
+                    round_the_meeting_point(&pose, goal, &others, 0.25, 1.6, 0.22, &mut None);
                 assert!(
                     (dist(&p, &steer) - dist(&p, &goal)).abs() < 1e-9,
                     "only the direction"
@@ -788,28 +847,28 @@ mod tests {
         let diagonal = heading_to(3, [0.7, -0.7], [-0.7, 0.7]);
         let three = [from_below.clone(), from_above.clone(), diagonal.clone()];
         // Three ways crossing ours at the centre: four robots meet, a roundabout.
-        let steer = round_the_meeting_point(&pose, goal, &three, 0.25, 1.6, 0.22);
+        let steer = round_the_meeting_point(&pose, goal, &three, 0.25, 1.6, 0.22, &mut None);
         assert!(turn([-1.0, 0.0], goal, steer) < -0.2, "{steer:?}");
         // Two: left to the rows and keep-right.
         let two = [from_below.clone(), from_above.clone()];
         assert_eq!(
-            round_the_meeting_point(&pose, goal, &two, 0.25, 1.6, 0.22),
+            round_the_meeting_point(&pose, goal, &two, 0.25, 1.6, 0.22, &mut None),
             goal
         );
         // One of the three gets there 1 m later than we do: it has not met us.
         let late = heading_to(2, [0.0, 2.0], [0.0, -1.0]);
         let with_late = [from_below.clone(), late, diagonal.clone()];
         assert_eq!(
-            round_the_meeting_point(&pose, goal, &with_late, 0.25, 1.6, 0.22),
+            round_the_meeting_point(&pose, goal, &with_late, 0.25, 1.6, 0.22, &mut None),
             goal
         );
         // A meeting beyond `range`, or behind our target, is not ours yet.
         assert_eq!(
-            round_the_meeting_point(&pose, goal, &three, 0.25, 0.8, 0.22),
+            round_the_meeting_point(&pose, goal, &three, 0.25, 0.8, 0.22, &mut None),
             goal
         );
         assert_eq!(
-            round_the_meeting_point(&pose, [-0.5, 0.0], &three, 0.25, 1.6, 0.22),
+            round_the_meeting_point(&pose, [-0.5, 0.0], &three, 0.25, 1.6, 0.22, &mut None),
             [-0.5, 0.0]
         );
         // Parked robots have no way.
@@ -817,7 +876,7 @@ mod tests {
         parked.heading_for = None;
         let with_parked = [from_below, parked, diagonal];
         assert_eq!(
-            round_the_meeting_point(&pose, goal, &with_parked, 0.25, 1.6, 0.22),
+            round_the_meeting_point(&pose, goal, &with_parked, 0.25, 1.6, 0.22, &mut None),
             goal
         );
     }
@@ -832,8 +891,94 @@ mod tests {
             heading_to(3, [0.7, -0.7], [-0.7, 0.7]),
         ];
         assert_eq!(
-            round_the_meeting_point(&pose, goal, &three, 0.25, 1.6, 0.22),
+            round_the_meeting_point(&pose, goal, &three, 0.25, 1.6, 0.22, &mut None),
             goal
         );
+    }
+
+    /// The argument of [`round_the_meeting_point`] for a symmetric circle: robots that drive
+    /// straight for their targets (the roundabout, then keep-right, as the supervisor composes
+    /// them) at a common speed, each holding its roundabout, never come nearer each other than
+    /// `d_min` and are all home within `(2 r + π R) / v`. (Four robots meet no roundabout: two
+    /// ways cross ours, one runs along it.)
+    #[test]
+    fn a_symmetric_circle_that_follows_its_targets_keeps_apart_and_arrives() {
+        let (v, dt, d_min, range) = (0.22, 0.1, 0.25, 1.6);
+        for n in [5, 6, 7, 8, 12, 16, 24, 32] {
+            let r = (0.55 * n as f64 / std::f64::consts::TAU).max(1.2);
+            let robots = circle(n, r);
+            let goals: Vec<[f64; 2]> = robots.iter().map(|x| x.1).collect();
+            let mut at: Vec<[f64; 2]> = robots.iter().map(|x| x.0).collect();
+            let mut velocity: Vec<[f64; 2]> = vec![[0.0, 0.0]; n];
+            let mut held: Vec<Option<Roundabout>> = vec![None; n];
+            let radius = ((n - 1) as f64 * (d_min + 0.05) / std::f64::consts::TAU).max(0.30);
+            let limit = (2.0 * r + PI * radius) / v + 1.0;
+            let (mut closest, mut t) = (f64::INFINITY, 0.0);
+            while (0..n).any(|i| dist(&at[i], &goals[i]) > 1e-9) {
+                assert!(t <= limit, "{n} robots: not home after {t:.1} s");
+                let seen = |j: usize| {
+                    let home = dist(&at[j], &goals[j]) < 1e-9;
+                    let poses = (0..=20)
+                        .map(|k| {
+                            let f = k as f64 * dt;
+                            let h = velocity[j][1].atan2(velocity[j][0]);
+                            [
+                                at[j][0] + f * velocity[j][0],
+                                at[j][1] + f * velocity[j][1],
+                                h,
+                            ]
+                        })
+                        .collect();
+                    Neighbour {
+                        id: j as u32,
+                        poses,
+                        heading_for: (!home).then_some(goals[j]),
+                        goal: (!home).then_some(goals[j]),
+                        parked: home,
+                    }
+                };
+                let next: Vec<[f64; 2]> = (0..n)
+                    .map(|i| {
+                        let others: Vec<Neighbour> = (0..n).filter(|&j| j != i).map(seen).collect();
+                        let (p, g) = (at[i], goals[i]);
+                        let pose = [p[0], p[1], (g[1] - p[1]).atan2(g[0] - p[0])];
+                        let steer = round_the_meeting_point(
+                            &pose,
+                            g,
+                            &others,
+                            d_min,
+                            range,
+                            v,
+                            &mut held[i],
+                        );
+                        let steer = pass_on_the_right(&pose, steer, &others, d_min, range);
+                        let (d, step) = (dist(&p, &steer), v * dt);
+                        if steer == g && d <= step {
+                            g
+                        } else {
+                            [
+                                p[0] + step * (steer[0] - p[0]) / d,
+                                p[1] + step * (steer[1] - p[1]) / d,
+                            ]
+                        }
+                    })
+                    .collect();
+                for i in 0..n {
+                    velocity[i] = [(next[i][0] - at[i][0]) / dt, (next[i][1] - at[i][1]) / dt];
+                }
+                at = next;
+                for i in 0..n {
+                    for j in i + 1..n {
+                        closest = closest.min(dist(&at[i], &at[j]));
+                    }
+                }
+                t += dt;
+            }
+            println!(
+                "{n} robots: home in {t:.1} s (bound {:.1} s), closest {closest:.3} m",
+                2.0 * r / v
+            );
+            assert!(closest >= d_min, "{n} robots: {closest} m apart");
+        }
     }
 }

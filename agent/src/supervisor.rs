@@ -96,6 +96,8 @@ pub struct Supervisor {
     waypoint_around: Option<[f64; 2]>,
     /// This cycle's target was turned onto a roundabout (what `steering` reports).
     on_roundabout: bool,
+    /// The roundabout the robot is on, held until its way clears the disc.
+    roundabout: Option<planner::Roundabout>,
 }
 
 impl Supervisor {
@@ -114,6 +116,7 @@ impl Supervisor {
             detours: 0,
             waypoint_around: None,
             on_roundabout: false,
+            roundabout: None,
         }
     }
 
@@ -172,6 +175,7 @@ impl Supervisor {
         self.detour = None;
         self.stalls = 0;
         self.waypoint_around = None;
+        self.roundabout = None;
     }
 
     /// Passes the waypoints the robot has reached (intermediate ones with a looser tolerance, so
@@ -280,6 +284,7 @@ impl Supervisor {
                 s.d_min,
                 s.pass_range,
                 s.v_max,
+                &mut self.roundabout,
             )
         } else {
             around

@@ -200,12 +200,15 @@ fn reference_loop_is_deterministic() {
 
 /// Mode `paper` runs to the end, and does what docs/design.md's argument predicts: its constraint
 /// restricts nothing, so robots that cross drive (almost) through each other — closer than d_safe.
-/// (Checked here so that a change that silently made `paper` separate would be noticed.)
+/// (Checked here so that a change that silently made `paper` separate would be noticed.) The
+/// roundabout is off: it steers the four robots of intersection4 round each other, which keeps
+/// them apart in any mode (0.227 m in paper mode), and would hide what the constraint does not do.
 #[test]
 fn paper_mode_runs_and_fails_to_separate() {
     for name in ["crossing2.toml", "intersection4.toml"] {
         let mut s = shipped(name);
         s.controller.collision = CollisionMode::Paper;
+        s.controller.roundabout = false;
         let sum = ReferenceLoop::new(&s).run();
         println!("{}", sum.table());
         assert_eq!(
