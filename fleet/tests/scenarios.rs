@@ -47,7 +47,7 @@ fn intersection4_manhattan() {
     check(shipped("intersection4.toml"), CollisionMode::Manhattan);
 }
 /// Scenes invented after the roundabout was chosen (docs/benchmarks.md, "The roundabout"): two
-/// platoons crossing square to each other (the roundabout's case: 21.8 s, 27.4 s without it) and
+/// platoons crossing square to each other (the roundabout's case: 24.7 s, 27.4 s without it) and
 /// two swapping head on in lanes 0.3 m apart (26.8 s, seven detours). Manhattan mode does not
 /// finish either (see the README, "Results"), so only the default mode is held to them.
 #[test]
