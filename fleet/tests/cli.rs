@@ -246,11 +246,12 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
 fn paper_mode_failure_exits_three() {
     let r = fleet()
         .args(["reference"])
-        .arg(scenario("intersection4.toml"))
+        .arg(scenario("crossing2.toml"))
         .args(["--collision", "paper"])
         .output()
         .unwrap();
-    // The paper's constraint lets robots pass within centimetres: a collision, so exit 3.
+    // The paper's constraint lets robots pass within centimetres (1 cm in crossing2): a
+    // collision, so exit 3. (In intersection4 the roundabout now steers them apart in any mode.)
     assert_eq!(
         r.status.code(),
         Some(3),
