@@ -223,10 +223,11 @@ const ROUNDABOUT_SPACING: f64 = 0.05;
 /// A roundabout, once entered (`held`), is kept until the way to the target clears its disc;
 /// only then is a new one looked for. Why (the argument, and the test
 /// `a_symmetric_circle_that_follows_its_targets_keeps_apart_and_arrives` that can break it): in
-/// a symmetric circle of N robots every robot finds the same disc, the centre, radius
-/// `R = (N − 1)(d_min + 5 cm) / 2π` (N − 2 ways cross there, plus ours), and the same turn, so
-/// robots that follow their targets stay rotated copies of each other. Along the right tangent
-/// and then round the disc, none comes nearer the centre than `R`, so neighbours keep
+/// a symmetric circle of N robots every robot finds the same disc round the centre, radius
+/// `R = (k + 1)(d_min + 5 cm) / 2π` and at least `d_min + 5 cm`, for the k ways that cross ours
+/// there (N − 2 for even N, whose antipode's way runs along ours; N − 1 for odd N), and the
+/// same turn, so robots that follow their targets stay rotated copies of each other. Along the
+/// right tangent and then round the disc, none comes nearer the centre than `R`, so neighbours keep
 /// `2 R sin(π/N)` ≥ `d_min` for N ≥ 5 (0.256 m at 8); each leaves when its goal is in sight past
 /// the disc, after at most half a turn, so every robot arrives. Looked for afresh every cycle,
 /// the meeting moved: as the robots turned, their ways no longer crossed at one point, the disc
