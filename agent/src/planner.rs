@@ -300,7 +300,7 @@ impl Roundabout {
 
 /// Where four or more ways meet ahead of us, the roundabout round it (see
 /// [`round_the_meeting_point`]).
-pub fn meeting_point(
+fn meeting_point(
     pose: &Pose,
     steer: [f64; 2],
     neighbours: &[Neighbour],

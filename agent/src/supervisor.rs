@@ -94,9 +94,8 @@ pub struct Supervisor {
     detours: u64,
     /// The waypoint around standing robots the planner chose, held until reached.
     waypoint_around: Option<[f64; 2]>,
-    /// This cycle's target was turned onto a roundabout (what `steering` reports).
-    on_roundabout: bool,
-    /// The roundabout the robot is on, held until its way clears the disc.
+    /// The roundabout the robot is on, held until its way clears the disc (`steering` reports
+    /// it while the robot is not detouring).
     roundabout: Option<planner::Roundabout>,
 }
 
@@ -115,7 +114,6 @@ impl Supervisor {
             pressed_by_traveller: None,
             detours: 0,
             waypoint_around: None,
-            on_roundabout: false,
             roundabout: None,
         }
     }
@@ -146,7 +144,7 @@ impl Supervisor {
             ) => Steering::GivingWay { to },
             (Some(_), _) => Steering::OutOfJam,
             (None, Some(t)) if Some(t) == self.current_goal() => Steering::Waypoint,
-            (None, Some(_)) if self.on_roundabout => Steering::Roundabout,
+            (None, Some(_)) if self.roundabout.is_some() => Steering::Roundabout,
             (None, Some(_)) => Steering::Around,
         }
     }
@@ -252,7 +250,6 @@ impl Supervisor {
         s: &MpcSettings,
     ) -> [f64; 2] {
         let (tick, pose) = (obs.tick, &obs.pose);
-        self.on_roundabout = false;
         if let Some(d) = self.detour {
             let over = match d.giving_way_to {
                 None => dist(pose, &d.point) < 0.1,
@@ -289,7 +286,6 @@ impl Supervisor {
         } else {
             around
         };
-        self.on_roundabout = steer != around;
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
         if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
@@ -792,7 +788,10 @@ mod tests {
         assert_eq!(sup.steering(None), Steering::Idle);
         assert_eq!(sup.steering(Some(goal)), Steering::Waypoint);
         assert_eq!(sup.steering(Some([1.2, 0.8])), Steering::Around);
-        sup.on_roundabout = true;
+        sup.roundabout = Some(planner::Roundabout {
+            centre: [1.0, 0.5],
+            radius: 0.3,
+        });
         assert_eq!(sup.steering(Some([1.2, 0.8])), Steering::Roundabout);
         assert_eq!(sup.steering(Some(goal)), Steering::Waypoint);
         let p = sup.start_detour([0.5, 0.5], 10, &s, None);
