@@ -562,6 +562,47 @@ fn check_placement(
             }
         }
     }
+    check_single_file(agents, arena, d_min, e)
+}
+
+/// In an arena too narrow for two robots side by side (less than `d_min` between their centres
+/// across it, with the footprint kept inside), no robot can pass another: their order along it is
+/// fixed. Robots whose goals (a robot without a route stays where it starts) are in the other
+/// order than their starts would have to swap places, which no controller can do; without this
+/// check they press against each other until `max_time` (measured: two robots swapping in a
+/// 0.45 m corridor). The order of the final goals is what is checked, so a scenario refused here
+/// is infeasible whatever the waypoints before.
+fn check_single_file(
+    agents: &[(String, AgentSpec)],
+    arena: &Arena,
+    d_min: f64,
+    e: &Errors,
+) -> Result<(), ScenarioError> {
+    for axis in 0..2 {
+        let across = 1 - axis;
+        let width = arena.max[across] - arena.min[across];
+        let room = width - 2.0 * ROBOT_RADIUS;
+        if room >= d_min {
+            continue;
+        }
+        let end = |a: &AgentSpec| a.route.last().copied().unwrap_or([a.start[0], a.start[1]]);
+        for (i, (pa, a)) in agents.iter().enumerate() {
+            let pa = pa.trim_end_matches('.');
+            for (pb, b) in agents.iter().skip(i + 1) {
+                let pb = pb.trim_end_matches('.');
+                let before = a.start[axis] - b.start[axis];
+                let after = end(a)[axis] - end(b)[axis];
+                if before * after < 0.0 {
+                    return Err(e.at(
+                        &format!("{pb}.goal"),
+                        format!(
+                            "{pb} and {pa} would have to pass each other, and the arena is {width:.3} m across: {room:.3} m between two robots' centres side by side (footprint radius {ROBOT_RADIUS} m), less than d_min ({d_min}), so no robot can pass another and their order along the arena cannot change"
+                        ),
+                    ));
+                }
+            }
+        }
+    }
     Ok(())
 }
 
@@ -646,6 +687,32 @@ waypoints = [[0, 1], [-1, 0]]
         let e = bad(text);
         assert_eq!(e.field, "agents[1].goal", "{e}");
         assert!(e.problem.contains("d_min"), "{e}");
+    }
+
+    /// Two robots swapping ends of a corridor: refused where it is too narrow for them to pass
+    /// (0.45 m: 0.24 m between centres side by side, under d_min 0.25), accepted where it is not
+    /// (0.5 m) and where they keep their order (one following the other). The corridor runs along
+    /// y as well as x; a robot without a goal counts where it stands.
+    #[test]
+    fn a_swap_in_a_corridor_too_narrow_to_pass_is_refused() {
+        let corridor = |across: f64, goals: [f64; 2]| {
+            format!(
+                "arena = {{ min = [-2, {lo}], max = [2, {hi}] }}\n[[agents]]\nstart = [-1.5, 0, 0]\ngoal = [{}, 0]\n[[agents]]\nstart = [-1, 0, 0]\ngoal = [{}, 0]\n",
+                goals[0],
+                goals[1],
+                lo = -across / 2.0,
+                hi = across / 2.0
+            )
+        };
+        let e = bad(&corridor(0.45, [1.5, -1.5]));
+        assert_eq!(e.field, "agents[1].goal", "{e}");
+        assert!(e.problem.contains("pass each other"), "{e}");
+        assert!(e.problem.contains("0.240 m between"), "{e}");
+        Scenario::parse(&corridor(0.5, [1.5, -1.5]), "t", "t").unwrap();
+        Scenario::parse(&corridor(0.45, [1.0, 1.5]), "t", "t").unwrap();
+        // Along y: the same corridor turned a quarter.
+        let turned = "arena = { min = [-0.2, -2], max = [0.2, 2] }\n[[agents]]\nstart = [0, -1.5, 0]\ngoal = [0, 1.5]\n[[agents]]\nstart = [0, 0, 0]\n";
+        assert!(bad(turned).problem.contains("pass each other"));
     }
 
     #[test]
