@@ -67,6 +67,30 @@ fn circle8_manhattan() {
     check(shipped("circle8.toml"), CollisionMode::Manhattan);
 }
 
+/// Every scene of `scenarios/invented/` (corridor swaps, grids turned and shuffled, tight
+/// cyclic shifts, a parked fence, crossing blocks, packing and unpacking, starts facing a wall),
+/// written after the controller was tuned and never tuned on: every robot arrives, and no pair
+/// comes closer than d_safe. How fast, beside ORCA: docs/benchmarks.md, "Invented scenes".
+#[test]
+fn every_invented_scene_arrives_without_contact() {
+    let dir = manifest_dir().join("../scenarios/invented");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    files.sort();
+    assert!(
+        files.len() >= 17,
+        "{} scenes in {}",
+        files.len(),
+        dir.display()
+    );
+    for f in files {
+        check(Scenario::load(&f).unwrap(), CollisionMode::Hyperplane);
+    }
+}
+
 fn inline(text: &str) -> Scenario {
     Scenario::parse(text, "inline", "inline").unwrap()
 }
