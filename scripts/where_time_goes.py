@@ -14,6 +14,7 @@ scene's last robot by what it was doing:
   around                  steering for a point that is not its waypoint (round standing robots,
                           or keeping right)
   roundabout              round a roundabout where four or more ways meet
+  holding_short           waiting short of its goal for a robot with further to go to pass
   waypoint                straight for its waypoint
 
 and its time over its own straight line at v_max (`over_line`). Usage:

@@ -52,6 +52,8 @@ pub enum Steering {
     OutOfJam,
     /// Parked at its goal, making room for robot `to`.
     GivingWay { to: u32 },
+    /// Waiting short of its goal, off the way of robot `to`, until it has passed.
+    HoldingShort { to: u32 },
 }
 
 impl Steering {
@@ -64,6 +66,7 @@ impl Steering {
             Steering::Roundabout => "roundabout",
             Steering::OutOfJam => "out_of_jam",
             Steering::GivingWay { .. } => "giving_way",
+            Steering::HoldingShort { .. } => "holding_short",
         }
     }
 }
@@ -97,6 +100,8 @@ pub struct Supervisor {
     /// The roundabout the robot is on, held until its way clears the disc (`steering` reports
     /// it while the robot is not detouring).
     roundabout: Option<planner::Roundabout>,
+    /// The robot this one waits short of its goal for, this cycle ([`hold_short_of_goal`]).
+    holding_short_for: Option<u32>,
 }
 
 impl Supervisor {
@@ -115,6 +120,7 @@ impl Supervisor {
             detours: 0,
             waypoint_around: None,
             roundabout: None,
+            holding_short_for: None,
         }
     }
 
@@ -144,6 +150,9 @@ impl Supervisor {
             ) => Steering::GivingWay { to },
             (Some(_), _) => Steering::OutOfJam,
             (None, Some(t)) if Some(t) == self.current_goal() => Steering::Waypoint,
+            (None, Some(_)) if self.holding_short_for.is_some() => Steering::HoldingShort {
+                to: self.holding_short_for.unwrap_or_default(),
+            },
             (None, Some(_)) if self.roundabout.is_some() => Steering::Roundabout,
             (None, Some(_)) => Steering::Around,
         }
@@ -273,6 +282,14 @@ impl Supervisor {
             return self.start_detour(point, tick, s, Some(id));
         }
         let around = self.way_around_standing(pose, goal, obs, arena, radius, s);
+        self.holding_short_for = None;
+        let around = match hold_short_of_goal(pose, goal, obs.neighbours, s) {
+            Some((point, id)) if self.on_final_waypoint() && around == goal => {
+                self.holding_short_for = Some(id);
+                point
+            }
+            _ => around,
+        };
         let steer = if s.roundabout {
             planner::round_the_meeting_point(
                 pose,
@@ -549,6 +566,72 @@ fn off_the_way(
     clear_point(pose, away, &GIVE_WAY, neighbours, arena, radius, s)
 }
 
+/// Goal planning that lets the robot with further to go through (setting `hold_short_s`): if the
+/// way of a moving robot `n` (from where it stands to its goal) passes within `d_min` +
+/// [`GIVE_WAY_CLEARANCE`] of our goal, `n` has further to go than we have, gets there within
+/// `hold_short_s` at `v_max`, and we would be there before it has passed, we steer for the point
+/// of our way to the goal nearest the goal that keeps that room from every such way, and wait
+/// there until the way is clear. Returns that point and the robot we wait for (the nearest to
+/// it). `None`: nobody to wait for, or we already stand within that room of such a way (then the
+/// rows and the jam rules sort it out, as before).
+///
+/// Why: a robot that reaches its goal first and parks on a longer way is pressed there, gives
+/// way and comes back, a median 3.5 s each time; in a crowd most of the makespan was such trips
+/// (docs/benchmarks.md, "Where the makespan goes in crowded arenas"). Waiting for the robot with
+/// further to go is the priority rule of the linear-safe-corridor planners. It cannot deadlock
+/// two robots on each other: "further to go" is a strict order between them (ties wait for
+/// nobody), so at most one of two waits for the other, and the one waited for must be moving
+/// (a standing robot is waited for by nobody). It moves a target only; safety never depends on
+/// it.
+fn hold_short_of_goal(
+    pose: &Pose,
+    goal: [f64; 2],
+    neighbours: &[Neighbour],
+    s: &MpcSettings,
+) -> Option<([f64; 2], u32)> {
+    if s.hold_short_s <= 0.0 {
+        return None;
+    }
+    let p = [pose[0], pose[1]];
+    let d_goal = dist(&p, &goal);
+    let room = s.d_min + GIVE_WAY_CLEARANCE;
+    // (its way's ends, its id, how soon it passes our goal)
+    let ways: Vec<([f64; 2], [f64; 2], u32, f64)> = neighbours
+        .iter()
+        .filter(|n| n.en_route() && !planner::is_standing(n))
+        .filter_map(|n| {
+            let q = [n.poses.first()?[0], n.poses.first()?[1]];
+            let g = n.goal?;
+            let len = dist(&q, &g);
+            let finite = q.iter().chain(&g).all(|v| v.is_finite());
+            if !finite || len <= d_goal || dist(&g, &goal) < room {
+                return None;
+            }
+            if planner::segment_distance(q, g, goal) >= room {
+                return None;
+            }
+            let along = ((goal[0] - q[0]) * (g[0] - q[0]) + (goal[1] - q[1]) * (g[1] - q[1])) / len;
+            let arrives = along.max(0.0) / s.v_max;
+            let passed = (along + room) / s.v_max;
+            (arrives <= s.hold_short_s && d_goal / s.v_max < passed)
+                .then_some((q, g, n.id, arrives))
+        })
+        .collect();
+    let first = ways.iter().min_by(|a, b| a.3.total_cmp(&b.3))?;
+    let clear = |x: [f64; 2]| {
+        ways.iter()
+            .all(|(q, g, ..)| planner::segment_distance(*q, *g, x) >= room)
+    };
+    (0..HOLD_STEPS).rev().find_map(|k| {
+        let f = k as f64 / HOLD_STEPS as f64;
+        let x = [p[0] + f * (goal[0] - p[0]), p[1] + f * (goal[1] - p[1])];
+        clear(x).then_some((x, first.2))
+    })
+}
+
+/// The points of the way to the goal [`hold_short_of_goal`] tries, nearest the goal first.
+const HOLD_STEPS: usize = 20;
+
 /// Stall windows in a row after which a robot that nobody presses against detours anyway.
 const UNPRESSED_STALLS: u32 = 3;
 
@@ -608,6 +691,87 @@ mod tests {
             goal: None,
             parked: false,
         }
+    }
+
+    /// A robot driving from `from` straight for `goal` at full speed (its prediction).
+    fn travelling(id: u32, from: [f64; 2], goal: [f64; 2]) -> Neighbour {
+        let len = dist(&from, &goal);
+        let e = [(goal[0] - from[0]) / len, (goal[1] - from[1]) / len];
+        let poses = (0..21)
+            .map(|k| {
+                let d = (0.022 * k as f64).min(len);
+                [from[0] + e[0] * d, from[1] + e[1] * d, e[1].atan2(e[0])]
+            })
+            .collect();
+        Neighbour {
+            id,
+            poses,
+            heading_for: Some(goal),
+            goal: Some(goal),
+            parked: false,
+        }
+    }
+
+    /// Our goal (0, 0) lies on the way of robot 5, driving along the x axis from -0.4 to 2: it
+    /// has further to go, passes our goal in 1.8 s, and we, 0.6 m off, would be there first. We
+    /// wait on our way to the goal, as near it as keeps `d_min` + 10 cm from robot 5's way, and
+    /// say for whom. Not when it has less to go than we have, is further off than `hold_short_s`,
+    /// stands still, has passed, or when the rule is off; and never once we stand in its way.
+    #[test]
+    fn a_robot_waits_short_of_its_goal_for_one_with_further_to_go() {
+        use std::f64::consts::FRAC_PI_2;
+        let s = MpcSettings::default();
+        let goal = [0.0, 0.0];
+        let pose = [0.0, 0.6, -FRAC_PI_2];
+        let room = s.d_min + GIVE_WAY_CLEARANCE;
+        let five = travelling(5, [-0.4, 0.0], [2.0, 0.0]);
+        let (point, id) = hold_short_of_goal(&pose, goal, std::slice::from_ref(&five), &s).unwrap();
+        assert_eq!(id, 5);
+        assert!(
+            point[0].abs() < 1e-9 && point[1] >= room - 1e-9,
+            "{point:?}"
+        );
+        assert!(
+            point[1] < room + 0.6 / HOLD_STEPS as f64 + 1e-9,
+            "{point:?}"
+        );
+        // Robot 5 with less to go than we have (0.58 m), 0.8 m out (3.6 s), past our goal or
+        // standing: nobody to wait for.
+        let short = travelling(5, [-0.2, 0.0], [0.38, 0.0]);
+        let far = travelling(5, [-0.8, 0.0], [2.0, 0.0]);
+        let passed = travelling(5, [0.5, 0.0], [2.0, 0.0]);
+        let still = Neighbour {
+            poses: vec![[-0.4, 0.0, 0.0]; 21],
+            ..five.clone()
+        };
+        for n in [short, far, passed, still] {
+            assert_eq!(
+                hold_short_of_goal(&pose, goal, std::slice::from_ref(&n), &s),
+                None,
+                "{n:?}"
+            );
+        }
+        let off = MpcSettings {
+            hold_short_s: 0.0,
+            ..s.clone()
+        };
+        assert_eq!(
+            hold_short_of_goal(&pose, goal, std::slice::from_ref(&five), &off),
+            None
+        );
+        // Already within the room of its way: the rows sort it out.
+        let near = [0.0, 0.2, -FRAC_PI_2];
+        assert_eq!(
+            hold_short_of_goal(&near, goal, std::slice::from_ref(&five), &s),
+            None
+        );
+        // Two robots would wait for each other only if each had further to go than the other.
+        let us_as_neighbour = travelling(9, [0.0, 0.6], goal);
+        let five_pose = [-0.4, 0.0, 0.0];
+        assert_eq!(
+            hold_short_of_goal(&five_pose, [2.0, 0.0], &[us_as_neighbour], &s),
+            None
+        );
     }
 
     /// The scene that traded places for 15 s (tuning seed 1000, 8 robots, one per 0.5 m²): a
@@ -794,6 +958,13 @@ mod tests {
         });
         assert_eq!(sup.steering(Some([1.2, 0.8])), Steering::Roundabout);
         assert_eq!(sup.steering(Some(goal)), Steering::Waypoint);
+        sup.holding_short_for = Some(3);
+        assert_eq!(
+            sup.steering(Some([1.0, 0.7])),
+            Steering::HoldingShort { to: 3 }
+        );
+        assert_eq!(Steering::HoldingShort { to: 3 }.as_str(), "holding_short");
+        sup.holding_short_for = None;
         let p = sup.start_detour([0.5, 0.5], 10, &s, None);
         assert_eq!(sup.steering(Some(p)), Steering::OutOfJam);
         let p = sup.start_detour([0.6, 0.5], 11, &s, Some(7));

@@ -263,6 +263,12 @@ pub struct MpcSettings {
     /// circle it instead of driving into a wedge lock at its centre (see
     /// `agent::planner::round_the_meeting_point`).
     pub roundabout: bool,
+    /// Goal planning that lets the robot with further to go through: a robot whose goal lies on
+    /// the way of a moving robot that has further to go than it, and that passes the goal within
+    /// this many seconds at `v_max`, waits short of its goal, off that way, until it has passed
+    /// (0: never; see `agent::supervisor`, `hold_short_of_goal`). Without it the robot parks on
+    /// the other's way, is pressed, and has to give way and come back (a median 3.5 s).
+    pub hold_short_s: f64,
     /// Where the cycle's plan barely moves (under 10 cm over the horizon), also linearise the QP
     /// about turn-then-drive guesses (towards the target, ±45°, ±90° off it) and send the
     /// certified plan whose exact rollout costs least: about a plan at rest the QP cannot see
@@ -324,6 +330,7 @@ impl Default for MpcSettings {
             yield_angle_deg: 45.0,
             pass_range: 1.6,
             roundabout: true,
+            hold_short_s: 2.0,
             turn_first: true,
             turn_first_backoff: 8,
             stall_window: 30,
@@ -350,7 +357,7 @@ impl MpcSettings {
     /// Long, on purpose: one range check per setting, each with its own message.
     pub fn validate(&self) -> Result<(), SettingsError> {
         let err = |field: &'static str, problem: String| Err(SettingsError { field, problem });
-        let finite: [(&'static str, f64); 25] = [
+        let finite: [(&'static str, f64); 26] = [
             ("v_min", self.v_min),
             ("v_max", self.v_max),
             ("omega_max", self.omega_max),
@@ -374,6 +381,7 @@ impl MpcSettings {
             ("neighbour_radius", self.neighbour_radius),
             ("yield_angle_deg", self.yield_angle_deg),
             ("pass_range", self.pass_range),
+            ("hold_short_s", self.hold_short_s),
             ("stall_progress", self.stall_progress),
             ("detour_offset", self.detour_offset),
         ];
@@ -442,6 +450,12 @@ impl MpcSettings {
         }
         if self.stall_window == 0 {
             return err("stall_window", "must be >= 1".into());
+        }
+        if self.hold_short_s < 0.0 {
+            return err(
+                "hold_short_s",
+                format!("must be >= 0 (0: never), got {}", self.hold_short_s),
+            );
         }
         if self.pass_range < 0.0 {
             return err(

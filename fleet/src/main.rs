@@ -60,7 +60,8 @@ struct ReferenceArgs {
     output: common::config::OutputArgs,
     /// Write what every robot steered for at every tick, and why, as CSV
     /// (`tick,id,steering,giving_way_to,target_x,target_y`; steering: idle, waypoint, around,
-    /// out_of_jam, giving_way): with `--trace`, where the time of a run went.
+    /// roundabout, out_of_jam, giving_way, holding_short; giving_way_to: the robot it makes room
+    /// for, giving way or holding short): with `--trace`, where the time of a run went.
     #[arg(long, value_name = "FILE.csv")]
     steering: Option<PathBuf>,
 }

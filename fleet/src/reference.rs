@@ -171,7 +171,7 @@ impl ReferenceLoop {
         for (tick, row) in self.steering.iter().enumerate() {
             for (id, (steering, target)) in ids.iter().zip(row) {
                 let to = match steering {
-                    Steering::GivingWay { to } => to.to_string(),
+                    Steering::GivingWay { to } | Steering::HoldingShort { to } => to.to_string(),
                     _ => String::new(),
                 };
                 let (x, y) = target.map_or((String::new(), String::new()), |t| {

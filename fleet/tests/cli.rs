@@ -173,11 +173,13 @@ fn reference_writes_what_every_robot_steered_for() {
         "roundabout",
         "out_of_jam",
         "giving_way",
+        "holding_short",
     ];
     for row in &rows {
         assert_eq!(row.len(), 6, "{row:?}");
         assert!(kinds.contains(&row[2]), "{row:?}");
-        assert_eq!(row[3].is_empty(), row[2] != "giving_way", "{row:?}");
+        let makes_room = row[2] == "giving_way" || row[2] == "holding_short";
+        assert_eq!(row[3].is_empty(), !makes_room, "{row:?}");
         assert_eq!(row[4].is_empty(), row[2] == "idle", "{row:?}");
     }
     assert!(rows[..8].iter().all(|r| r[0] == "0" && r[2] != "idle"));
