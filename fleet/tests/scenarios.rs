@@ -203,6 +203,43 @@ fn an_eight_robot_circle_circulates_instead_of_locking() {
     assert!(without > with + 3.0, "without {without} s, with {with} s");
 }
 
+/// Robot 1's goal lies on robot 0's way, and it would get there just as robot 0 passes (robot 0
+/// drives 3 m along the x axis through it; robot 1 comes 1.5 m down the y axis). With
+/// `hold_short_s` it waits short of its goal for robot 0, off its way, and never gives way;
+/// without, it arrives on robot 0's way, is pressed, and has to give way to it.
+#[test]
+fn a_robot_due_on_a_longer_way_waits_short_of_its_goal_instead_of_giving_way() {
+    let s = inline("name='wait2'\nmax_time=60\narena={min=[-2,-1],max=[2,2]}\n[[agents]]\nstart=[-1.5,0,0]\ngoal=[1.5,0]\n[[agents]]\nstart=[0,1.5,-1.5707963]\ngoal=[0,0]\n");
+    let run = |hold_short_s: f64| {
+        let mut s = s.clone();
+        s.controller.hold_short_s = hold_short_s;
+        let mut r = ReferenceLoop::new(&s);
+        let sum = r.run();
+        println!("hold_short_s {hold_short_s}: {}", sum.table());
+        assert!(sum.success, "{}", sum.table());
+        assert!(
+            sum.min_distance >= s.controller.d_min - 1e-3,
+            "{}",
+            sum.table()
+        );
+        let ticks = |what: Steering| r.steering.iter().filter(|t| t[1].0 == what).count();
+        (
+            ticks(Steering::HoldingShort { to: 0 }),
+            ticks(Steering::GivingWay { to: 0 }),
+        )
+    };
+    let (held, gave_way) = run(2.0);
+    assert!(
+        held > 0 && gave_way == 0,
+        "held {held} ticks, gave way {gave_way}"
+    );
+    let (held, gave_way) = run(0.0);
+    assert!(
+        held == 0 && gave_way > 0,
+        "held {held} ticks, gave way {gave_way}"
+    );
+}
+
 /// The reference loop is deterministic: two runs, identical summaries and trajectories (bitwise).
 #[test]
 fn reference_loop_is_deterministic() {
