@@ -91,6 +91,17 @@ fn every_invented_scene_arrives_without_contact() {
     }
 }
 
+/// A 5 × 5 grid 0.4 m apart mirrored left to right, its middle column staying put
+/// (`scenarios/invented-fresh/`): before robots held short of goals on longer ways, every robot
+/// reached its goal once but 9 of 25 had been pushed off and were giving way to each other when
+/// `max_time` (120 s) ran out; now all are home, in about 55 s.
+#[test]
+fn grid_mirror25_arrives() {
+    let s = Scenario::load(&manifest_dir().join("../scenarios/invented-fresh/grid_mirror25.toml"))
+        .unwrap();
+    check(s, CollisionMode::Hyperplane);
+}
+
 fn inline(text: &str) -> Scenario {
     Scenario::parse(text, "inline", "inline").unwrap()
 }
