@@ -150,11 +150,11 @@ impl Supervisor {
             ) => Steering::GivingWay { to },
             (Some(_), _) => Steering::OutOfJam,
             (None, Some(t)) if Some(t) == self.current_goal() => Steering::Waypoint,
-            (None, Some(_)) if self.holding_short_for.is_some() => Steering::HoldingShort {
-                to: self.holding_short_for.unwrap_or_default(),
+            (None, Some(_)) => match (self.holding_short_for, &self.roundabout) {
+                (Some(to), _) => Steering::HoldingShort { to },
+                (None, Some(_)) => Steering::Roundabout,
+                (None, None) => Steering::Around,
             },
-            (None, Some(_)) if self.roundabout.is_some() => Steering::Roundabout,
-            (None, Some(_)) => Steering::Around,
         }
     }
 
@@ -282,14 +282,13 @@ impl Supervisor {
             return self.start_detour(point, tick, s, Some(id));
         }
         let around = self.way_around_standing(pose, goal, obs, arena, radius, s);
-        self.holding_short_for = None;
-        let around = match hold_short_of_goal(pose, goal, obs.neighbours, s) {
-            Some((point, id)) if self.on_final_waypoint() && around == goal => {
-                self.holding_short_for = Some(id);
-                point
-            }
-            _ => around,
-        };
+        // Holding short is for the final goal, on a clear way to it (else the robot steers round
+        // standing robots, and the way it waits on is not its way).
+        let hold = (self.on_final_waypoint() && around == goal)
+            .then(|| hold_short_of_goal(pose, goal, obs.neighbours, s))
+            .flatten();
+        self.holding_short_for = hold.map(|(_, id)| id);
+        let around = hold.map_or(around, |(point, _)| point);
         let steer = if s.roundabout {
             planner::round_the_meeting_point(
                 pose,
@@ -571,9 +570,9 @@ fn off_the_way(
 /// [`GIVE_WAY_CLEARANCE`] of our goal, `n` has further to go than we have, gets there within
 /// `hold_short_s` at `v_max`, and we would be there before it has passed, we steer for the point
 /// of our way to the goal nearest the goal that keeps that room from every such way, and wait
-/// there until the way is clear. Returns that point and the robot we wait for (the nearest to
-/// it). `None`: nobody to wait for, or we already stand within that room of such a way (then the
-/// rows and the jam rules sort it out, as before).
+/// there until the way is clear. Returns that point and the robot we wait for (the one due
+/// soonest). `None`: nobody to wait for, or we already stand within that room of such a way (then
+/// the rows and the jam rules sort it out, as before).
 ///
 /// Why: a robot that reaches its goal first and parks on a longer way is pressed there, gives
 /// way and comes back, a median 3.5 s each time; in a crowd most of the makespan was such trips
