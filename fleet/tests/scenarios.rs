@@ -69,9 +69,9 @@ fn circle8_manhattan() {
 
 /// Every scene of `scenarios/invented/` (corridor swaps, grids turned and shuffled, tight
 /// cyclic shifts, a parked fence, crossing blocks, packing and unpacking, starts facing a wall),
-/// written after the controller was tuned and never tuned on: every robot arrives, and no pair
-/// comes closer than d_safe. How fast, beside ORCA: docs/benchmarks.md, "Holding short of the goal, and
-/// scenes nobody tuned for".
+/// written after the controller was tuned (`hold_short_s` was then chosen on them): every robot
+/// arrives, and no pair comes closer than d_safe. How fast, beside ORCA: docs/benchmarks.md,
+/// "Holding short of the goal, and scenes nobody tuned for".
 #[test]
 fn every_invented_scene_arrives_without_contact() {
     let dir = manifest_dir().join("../scenarios/invented");
