@@ -566,7 +566,8 @@ fn off_the_way(
 }
 
 /// Goal planning that lets the robot with further to go through (setting `hold_short_s`): if the
-/// way of a moving robot `n` (from where it stands to its goal) passes within `d_min` +
+/// way of a moving robot `n` (the straight line from its predicted pose to the waypoint its plan
+/// names) passes within `d_min` +
 /// [`GIVE_WAY_CLEARANCE`] of our goal, `n` has further to go than we have, gets there within
 /// `hold_short_s` at `v_max`, and we would be there before it has passed, we steer for the point
 /// of our way to the goal nearest the goal that keeps that room from every such way, and wait
@@ -578,10 +579,12 @@ fn off_the_way(
 /// way and comes back, a median 3.5 s each time; in a crowd most of the makespan was such trips
 /// (docs/benchmarks.md, "Where the makespan goes in crowded arenas"). Waiting for the robot with
 /// further to go is the priority rule of the linear-safe-corridor planners. It cannot deadlock
-/// two robots on each other: "further to go" is a strict order between them (ties wait for
-/// nobody), so at most one of two waits for the other, and the one waited for must be moving
-/// (a standing robot is waited for by nobody). It moves a target only; safety never depends on
-/// it.
+/// robots on each other: "further to go" is a strict order (ties wait for nobody), so the robot
+/// with the furthest to go waits for nobody, and the one waited for must be moving (a standing
+/// robot is waited for by nobody). As each robot sees it, with predictions trusted to 5 cm, two
+/// robots within that of each other can both wait, until one stands at its hold point, which
+/// releases the other. No bound on how long a wait lasts (docs/design.md, "Goal planning"). It
+/// moves a target only; safety never depends on it.
 fn hold_short_of_goal(
     pose: &Pose,
     goal: [f64; 2],
