@@ -227,6 +227,7 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
         "roundabout",
         "out_of_jam",
         "giving_way",
+        "holding_short",
         "idle",
         "after_home_giving_way",
         "after_home_returning",
