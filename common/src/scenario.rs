@@ -216,7 +216,14 @@ impl Scenario {
         }) {
             return Err(e.at(place, "coordinates must be finite"));
         }
-        check_placement(&placed, &arena, d_safe, self.controller.d_min, &e)
+        check_placement(
+            &placed,
+            &arena,
+            d_safe,
+            self.controller.d_min,
+            self.robot_radius,
+            &e,
+        )
     }
 
     pub fn agent(&self, id: u32) -> Option<&AgentSpec> {
@@ -250,7 +257,7 @@ impl ScenarioFile {
             let random = random_agents(r, &arena, &agents, &mut next_id, &e)?;
             agents.extend(random);
         }
-        check_placement(&agents, &arena, d_safe, controller.d_min, &e)?;
+        check_placement(&agents, &arena, d_safe, controller.d_min, ROBOT_RADIUS, &e)?;
         let mut agents: Vec<AgentSpec> = agents.into_iter().map(|(_, a)| a).collect();
         agents.sort_by_key(|a| a.id);
         Ok(Scenario {
@@ -503,12 +510,15 @@ fn random_agents(
 }
 
 /// Robots at all, unique ids, starts and waypoints inside the arena, starts at least `d_safe`
-/// apart, final goals at least `d_min` apart (else both robots can never be at their goals).
+/// apart, final goals at least `d_min` apart (else both robots can never be at their goals), and
+/// no swap in an arena too narrow to pass ([`check_single_file`], with footprints of
+/// `robot_radius`).
 fn check_placement(
     agents: &[(String, AgentSpec)],
     arena: &Arena,
     d_safe: f64,
     d_min: f64,
+    robot_radius: f64,
     e: &Errors,
 ) -> Result<(), ScenarioError> {
     if agents.is_empty() {
@@ -562,7 +572,7 @@ fn check_placement(
             }
         }
     }
-    check_single_file(agents, arena, d_min, e)
+    check_single_file(agents, arena, d_min, robot_radius, e)
 }
 
 /// In an arena too narrow for two robots side by side (less than `d_min` between their centres
@@ -576,12 +586,13 @@ fn check_single_file(
     agents: &[(String, AgentSpec)],
     arena: &Arena,
     d_min: f64,
+    robot_radius: f64,
     e: &Errors,
 ) -> Result<(), ScenarioError> {
     for axis in 0..2 {
         let across = 1 - axis;
         let width = arena.max[across] - arena.min[across];
-        let room = width - 2.0 * ROBOT_RADIUS;
+        let room = width - 2.0 * robot_radius;
         if room >= d_min {
             continue;
         }
@@ -596,7 +607,7 @@ fn check_single_file(
                     return Err(e.at(
                         &format!("{pb}.goal"),
                         format!(
-                            "{pb} and {pa} would have to pass each other, and the arena is {width:.3} m across: {room:.3} m between two robots' centres side by side (footprint radius {ROBOT_RADIUS} m), less than d_min ({d_min}), so no robot can pass another and their order along the arena cannot change"
+                            "{pb} and {pa} would have to pass each other, and the arena is {width:.3} m across: {room:.3} m between two robots' centres side by side (footprint radius {robot_radius} m), less than d_min ({d_min}), so no robot can pass another and their order along the arena cannot change"
                         ),
                     ));
                 }
@@ -710,6 +721,15 @@ waypoints = [[0, 1], [-1, 0]]
         assert!(e.problem.contains("0.240 m between"), "{e}");
         Scenario::parse(&corridor(0.5, [1.5, -1.5]), "t", "t").unwrap();
         Scenario::parse(&corridor(0.45, [1.0, 1.5]), "t", "t").unwrap();
+        // A scenario from a peer is checked with its own footprint: 0.45 m across leaves
+        // 0.29 m between centres for robots of radius 0.08 m, room to pass.
+        let mut peer = Scenario::parse(&corridor(0.45, [1.0, 1.5]), "t", "t").unwrap();
+        peer.agents[0].route = vec![[1.5, 0.0]];
+        peer.agents[1].route = vec![[-1.5, 0.0]];
+        let e = peer.check("sim/scenario").unwrap_err();
+        assert!(e.problem.contains("pass each other"), "{e}");
+        peer.robot_radius = 0.08;
+        assert_eq!(peer.check("sim/scenario"), Ok(()));
         // Along y: the same corridor turned a quarter.
         let turned = "arena = { min = [-0.2, -2], max = [0.2, 2] }\n[[agents]]\nstart = [0, -1.5, 0]\ngoal = [0, 1.5]\n[[agents]]\nstart = [0, 0, 0]\n";
         assert!(bad(turned).problem.contains("pass each other"));
