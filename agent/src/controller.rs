@@ -499,7 +499,11 @@ impl Controller {
     }
 
     /// A neighbour that stands still (its prediction moves less than 1 cm over the horizon) within
-    /// `d_min` of the final goal while this robot is not there.
+    /// `d_min` of the final goal while this robot is not there; or, in an arena too narrow to pass
+    /// another robot (`common::scenario::single_file_axes`), a neighbour with nowhere to go (idle
+    /// or arrived) that stands between this robot and its final goal along the arena: no plan
+    /// can take it past. (A neighbour on its way is left out: its message names its current
+    /// waypoint, not where it will end, so passing it may not be needed.)
     fn goal_blocked_by(&self, obs: &Observation, goal: [f64; 2]) -> Option<u32> {
         let s = &self.settings;
         if !self.supervisor.on_final_waypoint()
@@ -507,15 +511,27 @@ impl Controller {
         {
             return None;
         }
-        obs.neighbours
-            .iter()
-            .filter(|n| crate::safety::usable(n, s.horizon))
-            .find(|n| {
-                let (first, last) = (&n.poses[0], &n.poses[s.horizon]);
-                common::model::dist(first, last) < 0.01
-                    && common::model::dist(first, &goal) < s.d_min
+        let usable = || {
+            obs.neighbours
+                .iter()
+                .filter(|n| crate::safety::usable(n, s.horizon))
+        };
+        let on_goal = usable().find(|n| {
+            let (first, last) = (&n.poses[0], &n.poses[s.horizon]);
+            common::model::dist(first, last) < 0.01 && common::model::dist(first, &goal) < s.d_min
+        });
+        let here = [obs.pose[0], obs.pose[1]];
+        let axes = common::scenario::single_file_axes(&self.arena, self.robot_radius, s.d_min);
+        let in_the_way = || {
+            usable().find(|n| {
+                let at = [n.poses[0][0], n.poses[0][1]];
+                !n.en_route()
+                    && axes
+                        .iter()
+                        .any(|&axis| common::scenario::must_pass(axis, (here, goal), (at, at)))
             })
-            .map(|n| n.id)
+        };
+        on_goal.or_else(in_the_way).map(|n| n.id)
     }
 
     /// The QP this controller would solve for `obs` right now (no state change).

@@ -138,7 +138,8 @@ pub enum EventKind {
     Cancelled,
     /// A cycle ended without a solved plan (detail: the `ControlStatus`).
     Fallback,
-    /// The final goal is occupied by a standing robot (detail: `{by}`).
+    /// The final goal is occupied by a standing robot, or lies beyond a robot with nowhere to go
+    /// in an arena too narrow to pass it (detail: `{by}`).
     GoalBlocked,
     /// It no longer is (detail: `{by}`, who was in the way).
     GoalUnblocked,
@@ -243,8 +244,9 @@ pub struct AgentSummary {
     /// route it finished.
     #[serde(default)]
     pub goals_reached: u32,
-    /// Not arrived, and its goal is within `d_min` of a robot standing still: it cannot get there
-    /// while that robot stays (reported, never a silent wait).
+    /// Not arrived, and its goal is within `d_min` of a robot standing still, or, in an arena too
+    /// narrow to pass another robot, beyond a robot with nowhere to go: it cannot get there while
+    /// that robot stays (reported, never a silent wait).
     #[serde(default)]
     pub blocked: bool,
 }
@@ -410,7 +412,7 @@ impl Summary {
                 a.min_distance,
                 a.goals_reached,
                 if a.blocked {
-                    "  blocked: its goal is occupied"
+                    "  blocked: its goal is occupied, or beyond a robot it cannot pass"
                 } else {
                     ""
                 }

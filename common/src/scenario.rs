@@ -575,6 +575,22 @@ fn check_placement(
     check_single_file(agents, arena, d_min, robot_radius, e)
 }
 
+/// The axes (0: x, 1: y) along which `arena` is single file: too narrow across for two robots of
+/// `robot_radius` side by side with `d_min` between their centres, so that no robot can pass
+/// another along it.
+pub fn single_file_axes(arena: &Arena, robot_radius: f64, d_min: f64) -> Vec<usize> {
+    (0..2)
+        .filter(|&axis| arena.max[1 - axis] - arena.min[1 - axis] - 2.0 * robot_radius < d_min)
+        .collect()
+}
+
+/// Whether a robot going from `a.0` to `a.1` and one going from `b.0` to `b.1` end in the other
+/// order along `axis` than they start: in a single-file arena ([`single_file_axes`]) one would
+/// have to pass the other.
+pub fn must_pass(axis: usize, a: ([f64; 2], [f64; 2]), b: ([f64; 2], [f64; 2])) -> bool {
+    (a.0[axis] - b.0[axis]) * (a.1[axis] - b.1[axis]) < 0.0
+}
+
 /// In an arena too narrow for two robots side by side (less than `d_min` between their centres
 /// across it, with the footprint kept inside), no robot can pass another: their order along it is
 /// fixed. Robots whose goals (a robot without a route stays where it starts) are in the other
@@ -589,21 +605,16 @@ fn check_single_file(
     robot_radius: f64,
     e: &Errors,
 ) -> Result<(), ScenarioError> {
-    for axis in 0..2 {
-        let across = 1 - axis;
-        let width = arena.max[across] - arena.min[across];
+    for axis in single_file_axes(arena, robot_radius, d_min) {
+        let width = arena.max[1 - axis] - arena.min[1 - axis];
         let room = width - 2.0 * robot_radius;
-        if room >= d_min {
-            continue;
-        }
         let end = |a: &AgentSpec| a.route.last().copied().unwrap_or([a.start[0], a.start[1]]);
+        let start = |a: &AgentSpec| [a.start[0], a.start[1]];
         for (i, (pa, a)) in agents.iter().enumerate() {
             let pa = pa.trim_end_matches('.');
             for (pb, b) in agents.iter().skip(i + 1) {
                 let pb = pb.trim_end_matches('.');
-                let before = a.start[axis] - b.start[axis];
-                let after = end(a)[axis] - end(b)[axis];
-                if before * after < 0.0 {
+                if must_pass(axis, (start(a), end(a)), (start(b), end(b))) {
                     return Err(e.at(
                         &format!("{pb}.goal"),
                         format!(

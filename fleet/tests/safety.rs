@@ -251,6 +251,44 @@ fn a_robot_behind_a_held_neighbour_does_not_drive_into_it() {
     assert!(closest >= 0.2, "closest {closest:.4} m");
 }
 
+/// In a corridor 0.45 m across no robot can pass another (0.24 m between two centres side by
+/// side, under d_min). A goal sent at run time beyond a robot parked on its goal (which a
+/// scenario file could not ask for: it is refused when loaded) is reported, not waited for in
+/// silence: the controller names the robot in the way, the summary marks it `blocked`, and the
+/// robots keep d_min. A goal short of that robot, sent next, is reached.
+#[test]
+fn a_goal_beyond_a_robot_that_cannot_be_passed_is_reported_blocked() {
+    let s = Scenario::parse("name='corridor'\nmax_time=12\narena={min=[-2,-0.225],max=[2,0.225]}\n[[agents]]\nstart=[-1.5,0,0]\ngoal=[-1.2,0]\n[[agents]]\nstart=[0,0,0]\ngoal=[0,0]\n", "x", "x").unwrap();
+    let mut r = ReferenceLoop::new(&s);
+    for _ in 0..20 {
+        r.step();
+    }
+    assert_eq!(r.controllers[0].blocked_by(), None);
+    // What an agent does with an operator's goal: its controller and the world take the route.
+    r.controllers[0].set_route(vec![[1.5, 0.0]], None);
+    r.world.set_route(0, &[[1.5, 0.0]]);
+    for _ in 0..40 {
+        r.step();
+    }
+    assert_eq!(r.controllers[0].blocked_by(), Some(1));
+    let sum = r.summary();
+    assert!(
+        sum.per_agent[0].blocked && !sum.per_agent[1].blocked,
+        "{}",
+        sum.table()
+    );
+    r.controllers[0].set_route(vec![[-0.5, 0.0]], None);
+    r.world.set_route(0, &[[-0.5, 0.0]]);
+    let sum = r.run();
+    assert!(sum.success, "{}", sum.table());
+    assert_eq!(r.controllers[0].blocked_by(), None);
+    assert!(
+        sum.min_distance >= s.controller.d_min - 1e-3,
+        "{}",
+        sum.table()
+    );
+}
+
 /// A goal another robot occupies cannot be reached: the run says so (`blocked`), for that robot
 /// only, and the controller names the robot in the way.
 #[test]

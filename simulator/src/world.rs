@@ -3,7 +3,7 @@
 use common::messages::{AgentSummary, Ended, SolveStats, StateMsg, Summary};
 use common::metrics::LogHistogram;
 use common::model::{dist, step_exact, wrap_angle};
-use common::scenario::Scenario;
+use common::scenario::{must_pass, single_file_axes, Scenario};
 use std::collections::BTreeSet;
 
 /// Per-robot bookkeeping.
@@ -229,16 +229,26 @@ impl World {
     }
 
     /// Whether `r` has a goal it has not reached that another robot, standing still, occupies
-    /// (within `d_min`): no plan can take it there while that robot stays.
+    /// (within `d_min`), or, in an arena too narrow to pass another robot
+    /// (`common::scenario::single_file_axes`), that lies beyond a robot with nowhere to go (idle
+    /// or arrived) along the arena: no plan can take it there while that robot stays. The same
+    /// rule as the agent's `goal_blocked` event.
     fn blocked(&self, r: &Robot) -> bool {
         let Some(goal) = r.final_goal else {
             return false;
         };
+        let d_min = self.scenario.controller.d_min;
+        let axes = single_file_axes(&self.scenario.arena, self.scenario.robot_radius, d_min);
+        let here = [r.pose[0], r.pose[1]];
         r.arrived_at.is_none()
-            && self.robots.iter().any(|o| {
-                o.id != r.id
-                    && o.vel == [0.0, 0.0]
-                    && dist(&o.pose, &goal) < self.scenario.controller.d_min
+            && self.robots.iter().filter(|o| o.id != r.id).any(|o| {
+                let at = [o.pose[0], o.pose[1]];
+                let done = o.final_goal.is_none() || o.arrived_at.is_some();
+                (o.vel == [0.0, 0.0] && dist(&o.pose, &goal) < d_min)
+                    || (done
+                        && axes
+                            .iter()
+                            .any(|&axis| must_pass(axis, (here, goal), (at, at))))
             })
     }
 
@@ -342,6 +352,30 @@ mod tests {
         assert!((p[0] - 0.022).abs() < 1e-12, "{p:?}");
         assert_eq!(w.pose(1).unwrap(), [0.0, 0.5, 0.0]);
         assert_eq!(w.rejected_commands(), 1);
+    }
+
+    /// In a corridor 0.45 m across (0.24 m between two centres side by side, under d_min) a goal
+    /// sent at run time beyond a robot parked on its own goal is reported blocked; one short of
+    /// it is not, nor the same goal in a corridor wide enough to pass.
+    #[test]
+    fn a_goal_beyond_a_robot_that_cannot_be_passed_is_blocked() {
+        let corridor = |half: f64| {
+            let text = format!("arena = {{ min = [-2, {}], max = [2, {half}] }}\nmax_time = 1.0\n[[agents]]\nstart = [-1.5, 0, 0]\ngoal = [-1.2, 0]\n[[agents]]\nstart = [0, 0, 0]\ngoal = [0, 0]\n", -half);
+            World::new(&Scenario::parse(&text, "w", "w").unwrap())
+        };
+        let blocked =
+            |w: &World| w.summary(0.0, &LogHistogram::default(), 0, 0, 0).per_agent[0].blocked;
+        let mut w = corridor(0.225);
+        w.step(&[]);
+        assert!(!blocked(&w));
+        w.set_route(0, &[[1.5, 0.0]]);
+        assert!(blocked(&w));
+        w.set_route(0, &[[-0.5, 0.0]]);
+        assert!(!blocked(&w));
+        let mut wide = corridor(0.3);
+        wide.step(&[]);
+        wide.set_route(0, &[[1.5, 0.0]]);
+        assert!(!blocked(&wide));
     }
 
     #[test]
