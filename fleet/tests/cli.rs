@@ -140,6 +140,19 @@ fn crowded_scene(name: &str) -> PathBuf {
     scene
 }
 
+/// Every label `fleet reference --steering` writes (`agent::Steering::as_str`), one list for the
+/// tests of the file and of `scripts/where_time_goes.py` (two lists drifted once: a new label
+/// was missing from one).
+const STEERING_LABELS: [&str; 7] = [
+    "idle",
+    "waypoint",
+    "around",
+    "roundabout",
+    "out_of_jam",
+    "giving_way",
+    "holding_short",
+];
+
 /// `fleet reference --steering` says, per robot and tick, what the robot steered for and why;
 /// in this crowded scene (8 robots in 2 × 2 m, a tuning seed) a parked robot gives way.
 #[test]
@@ -166,18 +179,9 @@ fn reference_writes_what_every_robot_steered_for() {
     // One line per robot per planned tick; the trace has one pose more per robot (the last).
     let poses = std::fs::read_to_string(&trace).unwrap().lines().count() - 1;
     assert_eq!(rows.len(), poses - 8);
-    let kinds = [
-        "idle",
-        "waypoint",
-        "around",
-        "roundabout",
-        "out_of_jam",
-        "giving_way",
-        "holding_short",
-    ];
     for row in &rows {
         assert_eq!(row.len(), 6, "{row:?}");
-        assert!(kinds.contains(&row[2]), "{row:?}");
+        assert!(STEERING_LABELS.contains(&row[2]), "{row:?}");
         let makes_room = row[2] == "giving_way" || row[2] == "holding_short";
         assert_eq!(row[3].is_empty(), !makes_room, "{row:?}");
         assert_eq!(row[4].is_empty(), row[2] == "idle", "{row:?}");
@@ -221,21 +225,15 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
             .and_then(|l| l.split_whitespace().nth(1))
             .map_or(0.0, |v| v.parse().unwrap())
     };
-    let parts: f64 = [
-        "waypoint",
-        "around",
-        "roundabout",
-        "out_of_jam",
-        "giving_way",
-        "holding_short",
-        "idle",
-        "after_home_giving_way",
-        "after_home_returning",
-        "after_home_nudged",
-    ]
-    .iter()
-    .map(|k| seconds(k))
-    .sum();
+    let parts: f64 = STEERING_LABELS
+        .iter()
+        .chain(&[
+            "after_home_giving_way",
+            "after_home_returning",
+            "after_home_nudged",
+        ])
+        .map(|k| seconds(k))
+        .sum();
     assert!(
         (parts - s.makespan_s).abs() < 0.05,
         "{parts} vs {}: {out}",
