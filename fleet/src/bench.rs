@@ -5,13 +5,16 @@
 //! Suites: `paper` (the paper's two cases, shipped in `scenarios/`), `circles` (antipodal swaps,
 //! 0.55 m between neighbours on the circle, at least 1.2 m radius), `random` (starts and goals
 //! drawn ≥ 0.5 m apart, at about one robot per 0.8 m² and per 0.5 m², `seeds` seeds per size),
-//! `dir` (every `*.toml` of a directory).
+//! `formations` (formation changes of robots standing close together, `seeds` seeds per kind and
+//! size: a grid shuffled, a ring shifted, a line reversed; [`formation_file`]), `dir` (every
+//! `*.toml` of a directory).
 
 use crate::orca::{self, OrcaRun};
 use crate::reference::ReferenceLoop;
 use common::model::dist;
 use common::scenario::AgentSpec;
 use common::{CollisionMode, Scenario};
+use rand::{Rng, SeedableRng};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -131,6 +134,137 @@ pub fn random_file(n: usize, area_per_robot: f64, seed: u64) -> String {
     )
 }
 
+/// The formation changes of the `formations` suite, with the robot counts drawn for each.
+pub const FORMATIONS: [(&str, &[usize]); 3] = [
+    ("grid", &[9, 16, 25]),
+    ("ring", &[4, 6, 8]),
+    ("line", &[4, 6, 8]),
+];
+
+/// A formation change of `n` robots standing close together, drawn from `seed` (the same file
+/// for the same arguments):
+/// * `grid`: a square grid 0.32–0.5 m apart, every robot to a cell drawn at random (a random
+///   permutation: its cycles are what the robots have to untangle), headings at random;
+/// * `ring`: a ring with 0.3–0.45 m between neighbours, every robot to the start 1 to `n / 2`
+///   places on (a cyclic shift; the tightest rings cannot turn as a whole without bulging);
+/// * `line`: a line 0.3–0.45 m apart at a random angle, goals in the reverse order 0.5–1.5 m
+///   further along it (everyone passes everyone).
+///
+/// The arena is the box round starts and goals, 0.8 m wider on every side. These are the kinds
+/// of scene in `scenarios/invented*` where the controller was furthest from ORCA; drawn, they
+/// can be tuned on some seeds and reported on others, like the random scenes.
+pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String> {
+    let k = FORMATIONS
+        .iter()
+        .position(|(name, _)| *name == kind)
+        .ok_or_else(|| anyhow::anyhow!("unknown formation {kind:?} (grid, ring, line)"))?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        seed.wrapping_mul(1_000_003)
+            .wrapping_add(100 * k as u64 + n as u64),
+    );
+    let tau = std::f64::consts::TAU;
+    let (starts, goals): (Vec<[f64; 3]>, Vec<[f64; 2]>) = match kind {
+        "grid" => {
+            let side = (n as f64).sqrt().round() as usize;
+            anyhow::ensure!(
+                side * side == n,
+                "a grid needs a square robot count, not {n}"
+            );
+            let gap = rng.gen_range(0.32..0.5);
+            let half = 0.5 * gap * (side - 1) as f64;
+            let cells: Vec<[f64; 2]> = (0..n)
+                .map(|c| {
+                    [
+                        (c % side) as f64 * gap - half,
+                        (c / side) as f64 * gap - half,
+                    ]
+                })
+                .collect();
+            let mut to: Vec<usize> = (0..n).collect();
+            for i in (1..n).rev() {
+                to.swap(i, rng.gen_range(0..=i));
+            }
+            let starts = cells
+                .iter()
+                .map(|c| [c[0], c[1], rng.gen_range(-0.5 * tau..0.5 * tau)])
+                .collect();
+            (starts, to.iter().map(|&j| cells[j]).collect())
+        }
+        "ring" => {
+            anyhow::ensure!(n >= 3, "a ring needs at least 3 robots, not {n}");
+            let gap = rng.gen_range(0.3..0.45);
+            let radius = gap / (2.0 * (std::f64::consts::PI / n as f64).sin());
+            let shift = rng.gen_range(1..=n / 2);
+            let phase = rng.gen_range(0.0..tau);
+            let at = |i: usize| {
+                let a = phase + tau * i as f64 / n as f64;
+                [radius * a.cos(), radius * a.sin()]
+            };
+            let starts = (0..n)
+                .map(|i| {
+                    let p = at(i);
+                    [p[0], p[1], rng.gen_range(-0.5 * tau..0.5 * tau)]
+                })
+                .collect();
+            (starts, (0..n).map(|i| at((i + shift) % n)).collect())
+        }
+        _ => {
+            anyhow::ensure!(n >= 2, "a line needs at least 2 robots, not {n}");
+            let gap = rng.gen_range(0.3..0.45);
+            let beyond = rng.gen_range(0.5..1.5);
+            let angle = rng.gen_range(0.0..tau);
+            let e = [angle.cos(), angle.sin()];
+            let along = |x: f64| [x * e[0], x * e[1]];
+            let starts = (0..n)
+                .map(|i| {
+                    let p = along(i as f64 * gap);
+                    [p[0], p[1], angle]
+                })
+                .collect();
+            let goals = (0..n)
+                .map(|i| along(beyond + (n - 1 - i) as f64 * gap + (n - 1) as f64 * gap))
+                .collect();
+            (starts, goals)
+        }
+    };
+    let points = || {
+        starts
+            .iter()
+            .map(|s| [s[0], s[1]])
+            .chain(goals.iter().copied())
+    };
+    let lo = points().fold([f64::INFINITY; 2], |m, p| [m[0].min(p[0]), m[1].min(p[1])]);
+    let hi = points().fold([f64::NEG_INFINITY; 2], |m, p| {
+        [m[0].max(p[0]), m[1].max(p[1])]
+    });
+    let bound = starts
+        .iter()
+        .zip(&goals)
+        .map(|(s, g)| dist(s, g))
+        .fold(0.0, f64::max)
+        / 0.22;
+    let mut file = format!(
+        "name = \"{}\"\nmax_time = {:.1}\narena = {{ min = [{:.3}, {:.3}], max = [{:.3}, {:.3}] }}\n",
+        formation_name(kind, n, seed),
+        60.0 + 4.0 * bound,
+        lo[0] - 0.8,
+        lo[1] - 0.8,
+        hi[0] + 0.8,
+        hi[1] + 0.8,
+    );
+    for (id, (s, g)) in starts.iter().zip(&goals).enumerate() {
+        file += &format!(
+            "\n[[agents]]\nid = {id}\nstart = [{:.4}, {:.4}, {:.4}]\ngoal = [{:.4}, {:.4}]\n",
+            s[0], s[1], s[2], g[0], g[1]
+        );
+    }
+    Ok(file)
+}
+
+fn formation_name(kind: &str, n: usize, seed: u64) -> String {
+    format!("{kind}{n}-s{seed}")
+}
+
 /// The scenes of `spec`, in a fixed order.
 pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
     let mut out = Vec::new();
@@ -175,6 +309,17 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                     }
                 }
             }
+            "formations" => {
+                for (kind, sizes) in FORMATIONS {
+                    for &n in sizes {
+                        for seed in spec.seed_base..spec.seed_base + spec.seeds {
+                            let source = formation_file(kind, n, seed)?;
+                            let scenario = parse(&source, &formation_name(kind, n, seed));
+                            push(&format!("formation-{kind}"), scenario, source)?;
+                        }
+                    }
+                }
+            }
             "dir" => {
                 let dir = spec
                     .dir
@@ -197,7 +342,9 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                     }
                 }
             }
-            other => anyhow::bail!("unknown suite {other:?} (paper, circles, random, dir)"),
+            other => {
+                anyhow::bail!("unknown suite {other:?} (paper, circles, random, formations, dir)")
+            }
         }
     }
     Ok(out)
@@ -487,7 +634,9 @@ fn row(suite: &str, agents: usize, controller: &'static str, runs: &[Outcome]) -
 pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
     let mut keys: Vec<(String, usize)> = Vec::new();
     for r in results {
-        let sized = r.suite.starts_with("random") || r.suite == "circles";
+        let sized = r.suite.starts_with("random")
+            || r.suite.starts_with("formation")
+            || r.suite == "circles";
         let key = (r.suite.clone(), if sized { r.agents } else { 0 });
         if !keys.contains(&key) {
             keys.push(key);
@@ -646,6 +795,37 @@ mod tests {
             }),
             alone: None,
         }
+    }
+
+    /// Every formation is a valid scenario, the same for the same seed and another for another
+    /// seed, and a change of formation: the goals are the start positions (grid and ring) or as
+    /// many points in a line, never all where the robots stand.
+    #[test]
+    fn formations_are_valid_seeded_changes_of_formation() {
+        for (kind, sizes) in FORMATIONS {
+            for &n in sizes {
+                let text = formation_file(kind, n, 7).unwrap();
+                assert_eq!(text, formation_file(kind, n, 7).unwrap());
+                assert_ne!(text, formation_file(kind, n, 8).unwrap(), "{kind}{n}");
+                let s = parse(&text, kind);
+                assert_eq!(s.agents.len(), n);
+                let starts: Vec<[f64; 2]> =
+                    s.agents.iter().map(|a| [a.start[0], a.start[1]]).collect();
+                let goals: Vec<[f64; 2]> = s.agents.iter().map(|a| a.route[0]).collect();
+                let at_a_start = |g: &[f64; 2]| starts.iter().any(|p| dist(p, g) < 1e-3);
+                match kind {
+                    "line" => assert!(goals.iter().all(|g| !at_a_start(g))),
+                    _ => assert!(goals.iter().all(at_a_start), "{kind}{n}: {goals:?}"),
+                }
+                assert!(
+                    starts.iter().zip(&goals).any(|(p, g)| dist(p, g) > 0.1),
+                    "{kind}{n} moves nobody"
+                );
+                assert!(straight_line_bound(&s) > 0.0);
+            }
+        }
+        assert!(formation_file("star", 4, 1).is_err());
+        assert!(formation_file("grid", 10, 1).is_err());
     }
 
     #[test]

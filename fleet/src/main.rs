@@ -103,7 +103,7 @@ struct RunArgs {
 
 #[derive(clap::Args)]
 struct BenchArgs {
-    /// Suites to run, comma-separated: paper, circles, random, dir.
+    /// Suites to run, comma-separated: paper, circles, random, formations, dir.
     #[arg(long, value_delimiter = ',', default_value = "paper,circles,random")]
     suite: Vec<String>,
     /// Robot counts of the random suites.
@@ -112,7 +112,7 @@ struct BenchArgs {
     /// Robot counts of the circle suite.
     #[arg(long, value_delimiter = ',', default_value = "4,8,16,32,64")]
     circles: Vec<usize>,
-    /// Seeds per (density, size) of the random suites.
+    /// Seeds per (density, size) of the random suites, and per (kind, size) of the formations.
     #[arg(long, default_value_t = 20)]
     seeds: u64,
     /// First seed (seeds are seed-base .. seed-base + seeds): tune on some, report on others.
