@@ -92,6 +92,20 @@ fn every_invented_scene_arrives_without_contact() {
     }
 }
 
+/// A drawn formation change of each kind, at its smallest and largest size, on a tuning seed of
+/// the `formations` suite (`fleet::bench::formation_file`): every robot arrives, and no pair
+/// comes closer than d_safe. The suite's figures on fresh seeds: README, "Formation changes".
+#[test]
+fn a_drawn_formation_change_of_each_kind_arrives_without_contact() {
+    for (kind, sizes) in fleet::bench::FORMATIONS {
+        for n in [sizes[0], sizes[sizes.len() - 1]] {
+            let text = fleet::bench::formation_file(kind, n, 1000).unwrap();
+            let s = Scenario::parse(&text, kind, kind).unwrap();
+            check(s, CollisionMode::Hyperplane);
+        }
+    }
+}
+
 /// A 5 × 5 grid 0.4 m apart mirrored left to right, its middle column staying put
 /// (`scenarios/invented-fresh/`): before robots held short of goals on longer ways, every robot
 /// reached its goal once but 9 of 25 had been pushed off and were giving way to each other when
