@@ -180,6 +180,8 @@ pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String>
                     ]
                 })
                 .collect();
+            // Fisher–Yates by hand rather than `SliceRandom::shuffle` (which draws u32 indices):
+            // the scenes the README and docs/benchmarks.md report were drawn with this one.
             let mut to: Vec<usize> = (0..n).collect();
             for i in (1..n).rev() {
                 to.swap(i, rng.gen_range(0..=i));
