@@ -139,6 +139,22 @@ pub struct OutputArgs {
     pub trace: Option<std::path::PathBuf>,
 }
 
+/// Creates the directories of the files a command will write, before it runs. In a fresh clone
+/// `out/` does not exist yet, and `fleet bench --csv out/bench.csv` used to fail after minutes of
+/// scenes, at its last step, with the CSV lost (only the printed table kept).
+pub fn prepare_outputs<'a>(
+    paths: impl IntoIterator<Item = Option<&'a std::path::Path>>,
+) -> anyhow::Result<()> {
+    for path in paths.into_iter().flatten() {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| {
+                anyhow::anyhow!("creating {} for {}: {e}", dir.display(), path.display())
+            })?;
+        }
+    }
+    Ok(())
+}
+
 /// The clock flags shared by `fleet run` and `simulator`.
 #[cfg(feature = "net")]
 #[derive(Debug, Clone, Default, clap::Args)]

@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use common::config::prepare_outputs;
 use common::{CollisionMode, NeighbourMode, Scenario};
 use fleet::reference::ReferenceLoop;
 use std::path::PathBuf;
@@ -239,6 +240,11 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
 /// `fleet reference`: the sequential loop, no network.
 fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
     let s = load(&args.scenario)?;
+    prepare_outputs([
+        args.output.summary.as_deref(),
+        args.output.trace.as_deref(),
+        args.steering.as_deref(),
+    ])?;
     let mut reference = ReferenceLoop::new(&s);
     let result = reference.run();
     print!("{}", result.table());
@@ -257,6 +263,12 @@ fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
 /// `fleet run`: the whole system on Zenoh, embedded or as child processes.
 fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
     let s = load(&args.scenario)?;
+    prepare_outputs([
+        args.output.summary.as_deref(),
+        args.output.trace.as_deref(),
+        args.plot.as_deref(),
+        args.record.as_deref(),
+    ])?;
     let overridden = args.scenario.collision.is_some()
         || args.scenario.neighbours.is_some()
         || !args.scenario.set.is_empty();
@@ -324,6 +336,7 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
         overrides: args.set,
     };
     let scenes = fleet::bench::scenes(&spec).map_err(|e| BadInput(format!("{e:#}")))?;
+    prepare_outputs([args.csv.as_deref(), args.png.as_deref()])?;
     if let Some(dir) = &args.write_scenes {
         fleet::bench::write_scenes(dir, &scenes, &spec)
             .with_context(|| format!("writing scenes to {}", dir.display()))?;
@@ -355,6 +368,7 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
 fn qp_export(args: QpExportArgs) -> anyhow::Result<bool> {
     let (agent, cycle) = (args.agent, args.cycle);
     let s = load(&args.scenario)?;
+    prepare_outputs([Some(args.out.as_path())])?;
     let index = s.agents.iter().position(|a| a.id == agent).ok_or_else(|| {
         BadInput(format!(
             "--agent {agent}: no such agent in {} (ids {:?})",

@@ -45,6 +45,40 @@ fn reference_writes_summary_and_exits_zero() {
     assert!(s.success && s.agents == 2 && s.collisions == 0);
 }
 
+/// Output files may name directories that do not exist yet (`out/` in a fresh clone): they are
+/// made before the run, so that a run is not lost at its last step.
+#[test]
+fn outputs_into_directories_that_do_not_exist_yet_are_written() {
+    let dir = tmp("not-yet").join(format!("{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (summary, csv) = (dir.join("a/s.json"), dir.join("b/c/bench.csv"));
+    let r = fleet()
+        .arg("reference")
+        .arg(scenario("crossing2.toml"))
+        .arg("--summary")
+        .arg(&summary)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    assert!(summary.is_file());
+    let r = fleet()
+        .args([
+            "bench",
+            "--suite",
+            "formations",
+            "--seeds",
+            "1",
+            "--no-orca",
+        ])
+        .arg("--csv")
+        .arg(&csv)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 1 + 9, "{text}");
+}
+
 /// A bench scene written with `--write-scenes` runs alone, with the bench's `--set`, to the same
 /// outcome as in the bench.
 #[test]

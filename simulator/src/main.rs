@@ -60,6 +60,13 @@ async fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if let Err(e) = common::config::prepare_outputs([
+        args.output.summary.as_deref(),
+        args.output.trace.as_deref(),
+    ]) {
+        eprintln!("simulator: {e:#}");
+        return ExitCode::from(2);
+    }
     let mut opts = simulator::node::SimOptions::new(&args.fleet);
     opts.realtime = args.clock.realtime;
     opts.until = args.clock.until();
