@@ -35,6 +35,10 @@ async fn main() -> ExitCode {
         eprintln!("viewer: give --save FILE.rrd and/or --rerun [URL]");
         return ExitCode::from(2);
     }
+    if let Err(e) = common::config::prepare_outputs([args.save.as_deref()]) {
+        eprintln!("viewer: {e:#}");
+        return ExitCode::from(2);
+    }
     let opts = viewer::ViewerOptions {
         fleet: args.fleet.clone(),
         save: args.save.clone(),
