@@ -139,6 +139,14 @@ pub struct OutputArgs {
     pub trace: Option<std::path::PathBuf>,
 }
 
+#[cfg(feature = "net")]
+impl OutputArgs {
+    /// The files these flags name, for [`prepare_outputs`].
+    pub fn files(&self) -> [Option<&std::path::Path>; 2] {
+        [self.summary.as_deref(), self.trace.as_deref()]
+    }
+}
+
 /// Creates the directories of the files a command will write, before it runs. In a fresh clone
 /// `out/` does not exist yet, and `fleet bench --csv out/bench.csv` used to fail after minutes of
 /// scenes, at its last step, with the CSV lost (only the printed table kept).

@@ -240,11 +240,12 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
 /// `fleet reference`: the sequential loop, no network.
 fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
     let s = load(&args.scenario)?;
-    prepare_outputs([
-        args.output.summary.as_deref(),
-        args.output.trace.as_deref(),
-        args.steering.as_deref(),
-    ])?;
+    prepare_outputs(
+        args.output
+            .files()
+            .into_iter()
+            .chain([args.steering.as_deref()]),
+    )?;
     let mut reference = ReferenceLoop::new(&s);
     let result = reference.run();
     print!("{}", result.table());
@@ -263,12 +264,12 @@ fn reference(args: ReferenceArgs) -> anyhow::Result<bool> {
 /// `fleet run`: the whole system on Zenoh, embedded or as child processes.
 fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
     let s = load(&args.scenario)?;
-    prepare_outputs([
-        args.output.summary.as_deref(),
-        args.output.trace.as_deref(),
-        args.plot.as_deref(),
-        args.record.as_deref(),
-    ])?;
+    prepare_outputs(
+        args.output
+            .files()
+            .into_iter()
+            .chain([args.plot.as_deref(), args.record.as_deref()]),
+    )?;
     let overridden = args.scenario.collision.is_some()
         || args.scenario.neighbours.is_some()
         || !args.scenario.set.is_empty();

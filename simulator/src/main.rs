@@ -60,10 +60,7 @@ async fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if let Err(e) = common::config::prepare_outputs([
-        args.output.summary.as_deref(),
-        args.output.trace.as_deref(),
-    ]) {
+    if let Err(e) = common::config::prepare_outputs(args.output.files()) {
         eprintln!("simulator: {e:#}");
         return ExitCode::from(2);
     }
