@@ -44,6 +44,7 @@ fn case(n: usize, solver: QpSolver) -> (Controller, [f64; 3], Vec<Neighbour>) {
                 heading_for: None,
                 goal: None,
                 parked: false,
+                giving_way: false,
                 id: k as u32 + 1,
                 poses: rollout_midpoint(&start, &[[0.15, 0.0]; 20], 0.1),
             }

@@ -42,12 +42,37 @@ pub struct Neighbour {
     /// It stands at its goal and gives way to a robot on its way that presses against it (its
     /// plan says so: at its goal, not idle), so a way through it is a way (`crate::planner`).
     pub parked: bool,
+    /// It steps aside for a robot on its way (its plan says so): parked robots do not give way
+    /// to it in turn.
+    pub giving_way: bool,
 }
 
 impl Neighbour {
     /// Whether it has somewhere to go that it has not reached.
     pub fn en_route(&self) -> bool {
         self.heading_for.is_some()
+    }
+
+    /// Whether a parked robot pressed against it should make room for it: it is on its way, not
+    /// stepping aside itself, and its plan does not already end at its waypoint (within
+    /// `2 × goal_tolerance`, the parked robot's own "at the goal").
+    ///
+    /// * A robot that gives way is en route only back to where it stood. Giving way to it in
+    ///   turn sent chains of parked robots off their goals, each for the one before, in dense
+    ///   grids (a 25-robot grid of fresh seed 29015: 72.5 s, 40.9 s without the chain).
+    /// * A plan is checked against ours (the collision rows), so a plan that ends at its
+    ///   waypoint gets there beside us as we stand: the robot arrives beside us, not through
+    ///   us. Robots arriving at goals 0.3 m apart — legal down to `d_min` — pressed (within
+    ///   `d_min + 5 cm`) and gave way to each other, and both were away for seconds.
+    ///
+    /// Measured on formation changes: docs/benchmarks.md, "A robot giving way, or arriving, is
+    /// not a traveller".
+    pub fn needs_room(&self, goal_tolerance: f64) -> bool {
+        let arriving = match (self.goal, self.poses.last()) {
+            (Some(g), Some(end)) => common::model::dist(end, &g) <= 2.0 * goal_tolerance,
+            _ => false,
+        };
+        self.en_route() && !self.giving_way && !arriving
     }
 }
 
@@ -709,7 +734,8 @@ impl Controller {
         let travellers: Vec<u32> = obs
             .neighbours
             .iter()
-            .filter(|n| n.en_route() && pressing.contains(&n.id))
+            .filter(|n| pressing.contains(&n.id))
+            .filter(|n| n.needs_room(self.settings.goal_tolerance))
             .map(|n| n.id)
             .collect();
         self.supervisor
@@ -744,6 +770,11 @@ impl Controller {
             en_route,
             heading_for: self.steering_for.filter(|_| en_route),
             goal: self.supervisor.current_goal().filter(|_| en_route),
+            giving_way: en_route
+                && matches!(
+                    self.supervisor.steering(self.steering_for),
+                    crate::supervisor::Steering::GivingWay { .. }
+                ),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -168,6 +168,7 @@ pub fn observe(
         heading_for: plan.filter(|p| p.en_route).map(heading_for),
         goal: plan.filter(|p| p.en_route).and_then(|p| p.goal),
         parked: plan.is_some_and(|p| !p.en_route && p.status != common::ControlStatus::Idle),
+        giving_way: plan.is_some_and(|p| p.en_route && p.giving_way),
     }
 }
 
@@ -304,6 +305,7 @@ mod tests {
             en_route: true,
             heading_for: Some([0.0, 0.0]),
             goal: None,
+            giving_way: false,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -710,6 +710,7 @@ mod tests {
             heading_for: Some(to),
             goal: None,
             parked: false,
+            giving_way: false,
         }
     }
 
@@ -936,6 +937,7 @@ mod tests {
                         heading_for: (!home).then_some(goals[j]),
                         goal: (!home).then_some(goals[j]),
                         parked: home,
+                        giving_way: false,
                     }
                 };
                 let next: Vec<[f64; 2]> = (0..n)

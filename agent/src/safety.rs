@@ -251,6 +251,7 @@ mod tests {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
         };
@@ -277,6 +278,7 @@ mod tests {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
             id: 1,
             poses: vec![[0.26, 0.0, 0.0]; 21],
         }];
@@ -308,6 +310,7 @@ mod tests {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
         }];
@@ -351,6 +354,7 @@ mod properties {
                     heading_for: Some([0.0, 0.0]),
                     goal: None,
                     parked: false,
+                    giving_way: false,
                     id: i as u32 + 1,
                     poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
                 })

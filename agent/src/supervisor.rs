@@ -692,6 +692,7 @@ mod tests {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
         }
     }
 
@@ -711,6 +712,7 @@ mod tests {
             heading_for: Some(goal),
             goal: Some(goal),
             parked: false,
+            giving_way: false,
         }
     }
 
@@ -795,6 +797,7 @@ mod tests {
             heading_for: Some(goal_of_traveller),
             goal: None,
             parked: false,
+            giving_way: false,
         };
         let others = [traveller.clone(), standing(4, [0.49, 1.60])];
         let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
@@ -831,6 +834,7 @@ mod tests {
             heading_for: Some(to),
             goal: Some(goal_of_traveller),
             parked: false,
+            giving_way: false,
         };
         let others = [
             traveller.clone(),
@@ -897,6 +901,7 @@ mod tests {
                 heading_for: Some(to),
                 goal: None,
                 parked: false,
+                giving_way: false,
             };
             let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);
             let room = s.d_min + GIVE_WAY_CLEARANCE;
@@ -921,6 +926,7 @@ mod tests {
             heading_for: Some([1.8, 1.1]),
             goal: None,
             parked: false,
+            giving_way: false,
         };
         assert!(!way_is_clear_of(
             goal,

@@ -147,6 +147,7 @@ fn accepted_solutions_satisfy_their_constraints() {
                 heading_for: None,
                 goal: None,
                 parked: false,
+                giving_way: false,
                 id: 7,
                 poses: vec![[0.0, 0.02, 0.0]; 21],
             };
@@ -154,6 +155,7 @@ fn accepted_solutions_satisfy_their_constraints() {
                 heading_for: None,
                 goal: None,
                 parked: false,
+                giving_way: false,
                 id: 8,
                 poses: rollout_midpoint(
                     &[0.4, -1.0 + 0.022 * tick as f64, 1.57],
@@ -202,6 +204,7 @@ fn paper_constraint_leaves_positions_unrestricted() {
         heading_for: None,
         goal: None,
         parked: false,
+        giving_way: false,
         id: 1,
         poses: vec![[0.0, 0.0, 0.0]; 21],
     };
@@ -288,11 +291,12 @@ proptest! {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { heading_for: None, goal: None, parked: false, id: 9, poses: vec![pose; 21] });
+            nbrs.push(Neighbour { heading_for: None, goal: None, parked: false, giving_way: false, id: 9, poses: vec![pose; 21] });
         }
         let mut x = pose;
         for tick in 0..ticks {
@@ -339,6 +343,7 @@ fn broken_inputs_never_give_unsafe_commands() {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
             id: 1,
             poses: vec![[f64::NAN, 0.0, 0.0]; 21],
         },
@@ -346,6 +351,7 @@ fn broken_inputs_never_give_unsafe_commands() {
             heading_for: None,
             goal: None,
             parked: false,
+            giving_way: false,
             id: 2,
             poses: vec![[0.1, 0.0, 0.0]; 3],
         },
@@ -453,6 +459,7 @@ fn a_robot_pressed_head_on_turns_off_the_line_and_drives_past() {
                 heading_for: Some([0.27, 3.0]),
                 goal: None,
                 parked: false,
+                giving_way: false,
             }];
             let out = c.step(&Observation {
                 tick,
@@ -501,6 +508,7 @@ fn a_boxed_in_robot_backs_off_from_turning_first() {
                 heading_for: None,
                 goal: None,
                 parked: true,
+                giving_way: false,
             })
             .collect();
         let mut x = [0.0, 0.0, 0.0];
@@ -564,4 +572,57 @@ fn a_plan_carries_the_current_waypoint_while_en_route_and_none_once_parked() {
         (2, 2),
         "stands at its last waypoint: {pose:?}"
     );
+}
+
+/// A robot parked at its goal makes room for a traveller pressed against it whose way leads
+/// through it, and only for that one: not for a robot whose plan ends at its own goal beside it
+/// (it arrives beside us; goals 0.26 m apart are legal), and not for a robot that is itself
+/// stepping aside for somebody (it is en route only back to where it stood). The last two made
+/// chains and pairs of parked robots leave their goals for each other in dense formations.
+#[test]
+fn a_parked_robot_makes_room_only_for_a_traveller_whose_way_leads_through_it() {
+    let gives_way = |goal: [f64; 2], poses: Vec<[f64; 3]>, giving_way: bool| {
+        let settings = MpcSettings::default();
+        let horizon = settings.horizon;
+        let mut c = controller([0.0, 0.0, 0.0], [0.0, 0.0], settings);
+        assert_eq!(poses.len(), horizon + 1);
+        let n = [Neighbour {
+            id: 1,
+            poses,
+            heading_for: Some(goal),
+            goal: Some(goal),
+            parked: false,
+            giving_way,
+        }];
+        let mut x = [0.0, 0.0, 0.0];
+        for tick in 0..80 {
+            let out = c.step(&Observation {
+                tick,
+                pose: x,
+                neighbours: &n,
+            });
+            if matches!(c.steering().0, agent::Steering::GivingWay { to: 1 }) {
+                return Some(tick);
+            }
+            x = common::model::step_exact(&x, &[out.cmd.v, out.cmd.omega], 0.1);
+        }
+        None
+    };
+    let t = MpcSettings::default().horizon + 1;
+    // Stopped 0.26 m off us (we back off to about 0.29 m, still pressed), on its way to a goal
+    // beyond us.
+    let blocked = vec![[0.26, 0.0, std::f64::consts::PI]; t];
+    // Driving in to its goal 0.26 m off ours, and there by the end of its plan.
+    let arriving: Vec<[f64; 3]> = (0..t)
+        .map(|k| [0.48 - 0.022 * (k.min(10) as f64), 0.0, std::f64::consts::PI])
+        .collect();
+    let through = gives_way([-0.8, 0.0], blocked.clone(), false);
+    let beside = gives_way([0.26, 0.0], arriving, false);
+    let stepping_aside = gives_way([-0.8, 0.0], blocked, true);
+    println!(
+        "gives way: through {through:?}, beside {beside:?}, stepping aside {stepping_aside:?}"
+    );
+    assert!(through.is_some(), "a traveller whose way leads through us");
+    assert_eq!(beside, None, "a robot arriving beside us");
+    assert_eq!(stepping_aside, None, "a robot stepping aside itself");
 }

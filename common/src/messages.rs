@@ -95,6 +95,10 @@ pub struct PlanMsg {
     /// `heading_for`, which may be a waypoint round standing robots or a detour.
     #[serde(default)]
     pub goal: Option<[f64; 2]>,
+    /// It is stepping aside for a robot on its way (a give-way detour, off its goal): en route,
+    /// but only back to where it stood, so a parked robot does not give way to it in turn.
+    #[serde(default)]
+    pub giving_way: bool,
     /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
     /// for measuring the barrier hop across processes on one host.
     #[serde(default)]
@@ -483,6 +487,7 @@ mod tests {
             en_route: false,
             heading_for: None,
             goal: None,
+            giving_way: false,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };
