@@ -65,6 +65,15 @@ impl Neighbour {
     ///   us. Robots arriving at goals 0.3 m apart — legal down to `d_min` — pressed (within
     ///   `d_min + 5 cm`) and gave way to each other, and both were away for seconds.
     ///
+    /// `2 × goal_tolerance` is the zone in which the supervisor counts a robot as parked (it
+    /// gives way from there, and is never "stalled" there), so an arriving robot is one that
+    /// will be parked when its plan ends: the two stand to each other as two parked robots do.
+    /// The price, stated: a robot whose plan keeps ending 5–10 cm off its goal without getting
+    /// closer (a final approach that does not converge, as in paper mode's platoon scenes, the
+    /// README's results table) is neither given way to nor stalled. With `1 × goal_tolerance`
+    /// instead, the formation gain halves (−0.7 % against −5.6 % on tuning seeds 1000, −5.9 %
+    /// against −10.4 % on 1100).
+    ///
     /// Measured on formation changes: docs/benchmarks.md, "A robot giving way, or arriving, is
     /// not a traveller".
     pub fn needs_room(&self, goal_tolerance: f64) -> bool {
