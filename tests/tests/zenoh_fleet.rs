@@ -62,6 +62,17 @@ async fn embedded_run_equals_reference_loop_bit_for_bit() {
     assert_eq!(sum.barrier_timeouts, 0);
 }
 
+/// A fleet whose parked robots step aside for each other (a cyclic shift of four robots 0.3 m
+/// apart): whether a neighbour is itself giving way travels in its plan (`giving_way`), and a
+/// parked robot does not make room for one that is; lost on the way, the run would differ from
+/// the reference (12.0 s; 13.4 s without the rule). The same run, bit for bit.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_fleet_whose_robots_step_aside_equals_the_reference() {
+    let (_, s) = scenario("invented/cycle4.toml");
+    let sum = embedded_equals_reference(&s, "it-step-aside").await;
+    assert!(sum.detours > 0, "{}", sum.table());
+}
+
 /// Agents grouped onto shared sessions (3, 3 and 2 robots: one host serving several robots),
 /// so that some barrier queries and plans stay inside one session and others cross TCP: the
 /// same run, bit for bit.
