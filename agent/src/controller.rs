@@ -779,11 +779,7 @@ impl Controller {
             en_route,
             heading_for: self.steering_for.filter(|_| en_route),
             goal: self.supervisor.current_goal().filter(|_| en_route),
-            giving_way: en_route
-                && matches!(
-                    self.supervisor.steering(self.steering_for),
-                    crate::supervisor::Steering::GivingWay { .. }
-                ),
+            giving_way: en_route && matches!(self.steering().0, Steering::GivingWay { .. }),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };
