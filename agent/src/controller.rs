@@ -53,35 +53,16 @@ impl Neighbour {
         self.heading_for.is_some()
     }
 
-    /// Whether a parked robot pressed against it should make room for it: it is on its way, not
-    /// stepping aside itself, and its plan does not already end at its waypoint (within
-    /// `2 × goal_tolerance`, the parked robot's own "at the goal").
-    ///
-    /// * A robot that gives way is en route only back to where it stood. Giving way to it in
-    ///   turn sent chains of parked robots off their goals, each for the one before, in dense
-    ///   grids (a 25-robot grid of fresh seed 29015: 72.5 s, 40.9 s without the chain).
-    /// * A plan is checked against ours (the collision rows), so a plan that ends at its
-    ///   waypoint gets there beside us as we stand: the robot arrives beside us, not through
-    ///   us. Robots arriving at goals 0.3 m apart — legal down to `d_min` — pressed (within
-    ///   `d_min + 5 cm`) and gave way to each other, and both were away for seconds.
-    ///
-    /// `2 × goal_tolerance` is the zone in which the supervisor counts a robot as parked (it
-    /// gives way from there, and is never "stalled" there), so an arriving robot is one that
-    /// will be parked when its plan ends: the two stand to each other as two parked robots do.
-    /// The price, stated: a robot whose plan keeps ending 5–10 cm off its goal without getting
-    /// closer (a final approach that does not converge, as in paper mode's platoon scenes, the
-    /// README's results table) is neither given way to nor stalled. With `1 × goal_tolerance`
-    /// instead, the formation gain halves (−0.7 % against −5.6 % on tuning seeds 1000, −5.9 %
-    /// against −10.4 % on 1100).
-    ///
-    /// Measured on formation changes: docs/benchmarks.md, "A robot giving way, or arriving, is
-    /// not a traveller".
-    pub fn needs_room(&self, goal_tolerance: f64) -> bool {
-        let arriving = match (self.goal, self.poses.last()) {
+    /// Whether its plan ends at its waypoint: its last predicted pose within `2 × goal_tolerance`
+    /// of it, the zone in which the supervisor counts a robot as parked. A parked robot pressed
+    /// by such a robot believes the plan for one horizon before it makes room
+    /// ([`crate::supervisor::Supervisor::note_pressure`]): the plan was checked against ours by
+    /// the collision rows, so if it comes true the robot arrives beside us, not through us.
+    pub fn arriving(&self, goal_tolerance: f64) -> bool {
+        match (self.goal, self.poses.last()) {
             (Some(g), Some(end)) => common::model::dist(end, &g) <= 2.0 * goal_tolerance,
             _ => false,
-        };
-        self.en_route() && !self.giving_way && !arriving
+        }
     }
 }
 
@@ -740,15 +721,23 @@ impl Controller {
             })
             .map(|n| n.id)
             .collect();
-        let travellers: Vec<u32> = obs
+        // Of those, the ones on their way somewhere — not a robot stepping aside itself, which
+        // is going back to where it stood (making room for it sent chains of parked robots off
+        // their goals in dense grids, each for the one before) — split by whether their plans
+        // end at their waypoints.
+        let (arriving, travellers): (Vec<&Neighbour>, Vec<&Neighbour>) = obs
             .neighbours
             .iter()
-            .filter(|n| pressing.contains(&n.id))
-            .filter(|n| n.needs_room(self.settings.goal_tolerance))
-            .map(|n| n.id)
-            .collect();
-        self.supervisor
-            .note_pressure(obs.tick, &pressing, &travellers, &self.settings);
+            .filter(|n| pressing.contains(&n.id) && n.en_route() && !n.giving_way)
+            .partition(|n| n.arriving(self.settings.goal_tolerance));
+        let ids = |ns: Vec<&Neighbour>| ns.iter().map(|n| n.id).collect::<Vec<u32>>();
+        self.supervisor.note_pressure(
+            obs.tick,
+            &pressing,
+            &ids(travellers),
+            &ids(arriving),
+            &self.settings,
+        );
         let cmd = CmdMsg {
             id: self.id,
             tick: obs.tick,

@@ -94,6 +94,9 @@ pub struct Supervisor {
     /// A robot on its way somewhere that this robot's plans have been pressed against since the
     /// given tick, without a break.
     pressed_by_traveller: Option<(u32, u64)>,
+    /// Robots on their way whose plans end at their waypoints, pressed against since the given
+    /// tick without a break ([`Supervisor::note_pressure`]).
+    arriving_since: Vec<(u32, u64)>,
     detours: u64,
     /// The waypoint around standing robots the planner chose, held until reached.
     waypoint_around: Option<[f64; 2]>,
@@ -117,6 +120,7 @@ impl Supervisor {
             constrained_by: Vec::new(),
             stalls: 0,
             pressed_by_traveller: None,
+            arriving_since: Vec::new(),
             detours: 0,
             waypoint_around: None,
             roundabout: None,
@@ -219,15 +223,38 @@ impl Supervisor {
         }
     }
 
-    /// Records which neighbours this cycle's plan is pressed against, and which of those are on
-    /// their way somewhere.
+    /// Records which neighbours this cycle's plan is pressed against, which of those are on
+    /// their way somewhere (`travellers`), and which are on their way with plans that end at
+    /// their waypoints (`arriving`).
+    ///
+    /// An arriving robot is believed for one horizon: its plan was checked against ours, so if
+    /// it comes true the robot arrives beside us, and a parked robot that made room for it at
+    /// once left its goal for nothing (robots arriving at goals 0.3 m apart, legal down to
+    /// `d_min`, pressed each other and both stepped aside, for seconds). If it is still arriving
+    /// and pressing after a horizon, its plan has not come true — two parked robots can hold a
+    /// goal between them where the rows stop the traveller 7 cm off it for good, a plan that
+    /// ends within twice the tolerance and never arrives — and it counts as a traveller from
+    /// then on (`a_goal_held_between_two_parked_robots_is_reached`).
     pub fn note_pressure(
         &mut self,
         tick: u64,
         pressing: &[u32],
         travellers: &[u32],
+        arriving: &[u32],
         s: &MpcSettings,
     ) {
+        self.arriving_since.retain(|(id, _)| arriving.contains(id));
+        for &id in arriving {
+            if !self.arriving_since.iter().any(|(a, _)| *a == id) {
+                self.arriving_since.push((id, tick));
+            }
+        }
+        let overdue = self
+            .arriving_since
+            .iter()
+            .filter(|(_, since)| tick >= since + s.horizon as u64)
+            .map(|(id, _)| *id);
+        let travellers: Vec<u32> = travellers.iter().copied().chain(overdue).collect();
         self.pressed_by_traveller = match (self.pressed_by_traveller, travellers.first()) {
             (Some((id, since)), _) if travellers.contains(&id) => Some((id, since)),
             (_, Some(&id)) => Some((id, tick)),

@@ -575,12 +575,13 @@ fn a_plan_carries_the_current_waypoint_while_en_route_and_none_once_parked() {
 }
 
 /// A robot parked at its goal makes room for a traveller pressed against it whose way leads
-/// through it, and only for that one: not for a robot whose plan ends at its own goal beside it
-/// (it arrives beside us; goals 0.26 m apart are legal), and not for a robot that is itself
-/// stepping aside for somebody (it is en route only back to where it stood). The last two made
-/// chains and pairs of parked robots leave their goals for each other in dense formations.
+/// through it; for a robot whose plan ends at its own goal beside it (goals 0.26 m apart are
+/// legal) only once that plan has failed to come true for a whole horizon (here it never does:
+/// the neighbour's plan is held fixed); and never for a robot that is itself stepping aside for
+/// somebody (it is en route only back to where it stood). Making room at once for the last two
+/// made chains and pairs of parked robots leave their goals for each other in dense formations.
 #[test]
-fn a_parked_robot_makes_room_only_for_a_traveller_whose_way_leads_through_it() {
+fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_through_it() {
     let gives_way = |goal: [f64; 2], poses: Vec<[f64; 3]>, giving_way: bool| {
         let settings = MpcSettings::default();
         let horizon = settings.horizon;
@@ -622,7 +623,12 @@ fn a_parked_robot_makes_room_only_for_a_traveller_whose_way_leads_through_it() {
     println!(
         "gives way: through {through:?}, beside {beside:?}, stepping aside {stepping_aside:?}"
     );
-    assert!(through.is_some(), "a traveller whose way leads through us");
-    assert_eq!(beside, None, "a robot arriving beside us");
+    let horizon = MpcSettings::default().horizon as u64;
+    let through = through.expect("a traveller whose way leads through us");
+    let beside = beside.expect("a robot whose plan to arrive beside us never comes true");
+    assert!(
+        beside >= through + horizon,
+        "believed for a horizon: {beside} against {through}"
+    );
     assert_eq!(stepping_aside, None, "a robot stepping aside itself");
 }

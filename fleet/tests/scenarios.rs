@@ -153,6 +153,18 @@ fn parked_robot_lets_another_through() {
     check(s, CollisionMode::Hyperplane);
 }
 
+/// A goal held between two parked robots (their goals 0.252 m from it, legal): the rows stop
+/// the traveller 7 cm off its goal, between one and two goal tolerances, where its plan ends
+/// for good and it is never stalled. Believed as "arriving beside us" for ever, that plan left
+/// it there until `max_time` (found by a second reader of the change that made parked robots
+/// believe arriving plans); believed for one horizon, one of the two makes room and it is home
+/// in 7.5 s.
+#[test]
+fn a_goal_held_between_two_parked_robots_is_reached() {
+    let s = inline("name='held_goal'\nmax_time=40\narena={min=[-1.5,-1.5],max=[1.5,1.5]}\n[[agents]]\nstart=[0,1,-1.5707963]\ngoal=[0,0]\n[[agents]]\nstart=[-0.25,0,1.5707963]\ngoal=[-0.25,0.03]\n[[agents]]\nstart=[0.25,0,1.5707963]\ngoal=[0.25,0.03]\n");
+    check(s, CollisionMode::Hyperplane);
+}
+
 /// Two pairs swapping along parallel lanes 0.4 m apart (closer than d_min + margins).
 #[test]
 fn parallel_lane_swaps_resolve() {
