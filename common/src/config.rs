@@ -312,6 +312,11 @@ pub struct MpcSettings {
     /// few more per priority rank, so that the robots of a symmetric jam do not all move at once.
     pub stall_window: usize,
     pub stall_progress: f64,
+    /// How long a detour out of a jam lasts; a parked robot giving way stays away at least half
+    /// that and at most twice. 20 ticks, not 30: in dense formations most of the makespan was
+    /// robots away from their goals giving way (out a median 2.8 s, back 2.1 s, in 25-robot
+    /// grids), and with 20 fresh formation seeds were 3.1 % faster and fresh random scenes 0.6 %
+    /// (docs/benchmarks.md, "Shorter detours").
     pub detour_ticks: usize,
     /// Lateral offset of the detour waypoint.
     pub detour_offset: f64,
@@ -359,7 +364,7 @@ impl Default for MpcSettings {
             turn_first_backoff: 8,
             stall_window: 30,
             stall_progress: 0.05,
-            detour_ticks: 30,
+            detour_ticks: 20,
             detour_offset: 0.6,
             goal_tolerance: 0.05,
             max_iter: 100,
