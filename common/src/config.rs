@@ -315,8 +315,8 @@ pub struct MpcSettings {
     /// How long a detour out of a jam lasts; a parked robot giving way stays away at least half
     /// that and at most twice. 20 ticks, not 30: in dense formations most of the makespan was
     /// robots away from their goals giving way (out a median 2.8 s, back 2.1 s, in 25-robot
-    /// grids), and with 20 fresh formation seeds were 3.1 % faster and fresh random scenes 0.6 %
-    /// (docs/benchmarks.md, "Shorter detours").
+    /// grids); with 20, formation changes on fresh seeds were 3.1 % faster and random scenes
+    /// 0.6 % (docs/benchmarks.md, "Shorter detours").
     pub detour_ticks: usize,
     /// Lateral offset of the detour waypoint.
     pub detour_offset: f64,
