@@ -17,10 +17,15 @@ scene's last robot by what it was doing:
   holding_short           waiting short of its goal for a robot with further to go to pass
   waypoint                straight for its waypoint
 
-and its time over its own straight line at v_max (`over_line`). Usage:
+and its time over its own straight line at v_max (`over_line`). Then, over every robot of the
+scenes, its give-way trips: how many, how many robots made one, and how long the way out (while
+it steered `giving_way`) and the way back (until it was within the tolerance of its goal again)
+took. Usage:
 
   fleet bench --suite random --sizes 8 --seed-base 1000 --no-orca --write-scenes /tmp/s
   scripts/where_time_goes.py /tmp/s/random8-a0.5-s10*.toml
+  scripts/where_time_goes.py --set detour_ticks=30 /tmp/s/*.toml   (controller settings, as for
+                                                                  `fleet reference --set`)
 
 The fleet binary is $FLEET, else the one `cargo build` puts in $CARGO_TARGET_DIR (scripts/env.sh).
 """
@@ -29,6 +34,7 @@ import csv
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -43,9 +49,10 @@ def fleet_binary():
     return os.path.join(target, "debug", "fleet")
 
 
-def last_robot_time(fleet, scene, tmp):
-    """(seconds by kind, seconds over the straight line) of the robot that arrives last."""
-    spec = json.loads(subprocess.check_output([fleet, "show", scene]))
+def last_robot_time(fleet, scene, settings, tmp):
+    """(seconds by kind, seconds over the straight line) of the robot that arrives last, and
+    every robot's give-way trips."""
+    spec = json.loads(subprocess.check_output([fleet, "show", scene] + settings))
     dt = spec["dt"]
     tolerance = spec["controller"]["goal_tolerance"]
     v_max = spec["controller"]["v_max"]
@@ -53,7 +60,7 @@ def last_robot_time(fleet, scene, tmp):
     start = {a["id"]: a["start"] for a in spec["agents"]}
     trace, steering = os.path.join(tmp, "trace.csv"), os.path.join(tmp, "steering.csv")
     run = subprocess.run(
-        [fleet, "reference", scene, "--trace", trace, "--steering", steering],
+        [fleet, "reference", scene, "--trace", trace, "--steering", steering] + settings,
         capture_output=True,
         text=True,
     )
@@ -79,6 +86,7 @@ def last_robot_time(fleet, scene, tmp):
                 break
             last = t
         arrival[i] = last
+    trips = give_way_trips(pos, kind, goal, tolerance, dt)
     robot = max(arrival, key=lambda i: arrival[i])
     first_home = next((t for t in sorted(pos[robot]) if home(robot, t)), None)
     seconds = collections.Counter()
@@ -97,22 +105,56 @@ def last_robot_time(fleet, scene, tmp):
             label = k
         seconds[label] += dt
     line = math.dist(start[robot][:2], goal[robot]) / v_max
-    return seconds, arrival[robot] * dt - line
+    return seconds, arrival[robot] * dt - line, trips, len(spec["agents"])
+
+
+def give_way_trips(pos, kind, goal, tolerance, dt):
+    """Every robot's give-way trips: {robot: number of trips}, and the seconds of each way out
+    and each way back that ended before the run did."""
+    count, out, back = collections.Counter(), [], []
+    for i in goal:
+        state, since = None, 0
+        for t in sorted(pos[i]):
+            giving_way = kind.get((i, t)) == "giving_way"
+            if giving_way and state in (None, "back"):
+                if state == "back":
+                    back.append((t - since) * dt)
+                state, since = "out", t
+                count[i] += 1
+            elif state == "out" and not giving_way:
+                out.append((t - since) * dt)
+                state, since = "back", t
+            elif state == "back" and math.dist(pos[i][t], goal[i]) < tolerance:
+                back.append((t - since) * dt)
+                state = None
+    return count, out, back
 
 
 def main():
-    scenes = sys.argv[1:]
-    if not scenes or scenes[0] in ("-h", "--help"):
+    args = sys.argv[1:]
+    if not args or args[0] in ("-h", "--help"):
         print(__doc__)
-        sys.exit(0 if scenes else 2)
+        sys.exit(0 if args else 2)
+    settings, scenes = [], []
+    while args:
+        arg = args.pop(0)
+        if arg == "--set" and args:
+            settings += ["--set", args.pop(0)]
+        else:
+            scenes.append(arg)
     fleet = fleet_binary()
     total = collections.Counter()
     over_line = 0.0
+    robots, trips, out, back = 0, collections.Counter(), [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for scene in scenes:
-            seconds, over = last_robot_time(fleet, scene, tmp)
+        for n, scene in enumerate(scenes):
+            seconds, over, (count, o, b), n_robots = last_robot_time(fleet, scene, settings, tmp)
             total.update(seconds)
             over_line += over
+            robots += n_robots
+            trips.update({(n, i): c for i, c in count.items()})
+            out += o
+            back += b
     print(f"the last robot of each of {len(scenes)} scenes, seconds summed:")
     print(f"  {'over_line':24s} {over_line:8.1f}")
     after_home = sum(v for k, v in total.items() if k.startswith("after_home_"))
@@ -120,6 +162,13 @@ def main():
     print(f"  {'after_home (all)':24s} {after_home:8.1f}   ({share:.0f} % of over_line)")
     for k, v in sorted(total.items(), key=lambda kv: -kv[1]):
         print(f"  {k:24s} {v:8.1f}")
+    print(f"give-way trips of every robot ({robots} robots):")
+    print(f"  {'trips':24s} {sum(trips.values()):8d}")
+    print(f"  {'robots_giving_way':24s} {len(trips):8d}")
+    for name, ways in (("out", out), ("back", back)):
+        median = statistics.median(ways) if ways else 0.0
+        print(f"  {name + '_median_s':24s} {median:8.1f}")
+        print(f"  {name + '_total_s':24s} {sum(ways):8.1f}")
 
 
 if __name__ == "__main__":

@@ -230,7 +230,8 @@ fn reference_writes_what_every_robot_steered_for() {
 }
 
 /// `scripts/where_time_goes.py` reads `--trace` and `--steering` of the scenes it is given and
-/// accounts for the last robot's time: the parts add up to its arrival.
+/// accounts for the last robot's time: the parts add up to its arrival; and counts every robot's
+/// give-way trips, as many as the steering file shows robots setting off to give way.
 #[test]
 fn where_time_goes_accounts_for_the_last_robots_time() {
     let scene = crowded_scene("where8");
@@ -275,6 +276,31 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
     );
     assert!(seconds("over_line") > 0.0, "{out}");
     assert!(out.contains("after_home (all)"), "{out}");
+
+    // Trips: a robot sets off when its steering turns to giving_way (from anything else).
+    let steering = tmp("where8-steering.csv");
+    let r = fleet()
+        .arg("reference")
+        .arg(&scene)
+        .arg("--steering")
+        .arg(&steering)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let mut last: std::collections::HashMap<String, String> = Default::default();
+    let (mut trips, mut robots) = (0, std::collections::HashSet::new());
+    for line in std::fs::read_to_string(&steering).unwrap().lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let before = last.insert(f[1].to_string(), f[2].to_string());
+        if f[2] == "giving_way" && before.as_deref() != Some("giving_way") {
+            trips += 1;
+            robots.insert(f[1].to_string());
+        }
+    }
+    assert!(trips > 0, "nobody gave way: {out}");
+    assert_eq!(seconds("trips"), trips as f64, "{out}");
+    assert_eq!(seconds("robots_giving_way"), robots.len() as f64, "{out}");
+    assert!(seconds("out_total_s") >= seconds("out_median_s"), "{out}");
 }
 
 #[test]
