@@ -235,12 +235,14 @@ fn reference_writes_what_every_robot_steered_for() {
 #[test]
 fn where_time_goes_accounts_for_the_last_robots_time() {
     let scene = crowded_scene("where8");
-    let summary = tmp("where8.json");
+    let (summary, steering) = (tmp("where8.json"), tmp("where8-steering.csv"));
     let r = fleet()
         .arg("reference")
         .arg(&scene)
         .arg("--summary")
         .arg(&summary)
+        .arg("--steering")
+        .arg(&steering)
         .output()
         .unwrap();
     exits_with(&r, 0);
@@ -278,15 +280,6 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
     assert!(out.contains("after_home (all)"), "{out}");
 
     // Trips: a robot sets off when its steering turns to giving_way (from anything else).
-    let steering = tmp("where8-steering.csv");
-    let r = fleet()
-        .arg("reference")
-        .arg(&scene)
-        .arg("--steering")
-        .arg(&steering)
-        .output()
-        .unwrap();
-    exits_with(&r, 0);
     let mut last: std::collections::HashMap<String, String> = Default::default();
     let (mut trips, mut robots) = (0, std::collections::HashSet::new());
     for line in std::fs::read_to_string(&steering).unwrap().lines().skip(1) {
