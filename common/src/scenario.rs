@@ -32,6 +32,10 @@ use std::path::Path;
 /// TurtleBot3 Burger footprint radius (m).
 pub const ROBOT_RADIUS: f64 = 0.105;
 
+/// The most robots a generator (`[circle]`, `[random]`, `fleet bench`) makes in one scene: a bound
+/// on what one bad number can ask for.
+pub const MAX_GENERATED: usize = 1000;
+
 /// The raw file: everything optional, so that a missing field gets our message, not serde's.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -404,7 +408,7 @@ fn circle_agents(
     e: &Errors,
 ) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
     if c.n == 0
-        || c.n > 1000
+        || c.n > MAX_GENERATED
         || !c.radius.is_finite()
         || c.radius <= 0.0
         || !c.phase_deg.is_finite()
@@ -412,7 +416,7 @@ fn circle_agents(
     {
         return Err(e.at(
             "circle",
-            "need 1 <= n <= 1000, a finite radius > 0 and finite center/phase",
+            format!("need 1 <= n <= {MAX_GENERATED}, a finite radius > 0 and finite center/phase"),
         ));
     }
     let mut agents = Vec::with_capacity(c.n);
@@ -448,14 +452,14 @@ fn random_agents(
     e: &Errors,
 ) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
     if r.n == 0
-        || r.n > 1000
+        || r.n > MAX_GENERATED
         || !r.min_separation.is_finite()
         || r.min_separation < 0.0
         || !r.margin.is_finite()
     {
         return Err(e.at(
             "random",
-            "need 1 <= n <= 1000 and finite min_separation >= 0, margin",
+            format!("need 1 <= n <= {MAX_GENERATED} and finite min_separation >= 0, margin"),
         ));
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(r.seed);

@@ -11,8 +11,9 @@
 
 use crate::orca::{self, OrcaRun};
 use crate::reference::ReferenceLoop;
+use anyhow::Context;
 use common::model::dist;
-use common::scenario::AgentSpec;
+use common::scenario::{AgentSpec, MAX_GENERATED};
 use common::{CollisionMode, Scenario};
 use rand::{Rng, SeedableRng};
 use std::path::{Path, PathBuf};
@@ -92,6 +93,16 @@ pub struct AloneRun {
 
 fn parse(text: &str, name: &str) -> Scenario {
     Scenario::parse(text, name, name).unwrap_or_else(|e| panic!("generated scene {name}: {e}"))
+}
+
+/// A robot count given on the command line: the generators' range, said before anything runs
+/// (0 used to panic inside the generator, with a message about the arena).
+fn robot_count(flag: &str, n: usize) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        (1..=MAX_GENERATED).contains(&n),
+        "{flag}: robot counts must be 1 to {MAX_GENERATED}, got {n}"
+    );
+    Ok(())
 }
 
 /// A circle of `n` robots with 0.55 m between neighbours (radius at least 1.2 m).
@@ -298,12 +309,14 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
             }
             "circles" => {
                 for &n in &spec.circle_sizes {
+                    robot_count("--circles", n)?;
                     push("circles", circle(n), circle_file(n))?;
                 }
             }
             "random" => {
                 for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
                     for &n in &spec.sizes {
+                        robot_count("--sizes", n)?;
                         for seed in spec.seed_base..spec.seed_base + spec.seeds {
                             let source = random_file(n, area, seed);
                             push(label, random(n, area, seed), source)?;
@@ -327,11 +340,17 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                     .dir
                     .as_ref()
                     .ok_or_else(|| anyhow::anyhow!("suite dir needs --dir DIR"))?;
-                let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
+                let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+                    .with_context(|| format!("--dir {}", dir.display()))?
                     .filter_map(|e| e.ok().map(|e| e.path()))
                     .filter(|p| p.extension().is_some_and(|x| x == "toml"))
                     .collect();
                 files.sort();
+                anyhow::ensure!(
+                    !files.is_empty(),
+                    "--dir {}: no scenario files (*.toml) in it",
+                    dir.display()
+                );
                 for f in files {
                     let source = std::fs::read_to_string(&f)?;
                     let stem = f

@@ -344,6 +344,42 @@ fn bad_scenarios_exit_two_naming_file_and_field() {
     assert_eq!(r.status.code(), Some(2));
 }
 
+/// Bad `fleet bench` arguments exit 2 with the flag and the reason, before any scene runs: a
+/// robot count of 0 used to panic inside the generator (a message about the arena), and a
+/// missing `--dir` said only "No such file or directory".
+#[test]
+fn bad_bench_arguments_exit_two_naming_the_flag() {
+    let empty = tmp("empty-dir");
+    std::fs::create_dir_all(&empty).unwrap();
+    let cases: [(Vec<&str>, &str); 5] = [
+        (vec!["--suite", "random", "--sizes", "8,0"], "--sizes"),
+        (vec!["--suite", "circles", "--circles", "1001"], "--circles"),
+        (
+            vec!["--suite", "dir", "--dir", "/nonexistent/scenes"],
+            "/nonexistent/scenes",
+        ),
+        (
+            vec!["--suite", "dir", "--dir", empty.to_str().unwrap()],
+            "no scenario files",
+        ),
+        (vec!["--suite", "dir"], "--dir"),
+    ];
+    for (args, expect) in cases {
+        let r = fleet()
+            .arg("bench")
+            .args(&args)
+            .arg("--no-orca")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(2), "{args:?}: {err}");
+        assert!(
+            err.contains(expect) && !err.contains("panicked"),
+            "{args:?}: message {err:?} should say {expect:?}"
+        );
+    }
+}
+
 /// The exported QP is complete: rebuilt from the JSON alone and solved by Clarabel again, it gives
 /// the objective recorded in the file, and its recorded solution satisfies `A z + s = b, s ∈ K`.
 #[test]
