@@ -280,6 +280,14 @@ fn formation_name(kind: &str, n: usize, seed: u64) -> String {
 
 /// The scenes of `spec`, in a fixed order.
 pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
+    let seeds = spec.seed_base..spec.seed_base.checked_add(spec.seeds).ok_or_else(|| {
+        anyhow::anyhow!(
+            "--seed-base {} + --seeds {} is past the last seed, {}",
+            spec.seed_base,
+            spec.seeds,
+            u64::MAX
+        )
+    })?;
     let mut out = Vec::new();
     let mut push = |suite: &str, mut scenario: Scenario, source: String| -> anyhow::Result<()> {
         if let Some(c) = spec.collision {
@@ -317,7 +325,7 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                 for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
                     for &n in &spec.sizes {
                         robot_count("--sizes", n)?;
-                        for seed in spec.seed_base..spec.seed_base + spec.seeds {
+                        for seed in seeds.clone() {
                             let source = random_file(n, area, seed);
                             push(label, random(n, area, seed), source)?;
                         }
@@ -327,7 +335,7 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
             "formations" => {
                 for (kind, sizes) in FORMATIONS {
                     for &n in sizes {
-                        for seed in spec.seed_base..spec.seed_base + spec.seeds {
+                        for seed in seeds.clone() {
                             let source = formation_file(kind, n, seed)?;
                             let scenario = parse(&source, &formation_name(kind, n, seed));
                             push(&format!("formation-{kind}"), scenario, source)?;
@@ -480,6 +488,12 @@ pub enum OrcaRadius {
     Metres(f64),
 }
 
+/// The threads [`run_all`] runs `scenes` scenes on when asked for `jobs`: at least one, at most
+/// one per scene (more would only wait, and `--jobs 1000000` spawned a million).
+pub fn threads_for(jobs: usize, scenes: usize) -> usize {
+    jobs.clamp(1, scenes.max(1))
+}
+
 /// Runs every scene on `jobs` threads (largest first, so the long ones do not come last),
 /// reporting progress on stderr. Results come back in the scenes' order. `orca`: run the ORCA
 /// baseline too, with discs of the scene's footprint radius (`Footprint`) or of a given one;
@@ -497,7 +511,7 @@ pub fn run_all(
     let results: Mutex<Vec<Option<SceneResult>>> = Mutex::new(vec![None; scenes.len()]);
     let started = Instant::now();
     std::thread::scope(|scope| {
-        for _ in 0..jobs.max(1) {
+        for _ in 0..threads_for(jobs, scenes.len()) {
             scope.spawn(|| loop {
                 let k = next.fetch_add(1, Ordering::SeqCst);
                 let Some(&i) = order.get(k) else { break };

@@ -113,8 +113,9 @@ struct BenchArgs {
     /// Robot counts of the circle suite.
     #[arg(long, value_delimiter = ',', default_value = "4,8,16,32,64")]
     circles: Vec<usize>,
-    /// Seeds per (density, size) of the random suites, and per (kind, size) of the formations.
-    #[arg(long, default_value_t = 20)]
+    /// Seeds per (density, size) of the random suites, and per (kind, size) of the formations
+    /// (at most 10000: the scenes are drawn before any runs).
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(0..=10_000))]
     seeds: u64,
     /// First seed (seeds are seed-base .. seed-base + seeds): tune on some, report on others.
     #[arg(long, default_value_t = 1000)]
@@ -345,7 +346,11 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    eprintln!("fleet bench: {} scenes on {jobs} threads", scenes.len());
+    eprintln!(
+        "fleet bench: {} scenes on {} threads",
+        scenes.len(),
+        fleet::bench::threads_for(jobs, scenes.len())
+    );
     let orca = (!args.no_orca).then(|| {
         args.orca_radius.map_or(
             fleet::bench::OrcaRadius::Footprint,

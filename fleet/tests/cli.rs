@@ -345,13 +345,14 @@ fn bad_scenarios_exit_two_naming_file_and_field() {
 }
 
 /// Bad `fleet bench` arguments exit 2 with the flag and the reason, before any scene runs: a
-/// robot count of 0 used to panic inside the generator (a message about the arena), and a
-/// missing `--dir` said only "No such file or directory".
+/// robot count of 0 used to panic inside the generator (a message about the arena), a missing
+/// `--dir` said only "No such file or directory", a seed base near the last seed panicked on
+/// the overflow, and a billion seeds would have been drawn into memory before any ran.
 #[test]
 fn bad_bench_arguments_exit_two_naming_the_flag() {
     let empty = tmp("empty-dir");
     std::fs::create_dir_all(&empty).unwrap();
-    let cases: [(Vec<&str>, &str); 5] = [
+    let cases: [(Vec<&str>, &str); 7] = [
         (vec!["--suite", "random", "--sizes", "8,0"], "--sizes"),
         (vec!["--suite", "circles", "--circles", "1001"], "--circles"),
         (
@@ -363,6 +364,14 @@ fn bad_bench_arguments_exit_two_naming_the_flag() {
             "no scenario files",
         ),
         (vec!["--suite", "dir"], "--dir"),
+        (
+            vec!["--suite", "random", "--seeds", "1000000000"],
+            "--seeds",
+        ),
+        (
+            vec!["--suite", "random", "--seed-base", "18446744073709551615"],
+            "--seed-base",
+        ),
     ];
     for (args, expect) in cases {
         let r = fleet()
