@@ -499,18 +499,8 @@ fn detour_point(
 const GIVE_WAY_CLEARANCE: f64 = 0.1;
 
 /// Whether the robot `id` (one we gave way to) no longer needs our goal's place: gone from the
-/// neighbourhood, arrived, its way (the lines from it to the point it steers for and to its
-/// goal, and its plan) keeps clear of `goal`, or it is on its last leg and that leads away.
-///
-/// The last leg: it steers straight for its own goal, that line and its plan lead away from
-/// ours, and it is off our goal's `d_min` disc. Such a robot has passed our goal and needs it no
-/// more, though it stays within the clearance of it while its way runs near; without this the
-/// robot that gave way waited for the 4 s cap instead (measured: a ring of 4 swapping across,
-/// tuning seed 1000, two robots each away 4 s while the robots they made room for drove on from
-/// their goals to their own, 0.39 m off). Only the last leg: a robot steering round others or out
-/// of a jam may turn back (measured with any way that leads away: in a 16-robot grid, tuning seed
-/// 1016, robots went back to their goals as a robot detoured from them, were pressed by it again
-/// and again, and the scene took 45.2 s instead of 15.1 s).
+/// neighbourhood, arrived, or its way (the lines from it to the point it steers for and to its
+/// goal, and its plan) keeps clear of `goal`.
 fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSettings) -> bool {
     let Some(n) = neighbours.iter().find(|n| n.id == id) else {
         return true;
@@ -520,32 +510,10 @@ fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSet
     };
     let room = s.d_min + GIVE_WAY_CLEARANCE;
     let from = [n.poses[0][0], n.poses[0][1]];
-    let clear = planner::segment_distance(from, to, goal) >= room
+    planner::segment_distance(from, to, goal) >= room
         && n.goal
             .is_none_or(|g| planner::segment_distance(from, g, goal) >= room)
-        && n.poses.iter().all(|q| dist(q, &goal) >= room);
-    clear || on_a_last_leg_away(n, from, to, goal, s)
-}
-
-/// [`way_is_clear_of`]'s last leg: `n`, at `from`, steers straight for its goal (`to`), off
-/// `goal`'s `d_min` disc, and neither that line nor its plan comes closer to `goal`.
-fn on_a_last_leg_away(
-    n: &Neighbour,
-    from: [f64; 2],
-    to: [f64; 2],
-    goal: [f64; 2],
-    s: &MpcSettings,
-) -> bool {
-    let Some(own) = n.goal else {
-        return false;
-    };
-    let towards = (goal[0] - from[0]) * (to[0] - from[0]) + (goal[1] - from[1]) * (to[1] - from[1]);
-    dist(&own, &to) < 1e-6
-        && dist(&from, &goal) >= s.d_min
-        && towards <= 0.0
-        && n.poses
-            .windows(2)
-            .all(|w| dist(&w[1], &goal) >= dist(&w[0], &goal) - 1e-3)
+        && n.poses.iter().all(|q| dist(q, &goal) >= room)
 }
 
 /// Where a parked robot gives way to `traveller`: sideways off the traveller's way (the lines
@@ -1007,45 +975,6 @@ mod tests {
             "arrived"
         );
         assert!(way_is_clear_of(goal, 9, &[], &s), "gone");
-    }
-
-    /// A robot on its last leg away from our goal no longer needs it, though its way still runs
-    /// within the clearance; one that steers for any other point, heads back, or still stands on
-    /// the goal's `d_min` disc does.
-    #[test]
-    fn a_robot_on_its_last_leg_away_from_the_goal_needs_it_no_more() {
-        let s = MpcSettings::default();
-        let goal = [1.0, 1.0];
-        // 0.28 m past the goal, driving on to its own goal 0.5 m further: its line starts
-        // within d_min + 0.1 of ours.
-        let from = [1.28, 1.0];
-        let own = [1.78, 1.0];
-        let plan = |dx: f64| -> Vec<[f64; 3]> {
-            (0..21)
-                .map(|k| [from[0] + dx * k as f64, from[1], 0.0])
-                .collect()
-        };
-        let traveller = |heading_for: [f64; 2], poses: Vec<[f64; 3]>| Neighbour {
-            id: 3,
-            poses,
-            heading_for: Some(heading_for),
-            goal: Some(own),
-            parked: false,
-            giving_way: false,
-        };
-        let clear = |n: Neighbour| way_is_clear_of(goal, 3, &[n], &s);
-        assert!(clear(traveller(own, plan(0.02))), "last leg away");
-        assert!(
-            !clear(traveller([1.5, 1.4], plan(0.02))),
-            "steering round others: it may turn back"
-        );
-        assert!(!clear(traveller(own, plan(-0.005))), "its plan comes back");
-        let mut on_the_disc = traveller(own, plan(0.02));
-        on_the_disc.poses[0] = [1.2, 1.0, 0.0];
-        assert!(!clear(on_the_disc), "still within d_min of the goal");
-        let mut towards = traveller([0.6, 1.0], plan(0.0));
-        towards.goal = Some([0.6, 1.0]);
-        assert!(!clear(towards), "its last leg runs over the goal");
     }
 
     /// What `--steering` reports follows the supervisor's state: no target, the waypoint, some
