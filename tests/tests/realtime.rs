@@ -400,7 +400,18 @@ fn processes_fleet_stops_cleanly_on_sigint() {
         assert!(Instant::now() < deadline, "agent 3 never answered");
         std::thread::sleep(Duration::from_millis(200));
     }
-    std::thread::sleep(Duration::from_secs(1));
+    // Ticking: states of a few ticks seen from outside. A fixed second after agent 3 answered
+    // was not always enough: under CI's load the run was once stopped at tick 0 (the other
+    // agents were not up yet), and the summary's `ticks > 0` failed.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        let session = connect(&endpoint).await;
+        let (_states, seen) = record_states(&session, &Keys::new(fleet)).await;
+        wait_for_ticks(&seen, 5).await;
+    });
     run.interrupt();
     let status = run
         .wait_for(Duration::from_secs(20))
