@@ -322,9 +322,11 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                 }
             }
             "random" => {
+                for &n in &spec.sizes {
+                    robot_count("--sizes", n)?;
+                }
                 for (label, area) in [("random-0.8", 0.8), ("random-0.5", 0.5)] {
                     for &n in &spec.sizes {
-                        robot_count("--sizes", n)?;
                         for seed in seeds.clone() {
                             let source = random_file(n, area, seed);
                             push(label, random(n, area, seed), source)?;

@@ -401,8 +401,9 @@ fn processes_fleet_stops_cleanly_on_sigint() {
         std::thread::sleep(Duration::from_millis(200));
     }
     // Ticking: states of a few ticks seen from outside. A fixed second after agent 3 answered
-    // was not always enough: under CI's load the run was once stopped at tick 0 (the other
-    // agents were not up yet), and the summary's `ticks > 0` failed.
+    // was not always enough: under CI's load the run was once stopped at tick 0 and the
+    // summary's `ticks > 0` failed (most likely the other agents were not up yet; not caught in
+    // the act).
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
