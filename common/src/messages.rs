@@ -147,6 +147,11 @@ pub enum EventKind {
     GoalBlocked,
     /// It no longer is (detail: `{by}`, who was in the way).
     GoalUnblocked,
+    /// It left its goal to make room for a robot on its way, and comes back once that robot's
+    /// way is clear (detail: `{to}`, the robot it makes room for). Said when each trip starts, so
+    /// an operator sees why a robot that had arrived moves again, and robots that keep making
+    /// room for each other show up as such.
+    GivingWay,
 }
 
 impl EventKind {
@@ -161,6 +166,7 @@ impl EventKind {
             EventKind::Fallback => "fallback",
             EventKind::GoalBlocked => "goal_blocked",
             EventKind::GoalUnblocked => "goal_unblocked",
+            EventKind::GivingWay => "giving_way",
         }
     }
 }

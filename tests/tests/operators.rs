@@ -122,3 +122,69 @@ fn goals_from_python_accepted_rejected_and_reached() {
         "{kinds:?}"
     );
 }
+
+/// Robot 1 stands at its goal in the one gap of a wall of idle robots 0.5 m apart (nobody
+/// passes between two of them, nor between the wall's ends and the arena's edge); robot 0 must
+/// go through that gap.
+const GAP_IN_A_WALL: &str = r#"name = "gap_in_a_wall"
+max_time = 25
+arena = { min = [-2.0, -1.8], max = [2.0, 1.8] }
+agents = [
+  { start = [-1.0, 0.0, 0.0], goal = [1.0, 0.0] },
+  { start = [0.0, 0.0, 1.5708], goal = [0.0, 0.0] },
+  { start = [0.0, 0.5, 1.5708] },
+  { start = [0.0, -0.5, 1.5708] },
+  { start = [0.0, 1.0, 1.5708] },
+  { start = [0.0, -1.0, 1.5708] },
+  { start = [0.0, 1.5, 1.5708] },
+  { start = [0.0, -1.5, 1.5708] },
+]
+"#;
+
+/// A robot that leaves its goal to make room says so: the parked robot in the gap puts a
+/// `giving_way {to: 0}` event on its event key, which a Python watcher receives, nobody else
+/// gives way, and everyone arrives.
+#[test]
+fn a_robot_that_makes_room_says_so_in_an_event() {
+    let fleet = "it-give-way";
+    let scene = tmp("gap_in_a_wall.toml");
+    std::fs::write(&scene, GAP_IN_A_WALL).unwrap();
+    let (summary, watch) = (tmp("give-way.json"), tmp("give-way-watch.json"));
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        scene.to_str().unwrap(),
+        fleet,
+        &summary,
+        &["--wait-observers", "1"],
+    );
+    let watcher = Command::new("python3")
+        .arg(repo().join("scripts/watch_fleet.py"))
+        .args(["-e", &endpoint, "--fleet", fleet, "--quiet"])
+        .args(["--timeout", "120", "--json-out"])
+        .arg(&watch)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(watcher.success());
+    assert_eq!(run.0.wait().unwrap().code(), Some(0));
+    let sum = read_summary(&summary);
+    assert!(sum.success && sum.collisions == 0, "{}", sum.table());
+    let w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&watch).unwrap()).unwrap();
+    let giving_way: Vec<(u64, u64)> = w["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["kind"] == "giving_way")
+        .map(|e| {
+            (
+                e["id"].as_u64().unwrap(),
+                e["detail"]["to"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert!(!giving_way.is_empty(), "{}", w["events"]);
+    assert!(giving_way.iter().all(|&e| e == (1, 0)), "{giving_way:?}");
+}

@@ -20,7 +20,7 @@ mod events;
 mod goals;
 mod ticks;
 
-use crate::{neighbours, Controller, Neighbour, Observation, StepOutput};
+use crate::{neighbours, Controller, Neighbour, Observation, Steering, StepOutput};
 use anyhow::anyhow;
 use barrier::Barrier;
 use cache::{PlanCache, PlanSubscriptions};
@@ -151,6 +151,8 @@ struct AgentNode {
     reached: usize,
     /// The robot standing on this robot's goal, as last reported.
     blocked_by: Option<u32>,
+    /// The robot this one made room for in the last cycle, if it was giving way.
+    giving_way_to: Option<u32>,
     /// The predecessor whose barrier wait timed out, and the cycle it did: waited for briefly
     /// until it publishes again.
     silent_predecessor: Option<(u32, u64)>,
@@ -337,6 +339,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         last_tick: None,
         reached: 0,
         blocked_by: None,
+        giving_way_to: None,
         silent_predecessor: None,
         silent: Default::default(),
     };
@@ -743,7 +746,8 @@ impl AgentNode {
             .collect()
     }
 
-    /// A fallback, a goal that became blocked or free, waypoints reached.
+    /// A fallback, a goal that became blocked or free, a trip to make room begun, waypoints
+    /// reached.
     async fn cycle_events(&mut self, k: u64, out: &StepOutput, pose: &Pose) {
         if out.plan.status != ControlStatus::Solved && out.plan.status != ControlStatus::Idle {
             let detail = serde_json::json!(out.plan.status);
@@ -761,6 +765,15 @@ impl AgentNode {
                 .await;
             self.blocked_by = blocked_by;
         }
+        let giving_way_to = match self.controller.steering().0 {
+            Steering::GivingWay { to } => Some(to),
+            _ => None,
+        };
+        if giving_way_to.is_some() && giving_way_to != self.giving_way_to {
+            let detail = serde_json::json!({ "to": giving_way_to });
+            self.events.put(k, EventKind::GivingWay, detail).await;
+        }
+        self.giving_way_to = giving_way_to;
         let progress = self.controller.route_progress(pose);
         self.events.progress(k, progress, &mut self.reached).await;
     }
