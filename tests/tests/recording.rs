@@ -87,6 +87,22 @@ fn recorded_intersection_reads_back_in_python() {
         "{views}"
     );
     assert_eq!(views["events"][0], "TextLog", "{views}");
+    // Every robot's arrival is in the events, the last one's too: its agent says it on the
+    // final tick, after the simulator has put the summary (the logger used to close on the
+    // summary and lose it).
+    let texts: Vec<&str> = r["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[1].as_str().unwrap())
+        .collect();
+    for robot in 0..4 {
+        let wanted = format!("r{robot} route_finished");
+        assert!(
+            texts.iter().any(|t| t.starts_with(&wanted)),
+            "{wanted}: {texts:?}"
+        );
+    }
     let series: Vec<f64> = (0..=sum.ticks)
         .map(|k| {
             r["min_distance"][k.to_string()]

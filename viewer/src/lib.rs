@@ -28,7 +28,7 @@ use common::keys::Keys;
 use common::messages::{EventKind, EventMsg, MetricsMsg, PlanMsg, StateMsg, Summary, TickMsg};
 use common::Scenario;
 use rerun::RecordingStream;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::Duration;
@@ -65,9 +65,22 @@ enum Msg {
     Metrics(Vec<u8>),
     Event(Vec<u8>),
     Summary(Vec<u8>),
+    /// An agent's liveliness token came (`alive`) or went.
+    Agent {
+        id: u32,
+        alive: bool,
+    },
     /// The simulator is gone, or the user interrupted us: flush and close the file.
     Stop,
 }
+
+/// How long the recording waits after the summary for the agents' last events: a route that
+/// the final tick completes is said by its agent as it sees that tick, after the simulator has
+/// put the summary (seen: the last robot's `goal_reached` and `route_finished` missing from
+/// every recording). It closes sooner once every agent it saw has gone.
+const AFTER_SUMMARY: Duration = Duration::from_secs(2);
+/// And how long after the last agent's token has gone.
+const AFTER_LAST_AGENT: Duration = Duration::from_millis(500);
 
 /// Builds the recording stream for the requested sinks.
 pub fn recording(opts: &ViewerOptions) -> anyhow::Result<RecordingStream> {
@@ -197,6 +210,8 @@ struct Logger {
     trails: Trails,
     batch: PlanBatch,
     report: ViewerReport,
+    /// Agents whose liveliness tokens are up.
+    agents_up: BTreeSet<u32>,
 }
 
 impl Logger {
@@ -217,6 +232,7 @@ impl Logger {
             trails: Trails::default(),
             batch: PlanBatch::default(),
             report: ViewerReport::default(),
+            agents_up: BTreeSet::new(),
         };
         logger.log_static()?;
         Ok(logger)
@@ -237,6 +253,13 @@ impl Logger {
             Msg::Summary(b) => {
                 self.on_summary(serde_json::from_slice(&b)?)?;
                 return Ok(true);
+            }
+            Msg::Agent { id, alive } => {
+                if alive {
+                    self.agents_up.insert(id);
+                } else {
+                    self.agents_up.remove(&id);
+                }
             }
             Msg::Stop => return Ok(true),
         }
@@ -509,14 +532,40 @@ fn log_loop(mut logger: Logger, rx: mpsc::Receiver<Msg>) -> ViewerReport {
     if let Err(e) = logger.log_goals() {
         tracing::warn!("viewer: goals: {e:#}");
     }
+    let handle = |logger: &mut Logger, msg| match logger.handle(msg) {
+        Ok(done) => done,
+        Err(e) => {
+            logger.report.malformed += 1;
+            tracing::warn!("viewer: skipped a message: {e:#}");
+            false
+        }
+    };
     while let Ok(msg) = rx.recv() {
-        match logger.handle(msg) {
-            Ok(true) => break,
-            Ok(false) => {}
-            Err(e) => {
-                logger.report.malformed += 1;
-                tracing::warn!("viewer: skipped a message: {e:#}");
+        if handle(&mut logger, msg) {
+            break;
+        }
+    }
+    // The agents' last events come after the summary: take them until every agent is gone, and
+    // a little longer (not after an interrupt of ours, which should close the file at once).
+    let mut until = std::time::Instant::now() + AFTER_SUMMARY;
+    let mut gone = false;
+    while logger.report.summary.is_some() {
+        if !gone && logger.agents_up.is_empty() {
+            // A token's end is a declaration, which zenoh may deliver before the data put just
+            // ahead of it (measured: under load the last robot's events came after its token had
+            // gone).
+            gone = true;
+            until = until.min(std::time::Instant::now() + AFTER_LAST_AGENT);
+        }
+        let Some(left) = until.checked_duration_since(std::time::Instant::now()) else {
+            break;
+        };
+        match rx.recv_timeout(left) {
+            Ok(msg @ (Msg::Event(_) | Msg::Agent { .. })) => {
+                handle(&mut logger, msg);
             }
+            Ok(_) => {}
+            Err(_) => break,
         }
     }
     logger.finish()
@@ -570,6 +619,20 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
     let _summary = session
         .declare_subscriber(keys.sim_summary())
         .callback(forward(Msg::Summary))
+        .await
+        .map_err(z)?;
+    let agents = tx.clone();
+    let agent_keys = keys.clone();
+    let _agents = session
+        .liveliness()
+        .declare_subscriber(keys.alive_role("agent"))
+        .history(true)
+        .callback(move |s| {
+            if let Some(id) = agent_keys.alive_id_of(s.key_expr().as_str()) {
+                let alive = s.kind() == zenoh::sample::SampleKind::Put;
+                let _ = agents.send(Msg::Agent { id, alive });
+            }
+        })
         .await
         .map_err(z)?;
     let stop = tx.clone();
