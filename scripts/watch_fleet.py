@@ -118,8 +118,22 @@ def main() -> int:
                 summary.update(msg)
                 done.set()
 
+    agents_up = set()
+
+    def on_agent_token(sample):
+        try:
+            i = int(str(sample.key_expr).rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                agents_up.add(i)
+            else:
+                agents_up.discard(i)
+
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(f"{prefix}/**", on_sample)
+        agents = session.liveliness().declare_subscriber(f"{prefix}/alive/agent/*", on_agent_token, history=True)
         missing = wait_for_agents(session, prefix, min(args.timeout, 10.0) if args.timeout > 0 else 10.0)
         if missing:
             print(f"watch_fleet: agents {missing} are not up; watching without them", file=sys.stderr)
@@ -131,8 +145,19 @@ def main() -> int:
         if not ended:
             print("watch_fleet: no summary before the timeout", file=sys.stderr)
             return 1
-        time.sleep(0.2)  # let the last states arrive
+        if done.is_set():
+            # The agents' last events (what the final tick completed) come after the summary:
+            # wait until every agent has gone and 0.5 s more (the end of a token can reach us
+            # before the data put just ahead of it), at most 2 s (docs/design.md, "Recordings").
+            until = time.monotonic() + 2.0
+            while time.monotonic() < until:
+                with lock:
+                    if not agents_up:
+                        break
+                time.sleep(0.02)
+            time.sleep(max(0.0, min(0.5, until - time.monotonic())))
         token.undeclare()
+        agents.undeclare()
         sub.undeclare()
 
     with lock:
