@@ -3,8 +3,9 @@
 
 Subscribes to dmpc/<fleet>/**, holds an observer liveliness token (so that a simulator started
 with --wait-observers waits for it), and computes its own figures from the robots' published
-states: ticks seen per robot, plans seen per robot, and the minimum pairwise distance. Stops when
-the simulator puts sim/summary. Prints every agent event (goal accepted/rejected/reached, route
+states: ticks seen per robot, plans seen per robot, and the minimum pairwise distance. Stops after
+the simulator puts sim/summary, once the agents' last events are in (every agent gone and 0.5 s
+more, at most 2 s), or on Ctrl-C. Prints every agent event (goal accepted/rejected/reached, route
 finished, fallback) as it arrives.
 
     python3 scripts/watch_fleet.py --connect tcp/127.0.0.1:7447 --fleet demo --json-out watch.json
@@ -150,12 +151,15 @@ def main() -> int:
             # wait until every agent has gone and 0.5 s more (the end of a token can reach us
             # before the data put just ahead of it), at most 2 s (docs/design.md, "Recordings").
             until = time.monotonic() + 2.0
-            while time.monotonic() < until:
-                with lock:
-                    if not agents_up:
-                        break
-                time.sleep(0.02)
-            time.sleep(max(0.0, min(0.5, until - time.monotonic())))
+            try:
+                while time.monotonic() < until:
+                    with lock:
+                        if not agents_up:
+                            break
+                    time.sleep(0.02)
+                time.sleep(max(0.0, min(0.5, until - time.monotonic())))
+            except KeyboardInterrupt:
+                pass  # the operator stopped watching: report what was seen
         token.undeclare()
         agents.undeclare()
         sub.undeclare()

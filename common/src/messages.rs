@@ -456,6 +456,7 @@ mod tests {
             Fallback,
             GoalBlocked,
             GoalUnblocked,
+            GivingWay,
         ] {
             assert_eq!(serde_json::to_value(k).unwrap(), k.as_str());
         }

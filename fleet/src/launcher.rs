@@ -213,7 +213,7 @@ pub async fn run_embedded(
     .await;
     agents.abort_all();
     if let Some(l) = logger {
-        // The logger closes the file when the summary arrives.
+        // The logger closes the file after the summary and the agents' last events.
         match tokio::time::timeout(Duration::from_secs(30), l).await {
             Ok(Ok(Ok(_))) => {}
             Ok(Ok(Err(e))) => bail!("recording: {e:#}"),

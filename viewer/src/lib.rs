@@ -70,8 +70,11 @@ enum Msg {
         id: u32,
         alive: bool,
     },
-    /// The simulator is gone, or the user interrupted us: flush and close the file.
+    /// The simulator is gone: flush and close the file.
     Stop,
+    /// The user interrupted us (SIGINT/SIGTERM to the `viewer` binary): close the file at once,
+    /// also while waiting for the agents' last events.
+    Interrupt,
 }
 
 /// How long the recording waits after the summary for the agents' last events: a route that
@@ -261,7 +264,7 @@ impl Logger {
                     self.agents_up.remove(&id);
                 }
             }
-            Msg::Stop => return Ok(true),
+            Msg::Stop | Msg::Interrupt => return Ok(true),
         }
         Ok(false)
     }
@@ -564,6 +567,8 @@ fn log_loop(mut logger: Logger, rx: mpsc::Receiver<Msg>) -> ViewerReport {
             Ok(msg @ (Msg::Event(_) | Msg::Agent { .. })) => {
                 handle(&mut logger, msg);
             }
+            Ok(Msg::Interrupt) => break,
+            // The simulator's token goes 0.25 s after its summary: no reason to stop.
             Ok(_) => {}
             Err(_) => break,
         }
@@ -651,7 +656,7 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         let interrupt = tx.clone();
         tokio::spawn(async move {
             signals.next().await;
-            let _ = interrupt.send(Msg::Stop);
+            let _ = interrupt.send(Msg::Interrupt);
         });
     }
     drop(tx);

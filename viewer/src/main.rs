@@ -1,5 +1,6 @@
 //! `viewer --save FILE.rrd` / `viewer --rerun [URL]`: logs a fleet to Rerun until the run's
-//! summary arrives (or the simulator disappears, or SIGINT/SIGTERM), then closes the file.
+//! summary and the agents' last events have arrived (or the simulator disappears, or
+//! SIGINT/SIGTERM), then closes the file.
 
 use clap::Parser;
 use common::zenoh_args::{open, ZenohArgs};

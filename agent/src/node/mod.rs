@@ -411,6 +411,10 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
             tick_gate.rejected_total() + node.cache.rejected() + node.goals.rejected();
         if tick.done {
             node.last_progress(&tick).await;
+            // Linger briefly before the token and the session go: what was just put may still be
+            // queued (the simulator does the same after its summary), and observers take the
+            // token's end for "its events are all out" (docs/design.md, "Recordings").
+            tokio::time::sleep(LAST_EVENTS_LINGER).await;
             break;
         }
         node.cycle(&tick).await?;
@@ -805,6 +809,9 @@ impl AgentNode {
         }
     }
 }
+
+/// How long an agent stays after its last events, before its token and session go.
+const LAST_EVENTS_LINGER: Duration = Duration::from_millis(200);
 
 /// How long an agent already found silent is waited for: a tenth of the whole wait, at least
 /// 10 ms (it may have come back; a whole wait every cycle would stretch a real-time clock).
