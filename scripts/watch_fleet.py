@@ -22,7 +22,34 @@ import time
 import zenoh
 
 
-def wait_for_agents(session, prefix: str, timeout: float) -> list:
+class AgentTokens:
+    """The ids of the agents whose liveliness tokens are up, kept current by a subscriber."""
+
+    def __init__(self, session, prefix: str):
+        self._lock = threading.Lock()
+        self._alive = set()
+        self._sub = session.liveliness().declare_subscriber(f"{prefix}/alive/agent/*", self._on_token, history=True)
+
+    def _on_token(self, sample):
+        try:
+            i = int(str(sample.key_expr).rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(i)
+            else:
+                self._alive.discard(i)
+
+    def alive(self) -> set:
+        with self._lock:
+            return set(self._alive)
+
+    def undeclare(self):
+        self._sub.undeclare()
+
+
+def wait_for_agents(session, prefix: str, tokens: AgentTokens, timeout: float) -> list:
     """Waits until every agent of the scenario (asked from sim/scenario) holds its liveliness
     token, and returns the ids still missing after `timeout` seconds.
 
@@ -42,31 +69,21 @@ def wait_for_agents(session, prefix: str, timeout: float) -> list:
             time.sleep(0.1)
     if ids is None:
         return ["(no scenario from the simulator)"]
-    alive = set()
-    lock = threading.Lock()
+    while time.monotonic() < deadline:
+        if tokens.alive().issuperset(ids):
+            return []
+        time.sleep(0.02)
+    return sorted(set(ids) - tokens.alive())
 
-    def on_token(sample):
-        try:
-            i = int(str(sample.key_expr).rsplit("/", 1)[1])
-        except ValueError:
-            return
-        with lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                alive.add(i)
-            else:
-                alive.discard(i)
 
-    sub = session.liveliness().declare_subscriber(f"{prefix}/alive/agent/*", on_token, history=True)
-    try:
-        while time.monotonic() < deadline:
-            with lock:
-                if alive.issuperset(ids):
-                    return []
-            time.sleep(0.02)
-        with lock:
-            return sorted(set(ids) - alive)
-    finally:
-        sub.undeclare()
+def wait_for_last_events(tokens: AgentTokens):
+    """After the summary: the agents' last events (what the final tick completed) come after it.
+    Waits until every agent has gone and 0.5 s more (the end of a token can reach us before the
+    data put just ahead of it), at most 2 s (docs/design.md, "Recordings")."""
+    until = time.monotonic() + 2.0
+    while time.monotonic() < until and tokens.alive():
+        time.sleep(0.02)
+    time.sleep(max(0.0, min(0.5, until - time.monotonic())))
 
 
 def main() -> int:
@@ -119,23 +136,10 @@ def main() -> int:
                 summary.update(msg)
                 done.set()
 
-    agents_up = set()
-
-    def on_agent_token(sample):
-        try:
-            i = int(str(sample.key_expr).rsplit("/", 1)[1])
-        except ValueError:
-            return
-        with lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                agents_up.add(i)
-            else:
-                agents_up.discard(i)
-
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(f"{prefix}/**", on_sample)
-        agents = session.liveliness().declare_subscriber(f"{prefix}/alive/agent/*", on_agent_token, history=True)
-        missing = wait_for_agents(session, prefix, min(args.timeout, 10.0) if args.timeout > 0 else 10.0)
+        agents = AgentTokens(session, prefix)
+        missing = wait_for_agents(session, prefix, agents, min(args.timeout, 10.0) if args.timeout > 0 else 10.0)
         if missing:
             print(f"watch_fleet: agents {missing} are not up; watching without them", file=sys.stderr)
         token = session.liveliness().declare_token(f"{prefix}/alive/observer/py-{os.getpid()}")
@@ -147,17 +151,8 @@ def main() -> int:
             print("watch_fleet: no summary before the timeout", file=sys.stderr)
             return 1
         if done.is_set():
-            # The agents' last events (what the final tick completed) come after the summary:
-            # wait until every agent has gone and 0.5 s more (the end of a token can reach us
-            # before the data put just ahead of it), at most 2 s (docs/design.md, "Recordings").
-            until = time.monotonic() + 2.0
             try:
-                while time.monotonic() < until:
-                    with lock:
-                        if not agents_up:
-                            break
-                    time.sleep(0.02)
-                time.sleep(max(0.0, min(0.5, until - time.monotonic())))
+                wait_for_last_events(agents)
             except KeyboardInterrupt:
                 pass  # the operator stopped watching: report what was seen
         token.undeclare()

@@ -89,6 +89,16 @@ pub fn read_rrd(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// The texts of a recording's `events` log (`r1 goal_accepted {...}`), from [`read_rrd`].
+pub fn rrd_event_texts(r: &serde_json::Value) -> Vec<&str> {
+    r["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e[1].as_str().unwrap())
+        .collect()
+}
+
 /// Runs `scripts/send_goal.py` (eclipse-zenoh) against a fleet and returns its output.
 pub fn send_goal(endpoint: &str, fleet: &str, args: &[&str]) -> Output {
     Command::new("python3")

@@ -8,7 +8,8 @@ use common::keys::Keys;
 use common::messages::{Ended, EventMsg, StateMsg};
 use common::zenoh_args::{open, ZenohArgs};
 use fleet_tests::{
-    assert_bad_goals_rejected, read_rrd, read_summary, send_goal, spawn_fleet, tmp, RunningFleet,
+    assert_bad_goals_rejected, read_rrd, read_summary, rrd_event_texts, send_goal, spawn_fleet,
+    tmp, RunningFleet,
 };
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -322,12 +323,7 @@ async fn realtime_fleet_follows_goals_and_routes_from_python() {
     // The recording, read back by rerun-sdk, holds it all up to the stop: the events, the goals
     // as operators changed them, the last tick and the summary.
     let r = read_rrd(&rrd);
-    let texts: Vec<&str> = r["events"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e[1].as_str().unwrap())
-        .collect();
+    let texts = rrd_event_texts(&r);
     for wanted in [
         "r1 goal_accepted",
         "r1 goal_rejected",

@@ -2,7 +2,7 @@
 //! mid-run whose file still loads.
 
 use common::messages::Summary;
-use fleet_tests::{binary, read_rrd, read_summary, repo, run_ok, tmp};
+use fleet_tests::{binary, read_rrd, read_summary, repo, rrd_event_texts, run_ok, tmp};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -90,12 +90,7 @@ fn recorded_intersection_reads_back_in_python() {
     // Every robot's arrival is in the events, the last one's too: its agent says it on the
     // final tick, after the simulator has put the summary (the logger used to close on the
     // summary and lose it).
-    let texts: Vec<&str> = r["events"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e[1].as_str().unwrap())
-        .collect();
+    let texts = rrd_event_texts(&r);
     for robot in 0..4 {
         let wanted = format!("r{robot} route_finished");
         assert!(
