@@ -21,7 +21,7 @@ A client without credentials, or with a wrong password, is refused at the handsh
 
 Passwords are drawn at random (`secrets`); keep the directory private. With `--tls CERT KEY CA`
 the router listens encrypted (give `quic/...` endpoints; `tls/...` works too, but zenoh 1.10.2's
-TLS-over-TCP link drops messages under load, README) and clients check its certificate. With
+TLS-over-TCP link drops messages under load, docs/operations.md) and clients check its certificate. With
 `--mtls CA_KEY` as well (the key of that CA), every role also gets its own client certificate,
 common name = the role, signed by the CA (`<role>.pem`, `<role>.key`, with `openssl`); the router
 requires one (mutual TLS) and the ACL's subjects are then the password *and* the certificate: a

@@ -11,7 +11,7 @@ use std::fmt;
 #[serde(rename_all = "lowercase")]
 pub enum CollisionMode {
     /// The paper's Manhattan form (13)–(14) taken literally: auxiliaries `a_x >= |dx|`,
-    /// `a_y >= |dy|`, `a_x + a_y + s >= d_min`. It restricts nothing (see the README); kept to
+    /// `a_y >= |dy|`, `a_x + a_y + s >= d_min`. It restricts nothing (docs/controller.md); kept to
     /// reproduce the paper.
     Paper,
     /// One L1 face, chosen by the signs of the predicted offsets:
@@ -279,8 +279,8 @@ pub struct MpcSettings {
     /// four-way intersection met as a braking cluster in the centre, whose way out depended on
     /// 1e-8 differences between solvers (19.5–29.9 s). At 1.6 m (about a second of steering
     /// before the rows engage) it runs as a roundabout in 19.6–19.7 s with either solver; at 2.0 m the
-    /// dense random scenes detour too often (tuning seeds 1000–1009, README "How jams are
-    /// resolved").
+    /// dense random scenes detour too often (tuning seeds 1000–1009, docs/controller.md "How jams
+    /// are resolved").
     pub pass_range: f64,
     /// A roundabout where the ways of three or more robots meet within `pass_range`: the way to
     /// the target turns onto the right tangent of a disc round the meeting point, so that they

@@ -192,7 +192,7 @@ pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String>
                 })
                 .collect();
             // Fisher–Yates by hand rather than `SliceRandom::shuffle` (which draws u32 indices):
-            // the scenes the README and docs/benchmarks.md report were drawn with this one.
+            // the scenes the README and docs/results.md report were drawn with this one.
             let mut to: Vec<usize> = (0..n).collect();
             for i in (1..n).rev() {
                 to.swap(i, rng.gen_range(0..=i));
@@ -699,7 +699,7 @@ pub fn suite_rows(results: &[SceneResult]) -> Vec<SuiteRow> {
     rows
 }
 
-/// The per-suite table as Markdown (what the README shows).
+/// The per-suite table as Markdown (what docs/results.md shows).
 pub fn table(rows: &[SuiteRow]) -> String {
     let mut out = String::from(
         "| suite | N | scenes | controller | success | contact-free | arrived | makespan/bound median | worst | min distance (m) |\n|---|---|---|---|---|---|---|---|---|---|\n",

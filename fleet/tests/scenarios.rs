@@ -49,7 +49,7 @@ fn intersection4_manhattan() {
 /// Scenes invented after the roundabout was chosen (docs/benchmarks.md, "The roundabout"): two
 /// platoons crossing square to each other (the roundabout's case: 24.7 s, 27.4 s without it) and
 /// two swapping head on in lanes 0.3 m apart (26.8 s, seven detours). Manhattan mode does not
-/// finish either (see the README, "Results"), so only the default mode is held to them.
+/// finish either (see docs/results.md, "The paper's cases"), so only the default mode is held to them.
 #[test]
 fn platoons_cross8_hyperplane() {
     check(shipped("platoons_cross8.toml"), CollisionMode::Hyperplane);
@@ -94,7 +94,7 @@ fn every_invented_scene_arrives_without_contact() {
 
 /// A drawn formation change of each kind, at its smallest and largest size, on a tuning seed of
 /// the `formations` suite (`fleet::bench::formation_file`): every robot arrives, and no pair
-/// comes closer than d_safe. The suite's figures on fresh seeds: README, "Formation changes".
+/// comes closer than d_safe. The suite's figures on fresh seeds: docs/results.md, "Formation changes".
 #[test]
 fn a_drawn_formation_change_of_each_kind_arrives_without_contact() {
     for (kind, sizes) in fleet::bench::FORMATIONS {

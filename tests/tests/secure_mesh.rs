@@ -219,7 +219,7 @@ fn passed_the_mtls_checks(report: &str) {
 /// The same identities over TLS over TCP, with mutual TLS (as the QUIC test below): the outside
 /// checks, the two of mTLS, and a run equal to the reference. zenoh 1.10.2's own TLS link read and
 /// wrote one rustls stream from two tasks at once (eclipse-zenoh/zenoh#2557): links closed under
-/// load and 6 of 7 such runs left the reference (one with a collision, README). It passes with
+/// load and 6 of 7 such runs left the reference (one with a collision, docs/operations.md). It passes with
 /// our copy of the link (`vendor/zenoh-link-tls`) in the binaries and in zenohd
 /// (`scripts/install-zenohd`).
 #[test]

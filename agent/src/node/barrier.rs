@@ -132,7 +132,7 @@ impl Barrier {
 /// With `again`, a get that ends *early* without the plan is asked again until the deadline
 /// (after 1 ms, doubling to at most 20 ms between tries): zenoh ends a query with an empty final
 /// reply at once when its route has no queryable yet, and it does so in cases where the queryable
-/// does exist — through zenohd over TLS (barrier timeouts in lockstep, README "With identities"),
+/// does exist — through zenohd over TLS (barrier timeouts in lockstep, docs/operations.md "With identities"),
 /// and right after a reconnection (eclipse-zenoh/zenoh#2767: "Query immediately returns zero
 /// replies after queryable reconnect", 1.10.0). An asked agent that really has no queryable then
 /// costs the whole `timeout` once; the callers ask without `again` (one get, an empty answer is

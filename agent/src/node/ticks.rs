@@ -16,8 +16,8 @@
 //! * `done` is believed only after a tick was acted on, and like any tick within the window.
 //!
 //! What a check cannot tell apart is a forged tick with the right number: on an open mesh anyone
-//! may publish on `sim/tick`; the shipped access-control configuration (README, "With identities
-//! and access control") lets only the simulator do so.
+//! may publish on `sim/tick`; the shipped access-control configuration (docs/operations.md, "With
+//! identities and access control") lets only the simulator do so.
 
 use common::messages::TickMsg;
 use std::collections::{BTreeMap, BTreeSet};
