@@ -843,6 +843,63 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
     assert!(sum.watchdog_holds >= 17, "{}", sum.table());
 }
 
+/// Real time, embedded (every role a session of one process, as `fleet run` starts it): an
+/// operator's watcher (`scripts/watch_fleet.py`) is paused — Ctrl-Z, SIGSTOP — for the rest of
+/// the run. Its links stop being read; ten seconds later (zenoh's lease) every session drops its
+/// link to it. With zenoh's TCP link as released (SO_LINGER 10 s), each of those closes blocked
+/// one of zenoh's two RX threads, shared by every session of the process, for up to 10 s: the
+/// agents heard no tick for 30 s, 2,400 robot-ticks were held and a robot never arrived. With
+/// our copy of the link (no linger, `vendor/zenoh-link-tcp`) nobody waits for the paused
+/// watcher.
+#[test]
+fn a_paused_observer_costs_a_real_time_fleet_nothing() {
+    let fleet = "it-rt-paused-observer";
+    let summary = tmp("rt-paused-observer.json");
+    // The simulator waits for the watcher's observer token, which the watcher declares once it
+    // sees every agent: by tick 0 it has a link to every session.
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet(
+        "circle8.toml",
+        fleet,
+        &summary,
+        &["--realtime", "--until", "arrived", "--wait-observers", "1"],
+    );
+    let watcher = fleet_tests::ChildGuard(
+        std::process::Command::new("python3")
+            .arg(fleet_tests::repo().join("scripts/watch_fleet.py"))
+            .args([
+                "-e",
+                &endpoint,
+                "--fleet",
+                fleet,
+                "--timeout",
+                "0",
+                "--quiet",
+            ])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // Under way for 2 s, then paused until the run has ended (circle8: ~20 s, so the lease of
+    // its links runs out mid-run).
+    std::thread::sleep(Duration::from_secs(2));
+    let pid = watcher.0.id() as libc::pid_t;
+    // SAFETY: kill(2) on a process this test started and has not reaped.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let sum = fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(90), 8);
+    // SAFETY: as above; the guard then kills it.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    // Measured with our link: 0 held robot-ticks and 0 late commands in 3 of 3 runs. One tick per
+    // robot is the margin for a loaded machine; the released link held 2,400.
+    assert!(
+        sum.watchdog_holds <= 8 && sum.late_commands <= 8,
+        "a paused observer held the fleet: {}",
+        sum.table()
+    );
+}
+
 /// Kill the simulator of a running real-time fleet: every agent sees its token go, stops and
 /// exits 0 (no agent left waiting on a clock that will not come).
 #[test]
