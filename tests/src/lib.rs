@@ -194,6 +194,35 @@ pub fn spawn_fleet(scenario: &str, fleet: &str, summary: &Path, extra: &[&str]) 
     }
 }
 
+/// Starts `scripts/watch_fleet.py` on `endpoint` (an operator's watcher, printing events) and
+/// returns once it has printed the run's first event, i.e. once it hears the agents — or after
+/// `limit`, with `false`. Its stdout stays piped, so a test may then pause it.
+pub fn spawn_watcher(
+    endpoint: &str,
+    fleet: &str,
+    limit: std::time::Duration,
+) -> (ChildGuard, bool) {
+    use std::io::BufRead;
+    let mut child = Command::new("python3")
+        .arg(repo().join("scripts/watch_fleet.py"))
+        .args(["-e", endpoint, "--fleet", fleet, "--timeout", "0"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines() {
+            let Ok(line) = line else { break };
+            if line.starts_with("event ") {
+                let _ = tx.send(());
+            }
+        }
+    });
+    let heard = rx.recv_timeout(limit).is_ok();
+    (ChildGuard(child), heard)
+}
+
 /// A child process that is killed if the test fails before it ends (a real-time fleet would
 /// otherwise run on after the test).
 pub struct ChildGuard(pub std::process::Child);

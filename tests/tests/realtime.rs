@@ -866,25 +866,10 @@ fn a_paused_observer_costs_a_real_time_fleet_nothing() {
         &summary,
         &["--realtime", "--until", "arrived", "--wait-observers", "1"],
     );
-    let watcher = fleet_tests::ChildGuard(
-        std::process::Command::new("python3")
-            .arg(fleet_tests::repo().join("scripts/watch_fleet.py"))
-            .args([
-                "-e",
-                &endpoint,
-                "--fleet",
-                fleet,
-                "--timeout",
-                "0",
-                "--quiet",
-            ])
-            .stdout(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    // Under way for 2 s, then paused until the run has ended (circle8: ~20 s, so the lease of
-    // its links runs out mid-run).
-    std::thread::sleep(Duration::from_secs(2));
+    // Paused once it hears the run, until the run has ended (circle8: ~20 s, so the lease of its
+    // links runs out mid-run).
+    let (watcher, heard) = fleet_tests::spawn_watcher(&endpoint, fleet, Duration::from_secs(30));
+    assert!(heard, "the watcher heard no event");
     let pid = watcher.0.id() as libc::pid_t;
     // SAFETY: kill(2) on a process this test started and has not reaped.
     unsafe { libc::kill(pid, libc::SIGSTOP) };

@@ -266,6 +266,60 @@ fn run_through_zenohd_router_equals_reference() {
     same_result(&sum, &ref_sum);
 }
 
+/// Lockstep, embedded, 32 robots on a circle: an operator's watcher (`scripts/watch_fleet.py`)
+/// is paused (SIGSTOP, as Ctrl-Z does) as soon as it hears the run and stays paused. The run still equals
+/// the reference loop, bit for bit. With zenoh's TCP link as released (SO_LINGER 10 s) the
+/// sessions' closes of their links to the paused process, once its lease ran out, blocked
+/// zenoh's RX threads: the simulator stopped hearing commands and held the robots (33,161 late
+/// commands), 0 of 32 arrived in the 120 s and the run failed. The run takes ~15 s here, so the
+/// lease (10 s) runs out before it ends.
+#[test]
+fn a_paused_observer_leaves_a_lockstep_fleet_equal_to_the_reference() {
+    let path = tmp("paused-observer-circle32.toml");
+    std::fs::write(
+        &path,
+        "name = \"circle32\"\ndt = 0.1\nmax_time = 120.0\nd_safe = 0.2\n\
+         arena = { min = [-3.5, -3.5], max = [3.5, 3.5] }\n[circle]\nn = 32\nradius = 2.8\n",
+    )
+    .unwrap();
+    let s = Scenario::load(&path).unwrap();
+    let (ref_sum, ref_trace) = reference(&s);
+    let fleet = "it-paused-observer";
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+    let (summary, trace) = (tmp(&format!("{fleet}.json")), tmp(&format!("{fleet}.csv")));
+    let mut run = ChildGuard(
+        Command::new(binary("fleet"))
+            .arg("run")
+            .arg(&path)
+            .args(["--fleet", fleet, "-l", &endpoint, "--wait-observers", "1"])
+            .arg("--summary")
+            .arg(&summary)
+            .arg("--trace")
+            .arg(&trace)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // The simulator starts once the watcher's token is up (it has a link to every session then);
+    // it is paused once it has heard the first event.
+    let (watcher, heard) = fleet_tests::spawn_watcher(&endpoint, fleet, Duration::from_secs(30));
+    assert!(heard, "the watcher heard no event");
+    let pid = watcher.0.id() as libc::pid_t;
+    // SAFETY: kill(2) on a process this test started and has not reaped.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let status = run.wait_for(Duration::from_secs(180));
+    // SAFETY: as above; the guard then kills it.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    assert_eq!(status.and_then(|s| s.code()), Some(0), "the run failed");
+    let sum: Summary = read_summary(&summary);
+    same_result(&sum, &ref_sum);
+    assert_eq!(
+        std::fs::read_to_string(&trace).unwrap(),
+        ref_trace,
+        "trajectories differ"
+    );
+}
+
 /// An outside Python client (eclipse-zenoh, no project code) sees every robot's state for every
 /// tick and every plan, as JSON, and its own minimum distance equals the summary's.
 #[test]
