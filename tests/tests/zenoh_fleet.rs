@@ -9,7 +9,7 @@ use common::Scenario;
 use fleet::launcher::{free_port, run_embedded, RunOptions};
 use fleet::reference::ReferenceLoop;
 use fleet_tests::{binary, read_summary, repo, run_ok, start_zenohd, tmp, ChildGuard};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -32,6 +32,17 @@ fn same_result(a: &Summary, b: &Summary) {
         "summaries differ:\n{}\n{}",
         a.table(),
         b.table()
+    );
+}
+
+/// Asserts that a run's summary and trace files, as `fleet run --summary --trace` wrote them,
+/// are the reference loop's.
+fn written_equals_reference(summary: &Path, trace: &Path, ref_sum: &Summary, ref_trace: &str) {
+    same_result(&read_summary(summary), ref_sum);
+    assert_eq!(
+        std::fs::read_to_string(trace).unwrap(),
+        ref_trace,
+        "trajectories differ"
     );
 }
 
@@ -208,13 +219,7 @@ fn processes_equal_reference(fleet: &str, extra: &[&str]) {
             .arg("--trace")
             .arg(&trace),
     );
-    let sum: Summary = read_summary(&summary);
-    same_result(&sum, &ref_sum);
-    assert_eq!(
-        std::fs::read_to_string(&trace).unwrap(),
-        ref_trace,
-        "trajectories differ"
-    );
+    written_equals_reference(&summary, &trace, &ref_sum, &ref_trace);
 }
 
 #[test]
@@ -311,13 +316,7 @@ fn a_paused_observer_leaves_a_lockstep_fleet_equal_to_the_reference() {
     // SAFETY: as above; the guard then kills it.
     unsafe { libc::kill(pid, libc::SIGCONT) };
     assert_eq!(status.and_then(|s| s.code()), Some(0), "the run failed");
-    let sum: Summary = read_summary(&summary);
-    same_result(&sum, &ref_sum);
-    assert_eq!(
-        std::fs::read_to_string(&trace).unwrap(),
-        ref_trace,
-        "trajectories differ"
-    );
+    written_equals_reference(&summary, &trace, &ref_sum, &ref_trace);
 }
 
 /// An outside Python client (eclipse-zenoh, no project code) sees every robot's state for every
