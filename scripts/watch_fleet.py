@@ -88,6 +88,8 @@ def wait_for_last_events(tokens: AgentTokens):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", "-c", help="a zenoh configuration file (JSON5), e.g. an operator's "
+                    "from scripts/secure_mesh.py; the flags below override it")
     ap.add_argument("--connect", "-e", action="append", default=[], help="endpoint to connect to")
     ap.add_argument("--mode", "-m", default="peer", choices=["peer", "client"])
     ap.add_argument("--fleet", default="demo")
@@ -98,7 +100,7 @@ def main() -> int:
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
 
-    conf = zenoh.Config()
+    conf = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
     conf.insert_json5("mode", json.dumps(args.mode))
     if args.connect:
         conf.insert_json5("connect/endpoints", json.dumps(args.connect))
@@ -143,6 +145,8 @@ def main() -> int:
         if missing:
             print(f"watch_fleet: agents {missing} are not up; watching without them", file=sys.stderr)
         token = session.liveliness().declare_token(f"{prefix}/alive/observer/py-{os.getpid()}")
+        # On stderr (stdout may be the figures' JSON), flushed: a script or a test may wait for it.
+        print(f"watch_fleet: watching {prefix}", file=sys.stderr, flush=True)
         try:
             ended = done.wait(args.timeout if args.timeout > 0 else None)
         except KeyboardInterrupt:

@@ -194,33 +194,52 @@ pub fn spawn_fleet(scenario: &str, fleet: &str, summary: &Path, extra: &[&str]) 
     }
 }
 
-/// Starts `scripts/watch_fleet.py` on `endpoint` (an operator's watcher, printing events) and
-/// returns once it has printed the run's first event, i.e. once it hears the agents — or after
-/// `limit`, with `false`. Its stdout stays piped, so a test may then pause it.
+/// Starts `scripts/watch_fleet.py` on `endpoint`, as an operator would watch a fleet, and returns
+/// once it says it is watching (it has seen every agent's token, so it has a link to every session
+/// of the fleet, and has declared its own observer token) — or after `limit`, with `false`. With
+/// `lease_ms`, its zenoh session announces that lease instead of zenoh's 10 s: the fleet's
+/// sessions drop their links to it that long after it stops answering.
 pub fn spawn_watcher(
     endpoint: &str,
     fleet: &str,
+    lease_ms: Option<u64>,
     limit: std::time::Duration,
 ) -> (ChildGuard, bool) {
     use std::io::BufRead;
-    let mut child = Command::new("python3")
-        .arg(repo().join("scripts/watch_fleet.py"))
-        .args(["-e", endpoint, "--fleet", fleet, "--timeout", "0"])
-        .stdout(std::process::Stdio::piped())
+    let mut cmd = Command::new("python3");
+    cmd.arg(repo().join("scripts/watch_fleet.py")).args([
+        "-e",
+        endpoint,
+        "--fleet",
+        fleet,
+        "--timeout",
+        "0",
+        "--quiet",
+    ]);
+    if let Some(ms) = lease_ms {
+        let config = tmp(&format!("{fleet}-watcher.json5"));
+        let text = format!("{{ transport: {{ link: {{ tx: {{ lease: {ms} }} }} }} }}");
+        std::fs::write(&config, text).unwrap();
+        cmd.arg("--config").arg(&config);
+    }
+    let mut child = cmd
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let stdout = child.stdout.take().unwrap();
+    let stderr = child.stderr.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
+    // Reads stderr to its end, so that the watcher never blocks on a full pipe.
     std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout).lines() {
+        for line in std::io::BufReader::new(stderr).lines() {
             let Ok(line) = line else { break };
-            if line.starts_with("event ") {
+            if line.starts_with("watch_fleet: watching") {
                 let _ = tx.send(());
             }
         }
     });
-    let heard = rx.recv_timeout(limit).is_ok();
-    (ChildGuard(child), heard)
+    let watching = rx.recv_timeout(limit).is_ok();
+    (ChildGuard(child), watching)
 }
 
 /// A child process that is killed if the test fails before it ends (a real-time fleet would

@@ -845,12 +845,11 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
 
 /// Real time, embedded (every role a session of one process, as `fleet run` starts it): an
 /// operator's watcher (`scripts/watch_fleet.py`) is paused — Ctrl-Z, SIGSTOP — for the rest of
-/// the run. Its links stop being read; ten seconds later (zenoh's lease) every session drops its
-/// link to it. With zenoh's TCP link as released (SO_LINGER 10 s), each of those closes blocked
-/// one of zenoh's two RX threads, shared by every session of the process, for up to 10 s: the
-/// agents heard no tick for 30 s, 2,400 robot-ticks were held and a robot never arrived. With
-/// our copy of the link (no linger, `vendor/zenoh-link-tcp`) nobody waits for the paused
-/// watcher.
+/// the run. Its links stop being read; once its lease runs out every session drops its link to
+/// it. With zenoh's TCP link as released (SO_LINGER 10 s), those closes blocked zenoh's two RX
+/// threads, shared by every session of the process, for up to 10 s each: with zenoh's default
+/// lease the agents heard no tick for ~30 s and 2,408 robot-ticks were held. With our copy of the
+/// link (no linger, `vendor/zenoh-link-tcp`) nobody waits for the paused watcher.
 #[test]
 fn a_paused_observer_costs_a_real_time_fleet_nothing() {
     let fleet = "it-rt-paused-observer";
@@ -866,18 +865,28 @@ fn a_paused_observer_costs_a_real_time_fleet_nothing() {
         &summary,
         &["--realtime", "--until", "arrived", "--wait-observers", "1"],
     );
-    // Paused once it hears the run, until the run has ended (circle8: ~20 s, so the lease of its
-    // links runs out mid-run).
-    let (watcher, heard) = fleet_tests::spawn_watcher(&endpoint, fleet, Duration::from_secs(30));
-    assert!(heard, "the watcher heard no event");
+    // The simulator starts once the watcher's token is up; the watcher is paused just after (its
+    // token has reached the simulator). Zenoh's lease, 10 s, runs out mid-run (circle8: ~20 s),
+    // once the paused process's socket buffers have filled: the released link's closes then
+    // block. (With a lease of 1 or 5 s the buffers were not yet full and nothing blocked.)
+    let (watcher, watching) =
+        fleet_tests::spawn_watcher(&endpoint, fleet, None, Duration::from_secs(30));
+    assert!(watching, "the watcher never said it was watching");
+    std::thread::sleep(Duration::from_millis(500));
+    let paused_at = Instant::now();
     let pid = watcher.0.id() as libc::pid_t;
     // SAFETY: kill(2) on a process this test started and has not reaped.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
     let sum = fleet_tests::ended_safely(&mut run, &summary, Duration::from_secs(90), 8);
     // SAFETY: as above; the guard then kills it.
     unsafe { libc::kill(pid, libc::SIGCONT) };
-    // Measured with our link: 0 held robot-ticks and 0 late commands in 3 of 3 runs. One tick per
-    // robot is the margin for a loaded machine; the released link held 2,400.
+    // The links were dropped while the fleet ran: it ran on for well over the lease.
+    assert!(
+        paused_at.elapsed() > Duration::from_secs(12),
+        "the run ended before the lease"
+    );
+    // At most one held tick per robot, for a loaded machine (measured: 0 of each); the released link
+    // held thousands.
     assert!(
         sum.watchdog_holds <= 8 && sum.late_commands <= 8,
         "a paused observer held the fleet: {}",

@@ -272,12 +272,11 @@ fn run_through_zenohd_router_equals_reference() {
 }
 
 /// Lockstep, embedded, 32 robots on a circle: an operator's watcher (`scripts/watch_fleet.py`)
-/// is paused (SIGSTOP, as Ctrl-Z does) as soon as it hears the run and stays paused. The run still equals
-/// the reference loop, bit for bit. With zenoh's TCP link as released (SO_LINGER 10 s) the
-/// sessions' closes of their links to the paused process, once its lease ran out, blocked
-/// zenoh's RX threads: the simulator stopped hearing commands and held the robots (33,161 late
-/// commands), 0 of 32 arrived in the 120 s and the run failed. The run takes ~15 s here, so the
-/// lease (10 s) runs out before it ends.
+/// is paused (SIGSTOP, as Ctrl-Z does) at the start and stays paused. The run still equals the
+/// reference loop, bit for bit. With zenoh's TCP link as released (SO_LINGER 10 s) the sessions'
+/// closes of their links to the paused process, once its lease ran out, blocked zenoh's RX
+/// threads: the simulator stopped hearing commands and held the robots (33,161 late commands),
+/// 0 of 32 arrived in the 120 s and the run failed.
 #[test]
 fn a_paused_observer_leaves_a_lockstep_fleet_equal_to_the_reference() {
     let path = tmp("paused-observer-circle32.toml");
@@ -305,10 +304,15 @@ fn a_paused_observer_leaves_a_lockstep_fleet_equal_to_the_reference() {
             .spawn()
             .unwrap(),
     );
-    // The simulator starts once the watcher's token is up (it has a link to every session then);
-    // it is paused once it has heard the first event.
-    let (watcher, heard) = fleet_tests::spawn_watcher(&endpoint, fleet, Duration::from_secs(30));
-    assert!(heard, "the watcher heard no event");
+    // The simulator starts once the watcher's token is up; the watcher is paused just after (its
+    // token has reached the simulator). It announces a lease of 5 s, not zenoh's 10 s, so that its
+    // links are dropped well within the run (~15 s here), after its socket buffers have filled:
+    // the released link's closes then block.
+    let (watcher, watching) =
+        fleet_tests::spawn_watcher(&endpoint, fleet, Some(5000), Duration::from_secs(30));
+    assert!(watching, "the watcher never said it was watching");
+    std::thread::sleep(Duration::from_millis(500));
+    let paused_at = Instant::now();
     let pid = watcher.0.id() as libc::pid_t;
     // SAFETY: kill(2) on a process this test started and has not reaped.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
@@ -316,6 +320,11 @@ fn a_paused_observer_leaves_a_lockstep_fleet_equal_to_the_reference() {
     // SAFETY: as above; the guard then kills it.
     unsafe { libc::kill(pid, libc::SIGCONT) };
     assert_eq!(status.and_then(|s| s.code()), Some(0), "the run failed");
+    // The links were dropped while the fleet ran: it ran on for well over the lease.
+    assert!(
+        paused_at.elapsed() > Duration::from_secs(7),
+        "the run ended before the lease"
+    );
     written_equals_reference(&summary, &trace, &ref_sum, &ref_trace);
 }
 
