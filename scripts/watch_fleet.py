@@ -88,10 +88,11 @@ def wait_for_last_events(tokens: AgentTokens):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", "-c", help="a zenoh configuration file (JSON5), e.g. an operator's "
-                    "from scripts/secure_mesh.py; the flags below override it")
+    ap.add_argument("--config", "-c", help="a zenoh configuration file (JSON5); "
+                    "the flags below override it")
     ap.add_argument("--connect", "-e", action="append", default=[], help="endpoint to connect to")
-    ap.add_argument("--mode", "-m", default="peer", choices=["peer", "client"])
+    ap.add_argument("--mode", "-m", choices=["peer", "client"],
+                    help="session mode (default: the config file's, else peer)")
     ap.add_argument("--fleet", default="demo")
     ap.add_argument("--timeout", type=float, default=120.0,
                     help="give up after this many seconds without a summary (0: wait until Ctrl-C, "
@@ -101,7 +102,8 @@ def main() -> int:
     args = ap.parse_args()
 
     conf = zenoh.Config.from_file(args.config) if args.config else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(args.mode))
+    if args.mode or not args.config:
+        conf.insert_json5("mode", json.dumps(args.mode or "peer"))
     if args.connect:
         conf.insert_json5("connect/endpoints", json.dumps(args.connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
