@@ -854,8 +854,7 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
 fn a_paused_observer_costs_a_real_time_fleet_nothing() {
     let fleet = "it-rt-paused-observer";
     let summary = tmp("rt-paused-observer.json");
-    // The simulator waits for the watcher's observer token, which the watcher declares once it
-    // sees every agent: by tick 0 it has a link to every session.
+    // `--wait-observers 1`: tick 0 waits for the watcher's observer token.
     let RunningFleet {
         child: mut run,
         endpoint,
