@@ -35,13 +35,19 @@ import subprocess
 
 
 def parse_ids(text: str) -> list:
+    """Robot ids from `0-7`, `0,2,5` or both (`0-3,8`); an argparse error for anything else."""
     ids = []
     for part in text.split(","):
-        if "-" in part:
-            lo, hi = part.split("-")
-            ids.extend(range(int(lo), int(hi) + 1))
-        elif part:
-            ids.append(int(part))
+        try:
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-"))
+            else:
+                lo = hi = int(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r} is not an id or a range of ids (0-7, 0,2,5)")
+        if lo < 0 or hi < lo:
+            raise argparse.ArgumentTypeError(f"{part!r}: ids are 0 or more, a range low-high")
+        ids.extend(range(lo, hi + 1))
     return sorted(set(ids))
 
 
@@ -112,7 +118,7 @@ def acl(fleet: str, ids: list, mtls: bool = False) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--fleet", default="demo")
-    ap.add_argument("--ids", required=True, help="robot ids: 0-7 or 0,2,5")
+    ap.add_argument("--ids", required=True, type=parse_ids, help="robot ids: 0-7 or 0,2,5")
     ap.add_argument("--listen", action="append", default=[], help="router endpoint(s)")
     ap.add_argument("--connect", action="append", default=[], help="the router as clients reach it")
     ap.add_argument("--tls", nargs=3, metavar=("CERT", "KEY", "CA"),
@@ -123,7 +129,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.mtls and not args.tls:
         ap.error("--mtls needs --tls (the CA that signs the client certificates)")
-    ids = parse_ids(args.ids)
+    ids = args.ids
     users = ["simulator", "operator", "observer"] + [f"agent-{i}" for i in ids]
     passwords = {u: secrets.token_urlsafe(18) for u in users}
     os.makedirs(args.out, exist_ok=True)

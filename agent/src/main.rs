@@ -21,14 +21,15 @@ struct Args {
     /// Key prefix: dmpc/<fleet>/...
     #[arg(long, default_value = "demo")]
     fleet: String,
-    /// Longest wait for the predecessor's plan, milliseconds (at most an hour).
-    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
-    barrier_timeout_ms: u64,
+    /// Longest wait for the predecessor's plan, milliseconds (at most an hour) [default: as the
+    /// simulator's clock allows: 2000 in lockstep, ¾ of its --max-stretch-ms in real time].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
+    barrier_timeout_ms: Option<u64>,
     /// Added to the barrier timeout for each agent (or round) before this one in the cycle's
-    /// chain, milliseconds: in lockstep the last agent's wait is everyone's cycle before it. 0 in
-    /// real time.
-    #[arg(long, default_value_t = common::CHAIN_ALLOWANCE.as_millis() as u64, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
-    chain_allowance_ms: u64,
+    /// chain, milliseconds: in lockstep the last agent's wait is everyone's cycle before it
+    /// [default: 100 in lockstep, 0 in real time].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
+    chain_allowance_ms: Option<u64>,
     /// Longest wait for the simulator at start-up, seconds.
     #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(..=86_400))]
     startup_timeout_s: u64,
@@ -57,8 +58,8 @@ async fn main() -> ExitCode {
     let mut agents = tokio::task::JoinSet::new();
     for &id in &ids {
         let mut opts = agent::node::AgentOptions::new(id, &args.fleet);
-        opts.barrier_timeout = Duration::from_millis(args.barrier_timeout_ms);
-        opts.chain_allowance = Duration::from_millis(args.chain_allowance_ms);
+        opts.barrier_timeout = args.barrier_timeout_ms.map(Duration::from_millis);
+        opts.chain_allowance = args.chain_allowance_ms.map(Duration::from_millis);
         opts.startup_timeout = Duration::from_secs(args.startup_timeout_s);
         opts.simulator_grace = Duration::from_secs_f64(args.simulator_grace_s);
         let session = session.clone();

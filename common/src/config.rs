@@ -88,6 +88,35 @@ impl fmt::Display for NeighbourMode {
 /// bounds every wait there).
 pub const CHAIN_ALLOWANCE: std::time::Duration = std::time::Duration::from_millis(100);
 
+/// Lockstep: the longest an agent waits for its predecessor's plan before [`CHAIN_ALLOWANCE`]s are
+/// added. The simulator's clock waits for the agents there, so this only bounds what a hung
+/// predecessor costs.
+pub const LOCKSTEP_BARRIER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// The longest clock stretch a simulator may be given, and an agent believes a tick announcing
+/// (an hour: beyond it a tick of the clock is not real time in any sense).
+pub const MAX_STRETCH_LIMIT: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// An agent's barrier waits for the clock it serves: `(timeout, allowance per step of the chain
+/// before it)`. Lockstep (`max_stretch` `None`): [`LOCKSTEP_BARRIER_TIMEOUT`] and
+/// [`CHAIN_ALLOWANCE`]. Real time: three quarters of the clock's stretch and no allowance, so that
+/// a ring that is late but working still completes in order (every plan checked against the ones
+/// before it) and its last agent can solve before the clock gives up on it.
+///
+/// The agents read the stretch from every tick (`TickMsg::max_stretch_ms`), not from a flag of
+/// their own: with the lockstep waits under a real-time clock (an agent started by hand, as across
+/// machines), 32 robots through zenohd never recovered from one agent frozen for 3 s — each agent
+/// waited up to 2 s plus 0.1 s per agent before it while the clock held every robot, and 0 of 32
+/// arrived in 120 s; with these, 32 of 32 in 31.2 s (docs/design.md, "Real time").
+pub fn barrier_timing(
+    max_stretch: Option<std::time::Duration>,
+) -> (std::time::Duration, std::time::Duration) {
+    match max_stretch {
+        None => (LOCKSTEP_BARRIER_TIMEOUT, CHAIN_ALLOWANCE),
+        Some(stretch) => (stretch * 3 / 4, std::time::Duration::ZERO),
+    }
+}
+
 /// In which order the agents of one cycle solve (see `agent::neighbours::SolveOrder`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[cfg_attr(feature = "net", derive(clap::ValueEnum))]

@@ -22,7 +22,8 @@ pub mod tasks;
 pub mod zenoh_args;
 
 pub use config::{
-    CollisionMode, MpcSettings, NeighbourMode, QpSolver, RunEnd, Schedule, CHAIN_ALLOWANCE,
+    barrier_timing, CollisionMode, MpcSettings, NeighbourMode, QpSolver, RunEnd, Schedule,
+    CHAIN_ALLOWANCE,
 };
 pub use messages::{CmdMsg, ControlStatus, MetricsMsg, PlanMsg, Pose, StateMsg, Summary, TickMsg};
 pub use scenario::Scenario;

@@ -123,6 +123,12 @@ pub struct TickMsg {
     /// two agents solve in different orders. Absent: each agent uses its own liveliness view.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub alive: Option<Vec<u32>>,
+    /// Real time only: how long past its beat the simulator waits for a missing command before
+    /// it holds the robot, milliseconds (`simulator --max-stretch-ms`); absent in lockstep. The
+    /// agents take their barrier waits from it ([`crate::config::barrier_timing`]), so an agent
+    /// started by hand waits as the clock it serves allows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_stretch_ms: Option<u64>,
 }
 
 /// What an event says happened; on the wire the snake_case name (`"goal_accepted"`), so that a

@@ -53,8 +53,8 @@ pub struct RunOptions {
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
     pub keep_trajectory: bool,
     /// Lockstep: the agents' barrier timeout and what it grows by per step of the chain before an
-    /// agent (`AgentOptions`' defaults); the simulator's command wait grows by the same allowance
-    /// per agent. Real time uses its own ([`RunOptions::agent_timing`]).
+    /// agent (`common::barrier_timing`'s for lockstep); the simulator's command wait grows by the
+    /// same allowance per agent. Real time: the clock's ([`RunOptions::agent_timing`]).
     pub barrier_timeout: Duration,
     pub chain_allowance: Duration,
     /// Robots whose agents share one Zenoh session (and, with `--processes`, one `agent`
@@ -64,7 +64,6 @@ pub struct RunOptions {
 
 impl RunOptions {
     pub fn new(fleet: &str, zenoh: ZenohArgs) -> Self {
-        let agent = AgentOptions::new(0, fleet);
         RunOptions {
             fleet: fleet.into(),
             zenoh,
@@ -79,19 +78,19 @@ impl RunOptions {
             record: None,
             keep_trajectory: false,
             agents_per_session: 1,
-            barrier_timeout: agent.barrier_timeout,
-            chain_allowance: agent.chain_allowance,
+            barrier_timeout: common::config::LOCKSTEP_BARRIER_TIMEOUT,
+            chain_allowance: common::CHAIN_ALLOWANCE,
         }
     }
 
-    /// Every agent's barrier timeout and chain allowance, embedded or as a process: the lockstep
-    /// settings, or in real time a fraction of the clock's stretch and no allowance (the stretch
-    /// bounds every wait there).
-    pub fn agent_timing(&self) -> (Duration, Duration) {
+    /// Every agent's barrier timeout and chain allowance, embedded or as a process: in lockstep
+    /// these options' (so that a test can shrink them); in real time none, and the agents take
+    /// theirs from the clock, as one started by hand does (`common::barrier_timing`).
+    pub fn agent_timing(&self) -> (Option<Duration>, Option<Duration>) {
         if self.realtime {
-            (realtime_barrier_timeout(self.max_stretch), Duration::ZERO)
+            (None, None)
         } else {
-            (self.barrier_timeout, self.chain_allowance)
+            (Some(self.barrier_timeout), Some(self.chain_allowance))
         }
     }
 
@@ -107,14 +106,6 @@ impl RunOptions {
             .map(<[u32]>::to_vec)
             .collect()
     }
-}
-
-/// Real time: how long an agent waits for its predecessor's plan. Three quarters of the clock's
-/// stretch: a ring that is late but working completes in order (every plan checked against the
-/// ones before it, as in lockstep) and its last agent still has time to solve before the clock
-/// gives up on it.
-pub fn realtime_barrier_timeout(max_stretch: Duration) -> Duration {
-    max_stretch * 3 / 4
 }
 
 /// A free loopback TCP port (bound, read, released).
@@ -344,8 +335,12 @@ pub async fn run_processes(
         let mut a = tokio::process::Command::new(sibling_binary("agent")?);
         a.args(["--id", &ids.join(","), "--fleet", &opts.fleet]);
         let (barrier, chain) = opts.agent_timing();
-        a.args(["--barrier-timeout-ms", &barrier.as_millis().to_string()]);
-        a.args(["--chain-allowance-ms", &chain.as_millis().to_string()]);
+        if let Some(b) = barrier {
+            a.args(["--barrier-timeout-ms", &b.as_millis().to_string()]);
+        }
+        if let Some(c) = chain {
+            a.args(["--chain-allowance-ms", &c.as_millis().to_string()]);
+        }
         a.args(zenoh_flags(&agent_args)).kill_on_drop(true);
         own_process_group(&mut a);
         agents.push(

@@ -42,7 +42,8 @@ struct Args {
     chain_allowance_ms: u64,
     /// Real time: how long past its wall-clock beat a tick may wait for a missing command before
     /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
-    /// on a stale command; the stretch is in the summary.
+    /// on a stale command; the stretch is in the summary. Every tick announces it, and the agents
+    /// wait ¾ of it for their predecessor's plan.
     #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     max_stretch_ms: u64,
     #[command(flatten)]

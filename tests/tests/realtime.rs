@@ -843,6 +843,64 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
     assert!(sum.watchdog_holds >= 17, "{}", sum.table());
 }
 
+/// Real time, every role started by hand as across machines — `simulator --realtime`, then
+/// `agent --id i` with no timing flags — all clients of one zenohd; one agent frozen (SIGSTOP) for
+/// 3 s. The agents take their barrier waits from the clock that every tick announces
+/// (`TickMsg::max_stretch_ms`, `common::barrier_timing`): ¾ of the stretch, no allowance per
+/// agent. With the lockstep waits they used to keep unless told otherwise (2 s, plus 0.1 s per
+/// agent before them) the others waited out the whole freeze and the ring came apart after it:
+/// 180–191 held robot-ticks here (22–24 with the clock's waits), and 32 robots never recovered
+/// (0 of 32 in 120 s).
+#[test]
+fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
+    let (fleet, n) = ("it-rt-by-hand", 8u32);
+    let port = fleet::launcher::free_port().unwrap();
+    let _router =
+        fleet_tests::start_zenohd(&router_args(port).each_ref().map(|a| a.as_ref()), port);
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let client = ["-m", "client", "-e", &endpoint, "--no-multicast-scouting"];
+    let summary = tmp("rt-by-hand.json");
+    let mut sim = fleet_tests::ChildGuard(
+        std::process::Command::new(fleet_tests::binary("simulator"))
+            .arg("--scenario")
+            .arg(fleet_tests::repo().join("scenarios/circle8.toml"))
+            .args(["--fleet", fleet, "--realtime", "--until", "arrived"])
+            .args(client)
+            .arg("--summary")
+            .arg(&summary)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let agents: Vec<fleet_tests::ChildGuard> = (0..n)
+        .map(|i| {
+            fleet_tests::ChildGuard(
+                std::process::Command::new(fleet_tests::binary("agent"))
+                    .args(["--id", &i.to_string(), "--fleet", fleet])
+                    .args(client)
+                    .spawn()
+                    .unwrap(),
+            )
+        })
+        .collect();
+    // The simulator starts once every agent is up; 5 s later the fleet is well under way.
+    std::thread::sleep(Duration::from_secs(6));
+    let pid = agents[2].0.id() as libc::pid_t;
+    // SAFETY: kill(2) on a process this test started and has not reaped.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(3));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let sum = fleet_tests::ended_safely(&mut sim, &summary, Duration::from_secs(90), n as usize);
+    // The frozen robot held for its 3 s (about 20 ticks: once its agent is no longer waited for,
+    // each tick holds it at once), the others barely: ≤ 60 leaves room for a loaded machine.
+    assert!(
+        sum.watchdog_holds <= 60,
+        "the ring waited out the freeze: {}",
+        sum.table()
+    );
+}
+
 /// Real time, embedded (every role a session of one process, as `fleet run` starts it): an
 /// operator's watcher (`scripts/watch_fleet.py`) is paused — Ctrl-Z, SIGSTOP — for the rest of
 /// the run. Its links stop being read; once its lease runs out every session drops its link to

@@ -243,3 +243,24 @@ fn the_same_identities_work_over_quic_with_client_certificates() {
     passed_the_mtls_checks(&text);
     fleet_through(&dir, "it-secure-quic", true);
 }
+
+/// `scripts/secure_mesh.py --ids` that are not ids: an argparse error naming the part (exit 2),
+/// not a traceback, and nothing written.
+#[test]
+fn ids_that_are_not_ids_are_refused_with_a_clear_error() {
+    for bad in ["0--1", "a", "5-2", "0,,3"] {
+        let out_dir = tmp(&format!("secure-bad-ids-{}", bad.replace(',', "c")));
+        let _ = std::fs::remove_dir_all(&out_dir);
+        let out = Command::new("python3")
+            .arg(repo().join("scripts/secure_mesh.py"))
+            .args(["--ids", bad, "--out"])
+            .arg(&out_dir)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "--ids {bad}: {err}");
+        assert!(err.contains("argument --ids"), "--ids {bad}: {err}");
+        assert!(!err.contains("Traceback"), "--ids {bad}: {err}");
+        assert!(!out_dir.exists(), "--ids {bad} wrote {}", out_dir.display());
+    }
+}

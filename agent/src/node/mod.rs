@@ -46,12 +46,14 @@ use zenoh::Session;
 pub struct AgentOptions {
     pub id: u32,
     pub fleet: String,
-    /// Longest wait for the predecessor's plan. In lockstep the simulator's clock waits for us, so
-    /// this only guards against a hung predecessor; in real time use a fraction of dt.
-    pub barrier_timeout: Duration,
-    /// Added to `barrier_timeout` for each step of the cycle's chain before this agent
-    /// (`common::CHAIN_ALLOWANCE` in lockstep; zero in real time).
-    pub chain_allowance: Duration,
+    /// Longest wait for the predecessor's plan; `None` (the default): as the simulator's clock
+    /// allows, read from each tick ([`common::barrier_timing`]: 2 s in lockstep, where the clock
+    /// waits for us and this only guards against a hung predecessor; ¾ of the clock's stretch in
+    /// real time).
+    pub barrier_timeout: Option<Duration>,
+    /// Added to `barrier_timeout` for each step of the cycle's chain before this agent; `None`:
+    /// from the clock (`common::CHAIN_ALLOWANCE` in lockstep, zero in real time).
+    pub chain_allowance: Option<Duration>,
     /// Longest wait for the simulator to serve the scenario at start-up.
     pub startup_timeout: Duration,
     /// How long the simulator's liveliness token may be gone before the agent gives up and exits.
@@ -67,8 +69,8 @@ impl AgentOptions {
         AgentOptions {
             id,
             fleet: fleet.into(),
-            barrier_timeout: Duration::from_secs(2),
-            chain_allowance: common::CHAIN_ALLOWANCE,
+            barrier_timeout: None,
+            chain_allowance: None,
             startup_timeout: Duration::from_secs(30),
             simulator_grace: Duration::from_secs(5),
         }
@@ -455,12 +457,10 @@ impl AgentNode {
         // What this agent may wait for grows with the chain before it (docs/design.md, "The
         // sequence barrier").
         let steps_before = u32::try_from(solve_order.steps_before(self.id)).unwrap_or(u32::MAX);
-        let wait = self
-            .opts
-            .barrier_timeout
-            .saturating_add(self.opts.chain_allowance.saturating_mul(steps_before));
+        let (base, allowance) = self.barrier_timing(tick);
+        let wait = base.saturating_add(allowance.saturating_mul(steps_before));
         let mut barrier_wait_us = if sequential {
-            self.wait_for_predecessor(&order, k, wait).await
+            self.wait_for_predecessor(&order, k, base, wait).await
         } else {
             0
         };
@@ -561,9 +561,27 @@ impl AgentNode {
         )
     }
 
-    /// The sequence barrier: waits (at most `wait`) for the predecessor's plan of cycle `k`;
-    /// returns the microseconds waited.
-    async fn wait_for_predecessor(&mut self, order: &[u32], k: u64, wait: Duration) -> u64 {
+    /// The barrier timeout and chain allowance of this tick: this agent's own, where it was given
+    /// them, else what the simulator's clock allows (the tick says whether it runs in real time).
+    fn barrier_timing(&self, tick: &TickMsg) -> (Duration, Duration) {
+        let (base, allowance) =
+            common::barrier_timing(tick.max_stretch_ms.map(Duration::from_millis));
+        (
+            self.opts.barrier_timeout.unwrap_or(base),
+            self.opts.chain_allowance.unwrap_or(allowance),
+        )
+    }
+
+    /// The sequence barrier: waits (at most `wait`, or briefly — a tenth of `base` — for a
+    /// predecessor that went silent) for the predecessor's plan of cycle `k`; returns the
+    /// microseconds waited.
+    async fn wait_for_predecessor(
+        &mut self,
+        order: &[u32],
+        k: u64,
+        base: Duration,
+        wait: Duration,
+    ) -> u64 {
         let started = Instant::now();
         let Some(p) = order.iter().copied().rfind(|&o| o < self.id) else {
             return 0;
@@ -582,7 +600,7 @@ impl AgentNode {
             }
         }
         let timeout = if self.silent_predecessor.is_some() {
-            brief(self.opts.barrier_timeout)
+            brief(base)
         } else {
             wait
         };

@@ -3,7 +3,8 @@
 //! good, a forged `done` would end it, NaN states would reach the controller. So a tick is
 //! checked for range as well as shape before anything uses it:
 //! * it decodes, its time and every state are finite, every state is a robot of the scenario,
-//!   its number is at most [`MAX_TICK`] and its time is the simulator's `tick · dt`;
+//!   its number is at most [`MAX_TICK`], its time is the simulator's `tick · dt`, and the clock
+//!   stretch it announces (real time) is one a simulator may have;
 //! * its number is after the last one acted on (else stale) and at most [`TICK_WINDOW`] ahead.
 //!   A bigger jump is believed only once a second tick follows it within the window (an agent
 //!   that was paused for longer than the window, or a restarted one, resynchronises after one
@@ -35,7 +36,8 @@ pub const MAX_TICK: u64 = 1 << 53;
 pub enum TickRejection {
     Malformed,
     NotFinite,
-    /// Beyond [`MAX_TICK`], or its time is not `tick · dt` (the simulator's clock).
+    /// Beyond [`MAX_TICK`], its time is not `tick · dt` (the simulator's clock), or it announces
+    /// a clock stretch over `common::config::MAX_STRETCH_LIMIT`.
     OutOfRange,
     UnknownRobot,
     Stale,
@@ -106,7 +108,13 @@ impl TickGate {
         if !finite {
             return Err(TickRejection::NotFinite);
         }
-        if tick.tick > MAX_TICK || (tick.t - tick.tick as f64 * self.dt).abs() > 0.5 * self.dt {
+        let stretch_limit = common::config::MAX_STRETCH_LIMIT.as_millis();
+        if tick.tick > MAX_TICK
+            || (tick.t - tick.tick as f64 * self.dt).abs() > 0.5 * self.dt
+            || tick
+                .max_stretch_ms
+                .is_some_and(|ms| u128::from(ms) > stretch_limit)
+        {
             return Err(TickRejection::OutOfRange);
         }
         let alive_known = tick
@@ -178,11 +186,14 @@ mod tests {
         );
         let wrong_time = br#"{"tick":5,"t":99.0,"states":[]}"#;
         assert_eq!(g.admit(wrong_time).unwrap_err(), TickRejection::OutOfRange);
+        // A clock stretch no simulator may have (it would set every agent's barrier wait).
+        let endless = br#"{"tick":5,"t":0.5,"states":[],"max_stretch_ms":3600001}"#;
+        assert_eq!(g.admit(endless).unwrap_err(), TickRejection::OutOfRange);
         assert_eq!(g.admit(&tick(5)).unwrap().tick, 5);
         assert_eq!(g.admit(&tick(5)).unwrap_err(), TickRejection::Stale);
         // Skipped ticks (real time) are fine within the window.
         assert_eq!(g.admit(&tick(40)).unwrap().tick, 40);
-        assert_eq!(g.rejected_total(), 4);
+        assert_eq!(g.rejected_total(), 5);
     }
 
     #[test]

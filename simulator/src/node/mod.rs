@@ -179,13 +179,20 @@ async fn watch_plans(
 /// Ticks, states and the summary must never be dropped (docs/design.md, "Delivery").
 struct Outputs {
     tick: Publisher<'static>,
+    /// Real time: the clock's stretch, announced in every tick (agents take their waits from it).
+    max_stretch_ms: Option<u64>,
     metrics: Publisher<'static>,
     states: BTreeMap<u32, Publisher<'static>>,
     d_safe: f64,
 }
 
 impl Outputs {
-    async fn declare(session: &Session, keys: &Keys, scenario: &Scenario) -> anyhow::Result<Self> {
+    async fn declare(
+        session: &Session,
+        keys: &Keys,
+        scenario: &Scenario,
+        max_stretch: Option<Duration>,
+    ) -> anyhow::Result<Self> {
         let publisher = |key: String| {
             session
                 .declare_publisher(key)
@@ -198,6 +205,7 @@ impl Outputs {
         }
         Ok(Outputs {
             tick: publisher(keys.sim_tick()).await.map_err(z)?,
+            max_stretch_ms: max_stretch.map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)),
             metrics: publisher(keys.sim_metrics()).await.map_err(z)?,
             states,
             d_safe: scenario.d_safe,
@@ -219,6 +227,7 @@ impl Outputs {
             states,
             done,
             alive: Some(alive.lock().unwrap().iter().copied().collect()),
+            max_stretch_ms: self.max_stretch_ms,
         };
         self.tick.put(serde_json::to_vec(&msg)?).await.map_err(z)
     }
@@ -399,7 +408,8 @@ pub async fn run_simulator(
     let (_plan_sub, stats) = watch_plans(&session, &keys, &scenario, tick_now.clone()).await?;
     let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
     let events = session.declare_subscriber(keys.events()).await.map_err(z)?;
-    let outputs = Outputs::declare(&session, &keys, &scenario).await?;
+    let max_stretch = opts.realtime.then_some(opts.max_stretch);
+    let outputs = Outputs::declare(&session, &keys, &scenario, max_stretch).await?;
     let _token = session
         .liveliness()
         .declare_token(keys.alive("simulator", "0"))
