@@ -101,19 +101,24 @@ pub const MAX_STRETCH_LIMIT: std::time::Duration = std::time::Duration::from_sec
 /// before it)`. Lockstep (`max_stretch` `None`): [`LOCKSTEP_BARRIER_TIMEOUT`] and
 /// [`CHAIN_ALLOWANCE`]. Real time: three quarters of the clock's stretch and no allowance, so that
 /// a ring that is late but working still completes in order (every plan checked against the ones
-/// before it) and its last agent can solve before the clock gives up on it.
+/// before it) and its last agent can solve before the clock gives up on it — but never more than
+/// the lockstep timeout: a tick is anybody's message on an open mesh, and a forged stretch must
+/// not make an agent wait longer than a hung predecessor costs it in lockstep.
 ///
 /// The agents read the stretch from every tick (`TickMsg::max_stretch_ms`), not from a flag of
 /// their own: with the lockstep waits under a real-time clock (an agent started by hand, as across
 /// machines), 32 robots through zenohd never recovered from one agent frozen for 3 s — each agent
 /// waited up to 2 s plus 0.1 s per agent before it while the clock held every robot, and 0 of 32
-/// arrived in 120 s; with these, 32 of 32 in 31.2 s (docs/design.md, "Real time").
+/// arrived in 120 s; with these, 32 of 32 in 33.8 s (docs/design.md, "Real time").
 pub fn barrier_timing(
     max_stretch: Option<std::time::Duration>,
 ) -> (std::time::Duration, std::time::Duration) {
     match max_stretch {
         None => (LOCKSTEP_BARRIER_TIMEOUT, CHAIN_ALLOWANCE),
-        Some(stretch) => (stretch * 3 / 4, std::time::Duration::ZERO),
+        Some(stretch) => (
+            (stretch.saturating_mul(3) / 4).min(LOCKSTEP_BARRIER_TIMEOUT),
+            std::time::Duration::ZERO,
+        ),
     }
 }
 
@@ -581,6 +586,26 @@ impl MpcSettings {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Lockstep waits without a stretch; ¾ of it and no allowance in real time; never more than
+    /// the lockstep timeout, whatever a tick announces.
+    #[test]
+    fn barrier_waits_follow_the_clock_and_stay_bounded() {
+        use std::time::Duration;
+        assert_eq!(
+            barrier_timing(None),
+            (LOCKSTEP_BARRIER_TIMEOUT, CHAIN_ALLOWANCE)
+        );
+        let ms = Duration::from_millis;
+        assert_eq!(barrier_timing(Some(ms(300))), (ms(225), Duration::ZERO));
+        assert_eq!(barrier_timing(Some(ms(0))), (ms(0), Duration::ZERO));
+        for huge in [MAX_STRETCH_LIMIT, Duration::MAX] {
+            assert_eq!(
+                barrier_timing(Some(huge)),
+                (LOCKSTEP_BARRIER_TIMEOUT, Duration::ZERO)
+            );
+        }
+    }
 
     #[test]
     fn defaults_are_valid() {

@@ -231,7 +231,8 @@ fn a_partitioned_agent_stops_its_robot_and_rejoins_when_the_link_heals() {
             "--summary",
             summary.to_str().unwrap(),
         ],
-        &["--barrier-timeout-ms", "225"],
+        // No timing flags: the agents take their waits from the real-time clock (225 ms).
+        &[],
         2,
     );
     // Let the robots get going (start-up, then 3 s of driving), then cut agent 1 off.

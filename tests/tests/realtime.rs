@@ -851,8 +851,8 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
 /// agent before them) the others waited out the whole freeze and the ring came apart after it:
 /// 180–191 held robot-ticks here (22–24 with the clock's waits), and 32 robots never recovered
 /// (0 of 32 in 120 s).
-#[test]
-fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
+#[tokio::test(flavor = "multi_thread")]
+async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
     let (fleet, n) = ("it-rt-by-hand", 8u32);
     let port = fleet::launcher::free_port().unwrap();
     let _router =
@@ -860,7 +860,7 @@ fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let client = ["-m", "client", "-e", &endpoint, "--no-multicast-scouting"];
     let summary = tmp("rt-by-hand.json");
-    let mut sim = fleet_tests::ChildGuard(
+    let sim = fleet_tests::ChildGuard(
         std::process::Command::new(fleet_tests::binary("simulator"))
             .arg("--scenario")
             .arg(fleet_tests::repo().join("scenarios/circle8.toml"))
@@ -878,20 +878,28 @@ fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
                 std::process::Command::new(fleet_tests::binary("agent"))
                     .args(["--id", &i.to_string(), "--fleet", fleet])
                     .args(client)
+                    .stderr(std::process::Stdio::null())
                     .spawn()
                     .unwrap(),
             )
         })
         .collect();
-    // The simulator starts once every agent is up; 5 s later the fleet is well under way.
-    std::thread::sleep(Duration::from_secs(6));
+    // Frozen once the fleet is under way (robot 2 seen at tick 10), not at a guessed time.
+    let session = connect(&endpoint).await;
+    let (_sub, seen) = record_states(&session, &Keys::new(fleet)).await;
+    wait_until_under_way(&seen, 2).await;
     let pid = agents[2].0.id() as libc::pid_t;
     // SAFETY: kill(2) on a process this test started and has not reaped.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
-    std::thread::sleep(Duration::from_secs(3));
+    tokio::time::sleep(Duration::from_secs(3)).await;
     // SAFETY: as above.
     unsafe { libc::kill(pid, libc::SIGCONT) };
-    let sum = fleet_tests::ended_safely(&mut sim, &summary, Duration::from_secs(90), n as usize);
+    let sum = tokio::task::spawn_blocking(move || {
+        let mut sim = sim;
+        fleet_tests::ended_safely(&mut sim, &summary, Duration::from_secs(90), n as usize)
+    })
+    .await
+    .unwrap();
     // The frozen robot held for its 3 s (about 20 ticks: once its agent is no longer waited for,
     // each tick holds it at once), the others barely: ≤ 60 leaves room for a loaded machine.
     assert!(
