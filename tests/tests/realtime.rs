@@ -849,8 +849,9 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
 /// (`TickMsg::max_stretch_ms`, `common::barrier_timing`): ¾ of the stretch, no allowance per
 /// agent. With the lockstep waits they used to keep unless told otherwise (2 s, plus 0.1 s per
 /// agent before them) the others waited out the whole freeze and the ring came apart after it:
-/// 180–191 held robot-ticks here (22–24 with the clock's waits), and 32 robots never recovered
-/// (0 of 32 in 120 s).
+/// this test, with those waits given as flags, saw 186 held robot-ticks, and 22 with the clock's
+/// (one run each; through the secured router of `scripts/secure_mesh.py` 180–191 and 22–24), and
+/// 32 robots never recovered (0 of 32 in 120 s).
 #[tokio::test(flavor = "multi_thread")]
 async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
     let (fleet, n) = ("it-rt-by-hand", 8u32);
