@@ -764,6 +764,7 @@ impl Controller {
             detours: self.supervisor.detours(),
             rejected_inbound: 0,
             missing_plans: 0,
+            skipped_by_neighbours: 0,
             plans_received: 0,
             en_route,
             heading_for: self.steering_for.filter(|_| en_route),

@@ -188,10 +188,37 @@ fn heading_for(plan: &common::PlanMsg) -> [f64; 2] {
 /// would never have seen each other and both would be driven. So while any neighbour is late the
 /// agent keeps its previous plan ([`crate::Controller::hold`]). A neighbour with neither plan
 /// (dead, hung) is not late: it is predicted from what is known ([`predict`]).
+///
+/// Nor is a neighbour that `skipped` the wanted cycle (its barrier said so: it acts on a later
+/// tick `t` and published nothing of that cycle, `node::barrier`). The hold above guards against
+/// one plan only, the neighbour's plan of the wanted cycle solved against our previous plan, and
+/// a neighbour past that cycle will never publish it. So this agent solves now, against the
+/// neighbour's latest plan, predicted as any plan: only while its robot follows it (a robot
+/// whose agent skipped a tick was held by the watchdog, and is seen standing). Why each pair
+/// stays safe, our tick being `k`:
+/// * `t > k`: the clock has already stepped tick `k`, so our plan of `k` is never driven (its
+///   command is stale, and the simulator refuses it); at the next tick our robot is seen held,
+///   standing. Solving or holding changes only where our next plan starts.
+/// * `t = k` (the neighbour is after us in the order and skipped `k − 1`): its plan of `k` wants
+///   ours of `k` and waits for it, up to its timeout, so it is solved against ours — each new
+///   plan of the pair solved against the other's plan in force, as sequential DMPC keeps it.
+/// * `t = k` and that wait runs out before ours is out: ours of `k − 1` makes us late to it, and
+///   it holds its previous plan, which ours never saw. The two are driven together for one tick
+///   at most: ours was solved against its robot standing where it is, and its held plan leaves
+///   that point by at most `v_max · dt` (2.2 cm, inside the margin `d_min − d_safe`); at the
+///   next tick each plan is solved against the other's. Without this rule the same case came
+///   more often, since our plan came later still (after our whole fetch timeout).
+///
+/// Holding instead of solving would be safe too, but costs a cycle of progress, and before the
+/// barrier said so the asker first waited out its fetch timeout (docs/design.md, "Real time").
+/// Not covered, with or without this rule: a neighbour that gives up on our plan and has no plan
+/// of ours of the cycle before sees us as a silent agent (predicted from our state) — real
+/// time's limit, which the watchdog and the filter's reference bound (`crate::safety`).
 pub fn late(
     wanted: &[(u32, Option<u64>)],
     order: &[u32],
     has: impl Fn(u32, u64) -> bool,
+    skipped: impl Fn(u32) -> bool,
 ) -> Vec<u32> {
     wanted
         .iter()
@@ -199,6 +226,7 @@ pub fn late(
             let cy = cy?;
             let lagging = order.contains(&j)
                 && !has(j, cy)
+                && !skipped(j)
                 && cy.checked_sub(1).is_some_and(|prev| has(j, prev));
             lagging.then_some(j)
         })
@@ -273,11 +301,15 @@ mod tests {
             (5, Some(10)),
             (2, None),
         ];
-        assert_eq!(late(&wanted, &order, has), vec![2]);
+        let none_skipped = |_: u32| false;
+        assert_eq!(late(&wanted, &order, has, none_skipped), vec![2]);
         assert_eq!(
-            late(&[(1, Some(0))], &order, |_, _| false),
+            late(&[(1, Some(0))], &order, |_, _| false, none_skipped),
             Vec::<u32>::new()
         );
+        // 2 said it skipped cycle 10 (it acts on a later tick): it will never publish 10, so it
+        // is not late.
+        assert_eq!(late(&wanted, &order, has, |j| j == 2), Vec::<u32>::new());
     }
 
     /// A plan its robot follows is its prediction; one it has left (a held robot) is not.
@@ -301,6 +333,7 @@ mod tests {
             detours: 0,
             rejected_inbound: 0,
             missing_plans: 0,
+            skipped_by_neighbours: 0,
             plans_received: 0,
             en_route: true,
             heading_for: Some([0.0, 0.0]),

@@ -78,6 +78,11 @@ pub struct PlanMsg {
     /// not there in time. Zero in a lockstep run that equals the reference.
     #[serde(default)]
     pub missing_plans: u64,
+    /// This agent's running total of neighbours whose barrier said they had skipped the cycle
+    /// wanted of them (real time: an agent acts on the newest tick), known by their latest plan
+    /// instead without a wait. Zero in lockstep.
+    #[serde(default)]
+    pub skipped_by_neighbours: u64,
     /// This agent's running total of neighbours' plans its subscriptions delivered (they follow
     /// its neighbourhood: this grows with its neighbours, not with the fleet).
     #[serde(default)]
@@ -326,6 +331,10 @@ pub struct Summary {
     /// (summed over agents): in lockstep, each one is a place where a run may leave the reference.
     #[serde(default)]
     pub missing_plans: u64,
+    /// Neighbours known by their latest plan because they had skipped the cycle wanted of them
+    /// (summed over agents; real time only, `neighbours::late`).
+    #[serde(default)]
+    pub skipped_by_neighbours: u64,
     /// Neighbours' plans the agents' subscriptions delivered, summed over agents.
     #[serde(default)]
     pub plans_received: u64,
@@ -349,6 +358,7 @@ impl Summary {
             rejected_commands: 0,
             rejected_by_agents: 0,
             missing_plans: 0,
+            skipped_by_neighbours: 0,
             plans_received: 0,
             ..self.clone()
         }
@@ -391,14 +401,16 @@ impl Summary {
             || self.rejected_commands > 0
             || self.rejected_by_agents > 0
             || self.missing_plans > 0
+            || self.skipped_by_neighbours > 0
         {
             let _ = writeln!(
                 s,
-                "watchdog_holds {}  rejected_commands {}  rejected_by_agents {}  missing_plans {}",
+                "watchdog_holds {}  rejected_commands {}  rejected_by_agents {}  missing_plans {}  skipped_by_neighbours {}",
                 self.watchdog_holds,
                 self.rejected_commands,
                 self.rejected_by_agents,
-                self.missing_plans
+                self.missing_plans,
+                self.skipped_by_neighbours
             );
         }
         if self.stretched_ticks > 0 {
@@ -496,6 +508,7 @@ mod tests {
             detours: 0,
             rejected_inbound: 0,
             missing_plans: 0,
+            skipped_by_neighbours: 0,
             plans_received: 0,
             en_route: false,
             heading_for: None,

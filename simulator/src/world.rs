@@ -318,6 +318,7 @@ impl World {
             rejected_commands: self.rejected_commands,
             rejected_by_agents: 0,
             missing_plans: 0,
+            skipped_by_neighbours: 0,
             plans_received: 0,
             ended: if self.all_arrived() {
                 Ended::AllArrived

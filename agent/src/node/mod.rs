@@ -22,7 +22,7 @@ mod ticks;
 
 use crate::{neighbours, Controller, Neighbour, Observation, Steering, StepOutput};
 use anyhow::anyhow;
-use barrier::Barrier;
+use barrier::{Barrier, Fetched};
 use cache::{PlanCache, PlanSubscriptions};
 use common::goal::GoalRequest;
 use common::keys::Keys;
@@ -89,8 +89,12 @@ pub struct AgentReport {
     /// that are not valid).
     pub rejected_inbound: u64,
     /// Alive neighbours predicted from their state because the plan the cycle needed had not
-    /// come (late ones excepted: those make the agent hold).
+    /// come (late ones excepted: those make the agent hold; and skipped ones).
     pub missing_plans: u64,
+    /// Neighbours whose barrier said they had skipped the cycle wanted of them (real time: they
+    /// act on the newest tick), summed over cycles: known by their latest plan instead, without
+    /// a wait (`neighbours::late`).
+    pub skipped_by_neighbours: u64,
     /// Times the simulator's liveliness token went away (and maybe came back: see
     /// [`AgentOptions::simulator_grace`]).
     pub simulator_losses: u64,
@@ -428,6 +432,7 @@ pub async fn run_agent(session: Session, opts: AgentOptions) -> anyhow::Result<A
         barrier_timeouts = report.barrier_timeouts,
         holds = report.holds,
         missing_plans = report.missing_plans,
+        skipped_by_neighbours = report.skipped_by_neighbours,
         simulator_losses = report.simulator_losses,
         rejected_ticks = ?tick_gate.rejected,
         rejected_plans = node.cache.rejected(),
@@ -445,6 +450,9 @@ impl AgentNode {
         }
         self.last_tick = Some(k);
         self.current_tick.store(k, Ordering::Relaxed);
+        // Queries held for a cycle this agent skipped (it acts on the newest tick) get its latest
+        // plan now: it will never publish theirs.
+        self.barrier.begin_cycle(k).await;
         let Some(me) = tick.states.iter().find(|s| s.id == self.id) else {
             return Ok(());
         };
@@ -494,6 +502,7 @@ impl AgentNode {
         out.plan.barrier_timeouts = self.report.barrier_timeouts;
         out.plan.rejected_inbound = self.report.rejected_inbound;
         out.plan.missing_plans = self.report.missing_plans;
+        out.plan.skipped_by_neighbours = self.report.skipped_by_neighbours;
         out.plan.plans_received = self.cache.received();
         self.report.cycles += 1;
         self.report.fallbacks = self.controller.fallbacks();
@@ -606,9 +615,11 @@ impl AgentNode {
         };
         let again = self.silent_predecessor.is_none();
         match barrier::get_plan(&self.session, &self.keys, p, k, timeout, again).await {
-            Some(plan) => {
+            Some(answer) => {
+                // Its plan of k, or word that it skipped k: either way nothing more will come
+                // of k, and `observe_neighbours` asks it again for what to make of it.
                 self.silent_predecessor = None;
-                self.admit(plan)
+                self.admit(answer.into_plan())
             }
             None => {
                 if self.silent_predecessor.is_none() {
@@ -698,11 +709,17 @@ impl AgentNode {
         let asks = self.asks(&missing, full);
         let fetched = barrier::get_plans(&self.session, &self.keys, &asks).await;
         let mut timed_out = false;
+        // Neighbours that skipped the cycle wanted of them, and the cycle of the latest plan
+        // their barrier answered with instead (`neighbours::late`).
+        let mut skipped: std::collections::BTreeMap<u32, u64> = Default::default();
         for (p, &(j, cy)) in fetched.into_iter().zip(&missing) {
             match p {
-                Some(p) => {
+                Some(answer) => {
                     self.silent.remove(&j);
-                    self.admit(p)
+                    if let Fetched::Skipped(p) = &answer {
+                        skipped.insert(j, p.cycle);
+                    }
+                    self.admit(answer.into_plan())
                 }
                 None => {
                     timed_out |= cy == k;
@@ -718,7 +735,9 @@ impl AgentNode {
             .iter()
             .filter_map(|&(j, cy)| {
                 let state = tick.states.iter().find(|s| s.id == j)?;
-                let plan = cy.and_then(|cy| c.get(&(j, cy)));
+                let plan = cy
+                    .and_then(|cy| c.get(&(j, cy)))
+                    .or_else(|| skipped.get(&j).and_then(|&instead| c.get(&(j, instead))));
                 Some(neighbours::observe(
                     j,
                     plan,
@@ -731,12 +750,19 @@ impl AgentNode {
             .collect();
         // A late neighbour (working, one cycle behind): keep our previous plan, see
         // `neighbours::late`.
-        let late = neighbours::late(&wanted, order, |j, cy| c.contains_key(&(j, cy)));
+        let late = neighbours::late(
+            &wanted,
+            order,
+            |j, cy| c.contains_key(&(j, cy)),
+            |j| skipped.contains_key(&j),
+        );
+        self.report.skipped_by_neighbours += skipped.len() as u64;
         self.report.missing_plans += wanted
             .iter()
             .filter(|&&(j, cy)| {
                 cy.is_some_and(|cy| order.contains(&j) && !c.contains_key(&(j, cy)))
                     && !late.contains(&j)
+                    && !skipped.contains_key(&j)
             })
             .count() as u64;
         // Nothing older than k − 2 is needed again (k − 2 tells a late neighbour from a dead one

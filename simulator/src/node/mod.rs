@@ -99,6 +99,7 @@ struct AgentTotals {
     detours: u64,
     rejected_inbound: u64,
     missing_plans: u64,
+    skipped_by_neighbours: u64,
     plans_received: u64,
 }
 
@@ -165,6 +166,7 @@ async fn watch_plans(
                         detours: p.detours,
                         rejected_inbound: p.rejected_inbound,
                         missing_plans: p.missing_plans,
+                        skipped_by_neighbours: p.skipped_by_neighbours,
                         plans_received: p.plans_received,
                     },
                 );
@@ -366,6 +368,7 @@ fn summarize(
     );
     s.rejected_by_agents = sum(|t| t.rejected_inbound);
     s.missing_plans = sum(|t| t.missing_plans);
+    s.skipped_by_neighbours = sum(|t| t.skipped_by_neighbours);
     s.plans_received = sum(|t| t.plans_received);
     if opts.until != RunEnd::Arrived {
         // A run without an end of its own succeeds when nobody came too close.
