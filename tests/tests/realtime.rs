@@ -843,28 +843,27 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
     assert!(sum.watchdog_holds >= 17, "{}", sum.table());
 }
 
-/// Real time, every role started by hand as across machines — `simulator --realtime`, then
-/// `agent --id i` with no timing flags — all clients of one zenohd; one agent frozen (SIGSTOP) for
-/// 3 s. The agents take their barrier waits from the clock that every tick announces
-/// (`TickMsg::max_stretch_ms`, `common::barrier_timing`): ¾ of the stretch, no allowance per
-/// agent. With the lockstep waits they used to keep unless told otherwise (2 s, plus 0.1 s per
-/// agent before them) the others waited out the whole freeze and the ring came apart after it:
-/// this test, with those waits given as flags, saw 186 held robot-ticks, and 22 with the clock's
-/// (one run each; through the secured router of `scripts/secure_mesh.py` 180–191 and 22–24), and
-/// 32 robots never recovered (0 of 32 in 120 s).
-#[tokio::test(flavor = "multi_thread")]
-async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
-    let (fleet, n) = ("it-rt-by-hand", 8u32);
+/// Real time, every role started by hand as across machines — `simulator --realtime`, then one
+/// `agent --id i` per robot with `agent_args` — all clients of one zenohd; agent 2 frozen
+/// (SIGSTOP) for 3 s once its robot is seen under way. The run must end with every robot
+/// arrived and none closer than d_safe; returns its summary.
+async fn freeze_one_agent_of_a_fleet_started_by_hand(
+    fleet: &str,
+    scenario: &std::path::Path,
+    n: u32,
+    agent_args: &[&str],
+    within: Duration,
+) -> common::messages::Summary {
     let port = fleet::launcher::free_port().unwrap();
     let _router =
         fleet_tests::start_zenohd(&router_args(port).each_ref().map(|a| a.as_ref()), port);
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let client = ["-m", "client", "-e", &endpoint, "--no-multicast-scouting"];
-    let summary = tmp("rt-by-hand.json");
+    let summary = tmp(&format!("{fleet}.json"));
     let sim = fleet_tests::ChildGuard(
         std::process::Command::new(fleet_tests::binary("simulator"))
             .arg("--scenario")
-            .arg(fleet_tests::repo().join("scenarios/circle8.toml"))
+            .arg(scenario)
             .args(["--fleet", fleet, "--realtime", "--until", "arrived"])
             .args(client)
             .arg("--summary")
@@ -879,6 +878,7 @@ async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
                 std::process::Command::new(fleet_tests::binary("agent"))
                     .args(["--id", &i.to_string(), "--fleet", fleet])
                     .args(client)
+                    .args(agent_args)
                     .stderr(std::process::Stdio::null())
                     .spawn()
                     .unwrap(),
@@ -895,17 +895,78 @@ async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
     tokio::time::sleep(Duration::from_secs(3)).await;
     // SAFETY: as above.
     unsafe { libc::kill(pid, libc::SIGCONT) };
-    let sum = tokio::task::spawn_blocking(move || {
+    tokio::task::spawn_blocking(move || {
         let mut sim = sim;
-        fleet_tests::ended_safely(&mut sim, &summary, Duration::from_secs(90), n as usize)
+        fleet_tests::ended_safely(&mut sim, &summary, within, n as usize)
     })
     .await
-    .unwrap();
+    .unwrap()
+}
+
+/// Started by hand with no timing flags, the agents take their barrier waits from the clock that
+/// every tick announces (`TickMsg::max_stretch_ms`, `common::barrier_timing`): ¾ of the stretch,
+/// no allowance per agent. With the lockstep waits they used to keep unless told otherwise (2 s,
+/// plus 0.1 s per agent before them) the others waited out the whole freeze and the ring came
+/// apart after it: this test, with those waits given as flags, saw 186 held robot-ticks, and 22
+/// with the clock's (one run each; through the secured router of `scripts/secure_mesh.py`
+/// 180–191 and 22–24), and 32 robots never recovered (0 of 32 in 120 s).
+#[tokio::test(flavor = "multi_thread")]
+async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
+    let scenario = fleet_tests::repo().join("scenarios/circle8.toml");
+    let sum = freeze_one_agent_of_a_fleet_started_by_hand(
+        "it-rt-by-hand",
+        &scenario,
+        8,
+        &[],
+        Duration::from_secs(90),
+    )
+    .await;
     // The frozen robot held for its 3 s (about 20 ticks: once its agent is no longer waited for,
     // each tick holds it at once), the others barely: ≤ 60 leaves room for a loaded machine.
     assert!(
         sum.watchdog_holds <= 60,
         "the ring waited out the freeze: {}",
+        sum.table()
+    );
+}
+
+/// The same freeze, 32 robots, the agents given the lockstep waits (2 s, plus 0.1 s per agent
+/// before them): what an operator who sets long waits, or a slow link's long fetches, puts in
+/// the ring. After the freeze the agents act on the newest tick at different times, so each one
+/// skips cycles that a neighbour before it in the order then asks for. Its barrier used to hold
+/// such a query until it published a later cycle — which it did only after the asker — so every
+/// such ask cost the whole wait, and the ring never came back into step: 0 of 32 arrived in 300 s
+/// (46,714 held robot-ticks). A skipped cycle is now answered at once with the latest plan
+/// (`Fetched::Skipped`, `neighbours::late`): 32 of 32 in 33.9–34.6 s, 462 held robot-ticks and
+/// 190–205 skipped cycles answered (two runs, this 2-core machine).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_ring_with_long_waits_recovers_from_a_freeze_as_skipped_cycles_are_answered_at_once() {
+    let scenario = tmp("rt-long-waits-circle32.toml");
+    std::fs::write(
+        &scenario,
+        "name = \"circle32\"\ndt = 0.1\nmax_time = 150.0\nd_safe = 0.2\n\
+         arena = { min = [-3.6, -3.6], max = [3.6, 3.6] }\n[circle]\nn = 32\nradius = 2.8\n",
+    )
+    .unwrap();
+    let sum = freeze_one_agent_of_a_fleet_started_by_hand(
+        "it-rt-long-waits",
+        &scenario,
+        32,
+        &[
+            "--barrier-timeout-ms",
+            "2000",
+            "--chain-allowance-ms",
+            "100",
+        ],
+        Duration::from_secs(150),
+    )
+    .await;
+    assert!(sum.skipped_by_neighbours > 0, "{}", sum.table());
+    // 462 measured; ≤ 2,000 leaves room for a loaded machine, and is far from a ring that
+    // never recovers.
+    assert!(
+        sum.watchdog_holds <= 2_000,
+        "the ring did not recover from the freeze: {}",
         sum.table()
     );
 }

@@ -57,6 +57,8 @@ async fn embedded_equals_reference_with(s: &Scenario, mut opts: RunOptions) -> S
     opts.keep_trajectory = true;
     let (sum, traj) = run_embedded(s, &opts).await.unwrap();
     assert!(sum.success, "{}", sum.table());
+    // Lockstep: every agent acts on every tick, so none is ever known by a stand-in plan.
+    assert_eq!(sum.skipped_by_neighbours, 0, "{}", sum.table());
     same_result(&sum, &ref_sum);
     assert_eq!(
         fleet::trace_csv(&s.ids(), &traj),
