@@ -33,6 +33,19 @@ pub fn tmp(name: &str) -> PathBuf {
     d.join(name)
 }
 
+/// Writes a 32-robot antipodal circle (0.55 m between neighbours) as `name` in [`tmp`]: the
+/// fleet of the tests that need more robots than `scenarios/` has.
+pub fn circle32_scenario(name: &str) -> PathBuf {
+    let path = tmp(name);
+    std::fs::write(
+        &path,
+        "name = \"circle32\"\ndt = 0.1\nmax_time = 120.0\nd_safe = 0.2\n\
+         arena = { min = [-3.5, -3.5], max = [3.5, 3.5] }\n[circle]\nn = 32\nradius = 2.8\n",
+    )
+    .unwrap();
+    path
+}
+
 /// Runs `cmd` to completion and asserts exit status 0, showing its output otherwise.
 pub fn run_ok(cmd: &mut Command) -> Output {
     let out = cmd.output().unwrap();

@@ -941,13 +941,7 @@ async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
 /// 190–205 skipped cycles answered (two runs, this 2-core machine).
 #[tokio::test(flavor = "multi_thread")]
 async fn a_ring_with_long_waits_recovers_from_a_freeze_as_skipped_cycles_are_answered_at_once() {
-    let scenario = tmp("rt-long-waits-circle32.toml");
-    std::fs::write(
-        &scenario,
-        "name = \"circle32\"\ndt = 0.1\nmax_time = 150.0\nd_safe = 0.2\n\
-         arena = { min = [-3.6, -3.6], max = [3.6, 3.6] }\n[circle]\nn = 32\nradius = 2.8\n",
-    )
-    .unwrap();
+    let scenario = fleet_tests::circle32_scenario("rt-long-waits-circle32.toml");
     let sum = freeze_one_agent_of_a_fleet_started_by_hand(
         "it-rt-long-waits",
         &scenario,

@@ -281,13 +281,7 @@ fn run_through_zenohd_router_equals_reference() {
 /// 0 of 32 arrived in the 120 s and the run failed.
 #[test]
 fn a_paused_observer_leaves_a_lockstep_fleet_equal_to_the_reference() {
-    let path = tmp("paused-observer-circle32.toml");
-    std::fs::write(
-        &path,
-        "name = \"circle32\"\ndt = 0.1\nmax_time = 120.0\nd_safe = 0.2\n\
-         arena = { min = [-3.5, -3.5], max = [3.5, 3.5] }\n[circle]\nn = 32\nradius = 2.8\n",
-    )
-    .unwrap();
+    let path = fleet_tests::circle32_scenario("paused-observer-circle32.toml");
     let s = Scenario::load(&path).unwrap();
     let (ref_sum, ref_trace) = reference(&s);
     let fleet = "it-paused-observer";

@@ -378,6 +378,14 @@ mod tests {
         assert_eq!(fresh.publish(&plan(1, 4)), vec!["before any plan"]);
     }
 
+    /// What a fetch answered: `("plan" | "skipped", its cycle)`.
+    fn answered(f: Option<Fetched>) -> Option<(&'static str, u64)> {
+        f.map(|f| match f {
+            Fetched::Plan(p) => ("plan", p.cycle),
+            Fetched::Skipped(p) => ("skipped", p.cycle),
+        })
+    }
+
     /// The same over a real zenoh session: the asker's `get_plan` tells a skipped cycle
     /// ([`Fetched::Skipped`]) from the plan of the cycle asked, and is not kept waiting for it.
     #[tokio::test(flavor = "multi_thread")]
@@ -403,14 +411,8 @@ mod tests {
             "6 is not skipped while the agent is at 5"
         );
         barrier.begin_cycle(7).await;
-        match held.await.unwrap() {
-            Some(Fetched::Skipped(p)) => assert_eq!(p.cycle, 5),
-            other => panic!("expected word of the skipped cycle, got {other:?}"),
-        }
-        match ask(6).await.unwrap() {
-            Some(Fetched::Skipped(p)) => assert_eq!(p.cycle, 5),
-            other => panic!("expected word of the skipped cycle, got {other:?}"),
-        }
+        assert_eq!(answered(held.await.unwrap()), Some(("skipped", 5)));
+        assert_eq!(answered(ask(6).await.unwrap()), Some(("skipped", 5)));
         let in_progress = ask(7);
         tokio::time::sleep(Duration::from_millis(300)).await;
         assert!(!in_progress.is_finished(), "7 is in progress: held");
@@ -418,15 +420,9 @@ mod tests {
         barrier
             .release(&p7, &serde_json::to_vec(&p7).unwrap())
             .await;
-        match in_progress.await.unwrap() {
-            Some(Fetched::Plan(p)) => assert_eq!(p.cycle, 7),
-            other => panic!("expected the plan of 7, got {other:?}"),
-        }
+        assert_eq!(answered(in_progress.await.unwrap()), Some(("plan", 7)));
         // 6 once 7 is out: answered by the next plan, which is word of the skip too.
-        match ask(6).await.unwrap() {
-            Some(Fetched::Skipped(p)) => assert_eq!(p.cycle, 7),
-            other => panic!("expected the next plan as word of the skip, got {other:?}"),
-        }
+        assert_eq!(answered(ask(6).await.unwrap()), Some(("skipped", 7)));
         // A stranger's queryable on the same key answers at once with an old plan while the
         // agent holds the query for 8: the stranger's stand-in does not end the wait, the
         // agent's plan of 8 is the answer.
@@ -449,10 +445,7 @@ mod tests {
         barrier
             .release(&p8, &serde_json::to_vec(&p8).unwrap())
             .await;
-        match awaited.await.unwrap() {
-            Some(Fetched::Plan(p)) => assert_eq!(p.cycle, 8),
-            other => panic!("expected the agent's plan of 8, got {other:?}"),
-        }
+        assert_eq!(answered(awaited.await.unwrap()), Some(("plan", 8)));
         rogue_task.abort();
         task.abort();
     }
