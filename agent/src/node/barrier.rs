@@ -84,11 +84,12 @@ impl<Q> PlanStore<Q> {
     fn begin_cycle(&mut self, tick: u64) -> Option<(PlanMsg, Vec<Q>)> {
         // The node acts only on ticks after the last (`AgentNode::cycle`); a tick that went back
         // would make "skipped" untrue, so the store keeps the furthest.
-        self.acting_on = Some(self.acting_on.map_or(tick, |t| t.max(tick)));
+        let acting_on = self.acting_on.map_or(tick, |t| t.max(tick));
+        self.acting_on = Some(acting_on);
         let latest = self.plans.values().next_back().cloned()?; // none yet: the first answers
         let (skipped, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut self.pending)
             .into_iter()
-            .partition(|(c, _)| *c < tick);
+            .partition(|(c, _)| *c < acting_on);
         self.pending = keep;
         let skipped: Vec<Q> = skipped.into_iter().map(|(_, q)| q).collect();
         (!skipped.is_empty()).then_some((latest, skipped))
