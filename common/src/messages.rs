@@ -128,8 +128,10 @@ pub struct TickMsg {
     /// two agents solve in different orders. Absent: each agent uses its own liveliness view.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub alive: Option<Vec<u32>>,
-    /// Real time only: how long past its beat the simulator waits for a missing command before
-    /// it holds the robot, milliseconds (`simulator --max-stretch-ms`); absent in lockstep. The
+    /// Real time only: how long past its beat the simulator waits for a missing command of this
+    /// tick before it holds the robot, milliseconds (the clock's stretch, which follows the
+    /// fleet's cycle between `simulator --min-stretch-ms` and `--max-stretch-ms`); absent in
+    /// lockstep. The
     /// agents take their barrier waits from it ([`crate::config::barrier_timing`]), so an agent
     /// started by hand waits as the clock it serves allows.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -319,6 +321,12 @@ pub struct Summary {
     /// Real time: the wall time those ticks added, seconds.
     #[serde(default)]
     pub stretch_s: f64,
+    /// Real time: the longest the fleet's measured cycles let a tick wait past its beat,
+    /// milliseconds (the clock's stretch follows the cycle between `--min-stretch-ms` and
+    /// `--max-stretch-ms`; the first tick, with no cycle measured yet, may wait the most and is
+    /// not counted here). 0 in lockstep.
+    #[serde(default)]
+    pub peak_stretch_ms: u64,
     /// Commands the simulator dropped: malformed, an id not of the scenario or not of its key, a
     /// tick in the future or too old, or a non-finite input.
     #[serde(default)]
@@ -355,6 +363,7 @@ impl Summary {
             watchdog_holds: 0,
             stretched_ticks: 0,
             stretch_s: 0.0,
+            peak_stretch_ms: 0,
             rejected_commands: 0,
             rejected_by_agents: 0,
             missing_plans: 0,
@@ -416,8 +425,8 @@ impl Summary {
         if self.stretched_ticks > 0 {
             let _ = writeln!(
                 s,
-                "real time stretched: {} ticks, {:.2} s added",
-                self.stretched_ticks, self.stretch_s
+                "real time stretched: {} ticks, {:.2} s added; a tick allowed up to {} ms",
+                self.stretched_ticks, self.stretch_s, self.peak_stretch_ms
             );
         }
         let _ = writeln!(

@@ -22,6 +22,7 @@ use anyhow::{anyhow, bail, Context};
 use common::messages::Summary;
 use common::zenoh_args::{open, ZenohArgs};
 use common::{RunEnd, Scenario};
+use simulator::clock::StretchBounds;
 use simulator::node::{run_simulator, SimOptions};
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -45,9 +46,9 @@ pub struct RunOptions {
     pub wait_observers: usize,
     /// Lockstep: longest wait for one tick's commands (plus `chain_allowance` per agent).
     pub cmd_timeout: Duration,
-    /// Real time: how long past its beat a tick may wait for a missing command (see
-    /// `SimOptions::max_stretch`).
-    pub max_stretch: Duration,
+    /// Real time: the least and the most a tick may wait past its beat for a missing command
+    /// (see `SimOptions::stretch`).
+    pub stretch: StretchBounds,
     /// Record the run to this `.rrd` file (starts the Rerun logger, waited for before tick 0).
     pub record: Option<PathBuf>,
     /// Return every tick's poses (see `SimOptions::keep_trajectory`; off: constant memory).
@@ -74,7 +75,7 @@ impl RunOptions {
             startup_timeout: Duration::from_secs(20),
             wait_observers: 0,
             cmd_timeout: Duration::from_secs(2),
-            max_stretch: Duration::from_millis(300),
+            stretch: StretchBounds::default(),
             record: None,
             keep_trajectory: false,
             agents_per_session: 1,
@@ -161,7 +162,7 @@ pub async fn run_embedded(
     sim_opts.wait_observers = opts.wait_observers + usize::from(opts.record.is_some());
     sim_opts.cmd_timeout = opts.cmd_timeout;
     sim_opts.chain_allowance = opts.chain_allowance;
-    sim_opts.max_stretch = opts.max_stretch;
+    sim_opts.stretch = opts.stretch;
     sim_opts.keep_trajectory = opts.keep_trajectory;
     let sim = tokio::spawn(run_simulator(sim_session, scenario.clone(), sim_opts));
     let logger = match &opts.record {
@@ -319,8 +320,10 @@ pub async fn run_processes(
     if opts.realtime {
         sim.arg("--realtime");
         sim.args([
+            "--min-stretch-ms",
+            &opts.stretch.min.as_millis().to_string(),
             "--max-stretch-ms",
-            &opts.max_stretch.as_millis().to_string(),
+            &opts.stretch.max.as_millis().to_string(),
         ]);
     }
     sim.args(["--until", &opts.until.to_string()]);

@@ -59,6 +59,10 @@ pub struct CommandGate {
     /// Consecutive ticks each alive agent missed, and how many make it no longer waited for.
     missed: BTreeMap<u32, u32>,
     max_missed: u32,
+    /// A command for the tick stepped last came since [`CommandGate::take_just_late`] was last
+    /// asked: its agent works, but the tick did not wait long enough for it (the real-time
+    /// clock lengthens its stretch, [`crate::clock::Clock::command_for_previous_tick`]).
+    just_late: bool,
 }
 
 impl CommandGate {
@@ -74,6 +78,7 @@ impl CommandGate {
             held: 0,
             missed: BTreeMap::new(),
             max_missed: if realtime { 1 } else { max_missed.max(1) },
+            just_late: false,
         }
     }
 
@@ -98,6 +103,7 @@ impl CommandGate {
             self.missed.remove(&c.id);
         }
         if c.tick < now {
+            self.just_late |= c.tick + 1 == now;
             return Err(Rejected::Stale);
         }
         self.current.insert(c.id, [c.v, c.omega]);
@@ -143,6 +149,12 @@ impl CommandGate {
             }
         }
         current.into_iter().collect()
+    }
+
+    /// Whether a command for the tick before `now` came since the last ask (it is still rejected
+    /// as stale: it was planned from a state the robot has left).
+    pub fn take_just_late(&mut self) -> bool {
+        std::mem::take(&mut self.just_late)
     }
 
     /// Commands dropped, all reasons together.
@@ -256,11 +268,16 @@ mod tests {
         );
         assert_eq!(g.offer(Some(0), &cmd(0, 1, 0.2), 5), Err(Rejected::Stale));
         assert_eq!(g.rejected_total(), 5);
+        // None of them was a command for the tick just stepped: no sign of a slow agent.
+        assert!(!g.take_just_late());
         assert!(g.take(5, &[0, 1].into()).is_empty());
         // An older command arriving after a newer one does not replace it.
         g.offer(Some(0), &cmd(0, 6, 0.2), 6).unwrap();
         assert_eq!(g.offer(Some(0), &cmd(0, 5, -0.2), 6), Err(Rejected::Stale));
         assert_eq!(g.take(6, &[0].into()), vec![(0, [0.2, 0.0])]);
+        // That one was, and is said once.
+        assert!(g.take_just_late());
+        assert!(!g.take_just_late());
     }
 
     mod hostile {

@@ -315,6 +315,7 @@ impl World {
             watchdog_holds: 0,
             stretched_ticks: 0,
             stretch_s: 0.0,
+            peak_stretch_ms: 0,
             rejected_commands: self.rejected_commands,
             rejected_by_agents: 0,
             missing_plans: 0,

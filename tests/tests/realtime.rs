@@ -843,15 +843,17 @@ fn a_frozen_agent_is_held_and_thaws_into_the_running_fleet() {
     assert!(sum.watchdog_holds >= 17, "{}", sum.table());
 }
 
-/// Real time, every role started by hand as across machines — `simulator --realtime`, then one
-/// `agent --id i` per robot with `agent_args` — all clients of one zenohd; agent 2 frozen
-/// (SIGSTOP) for 3 s once its robot is seen under way. The run must end with every robot
-/// arrived and none closer than d_safe; returns its summary.
-async fn freeze_one_agent_of_a_fleet_started_by_hand(
+/// Real time, every role started by hand as across machines — `simulator --realtime` with
+/// `sim_args`, then one `agent --id i` per robot with `agent_args` — all clients of one zenohd;
+/// with `freeze`, agent 2 frozen (SIGSTOP) for 3 s once its robot is seen under way. The run
+/// must end with every robot arrived and none closer than d_safe; returns its summary.
+async fn a_fleet_started_by_hand(
     fleet: &str,
     scenario: &std::path::Path,
     n: u32,
+    sim_args: &[&str],
     agent_args: &[&str],
+    freeze: bool,
     within: Duration,
 ) -> common::messages::Summary {
     let port = fleet::launcher::free_port().unwrap();
@@ -865,6 +867,7 @@ async fn freeze_one_agent_of_a_fleet_started_by_hand(
             .arg("--scenario")
             .arg(scenario)
             .args(["--fleet", fleet, "--realtime", "--until", "arrived"])
+            .args(sim_args)
             .args(client)
             .arg("--summary")
             .arg(&summary)
@@ -885,16 +888,18 @@ async fn freeze_one_agent_of_a_fleet_started_by_hand(
             )
         })
         .collect();
-    // Frozen once the fleet is under way (robot 2 seen at tick 10), not at a guessed time.
-    let session = connect(&endpoint).await;
-    let (_sub, seen) = record_states(&session, &Keys::new(fleet)).await;
-    wait_until_under_way(&seen, 2).await;
-    let pid = agents[2].0.id() as libc::pid_t;
-    // SAFETY: kill(2) on a process this test started and has not reaped.
-    unsafe { libc::kill(pid, libc::SIGSTOP) };
-    tokio::time::sleep(Duration::from_secs(3)).await;
-    // SAFETY: as above.
-    unsafe { libc::kill(pid, libc::SIGCONT) };
+    if freeze {
+        // Frozen once the fleet is under way (robot 2 seen at tick 10), not at a guessed time.
+        let session = connect(&endpoint).await;
+        let (_sub, seen) = record_states(&session, &Keys::new(fleet)).await;
+        wait_until_under_way(&seen, 2).await;
+        let pid = agents[2].0.id() as libc::pid_t;
+        // SAFETY: kill(2) on a process this test started and has not reaped.
+        unsafe { libc::kill(pid, libc::SIGSTOP) };
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        // SAFETY: as above.
+        unsafe { libc::kill(pid, libc::SIGCONT) };
+    }
     tokio::task::spawn_blocking(move || {
         let mut sim = sim;
         fleet_tests::ended_safely(&mut sim, &summary, within, n as usize)
@@ -913,11 +918,13 @@ async fn freeze_one_agent_of_a_fleet_started_by_hand(
 #[tokio::test(flavor = "multi_thread")]
 async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
     let scenario = fleet_tests::repo().join("scenarios/circle8.toml");
-    let sum = freeze_one_agent_of_a_fleet_started_by_hand(
+    let sum = a_fleet_started_by_hand(
         "it-rt-by-hand",
         &scenario,
         8,
         &[],
+        &[],
+        true,
         Duration::from_secs(90),
     )
     .await;
@@ -942,16 +949,18 @@ async fn agents_started_by_hand_wait_as_a_real_time_clock_allows() {
 #[tokio::test(flavor = "multi_thread")]
 async fn a_ring_with_long_waits_recovers_from_a_freeze_as_skipped_cycles_are_answered_at_once() {
     let scenario = fleet_tests::circle32_scenario("rt-long-waits-circle32.toml");
-    let sum = freeze_one_agent_of_a_fleet_started_by_hand(
+    let sum = a_fleet_started_by_hand(
         "it-rt-long-waits",
         &scenario,
         32,
+        &[],
         &[
             "--barrier-timeout-ms",
             "2000",
             "--chain-allowance-ms",
             "100",
         ],
+        true,
         Duration::from_secs(150),
     )
     .await;
@@ -961,6 +970,36 @@ async fn a_ring_with_long_waits_recovers_from_a_freeze_as_skipped_cycles_are_ans
     assert!(
         sum.watchdog_holds <= 2_000,
         "the ring did not recover from the freeze: {}",
+        sum.table()
+    );
+}
+
+/// Real time, every role started by hand, no freeze: a ring whose cycle is longer than the
+/// clock's least stretch. The stretch must follow the cycle (1.5 x the longest of the last 50
+/// ticks, `simulator::clock`), and the agents' waits with it (¾ of the stretch each tick
+/// announces). The least stretch is made 2 ms here so that 8 processes' ring (~25 ms through
+/// zenohd) outgrows it, as 64 processes on 2 cores outgrow 300 ms. With a fixed 2 ms stretch
+/// (`--max-stretch-ms 2`) the agents waited 1.5 ms for their predecessors: 2,250 barrier
+/// timeouts, 1,306 fallbacks, makespan 36.1 s; with the stretch following the cycle, 1 barrier
+/// timeout and the reference's 19.5 s (one run each, this 2-core machine).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_ring_slower_than_the_least_stretch_is_waited_for_as_its_cycle_needs() {
+    let scenario = fleet_tests::repo().join("scenarios/circle8.toml");
+    let sum = a_fleet_started_by_hand(
+        "it-rt-slow-ring",
+        &scenario,
+        8,
+        &["--min-stretch-ms", "2"],
+        &[],
+        false,
+        Duration::from_secs(90),
+    )
+    .await;
+    assert!(sum.peak_stretch_ms > 2, "{}", sum.table());
+    // 1 measured; ≤ 100 leaves room for a loaded machine's spikes, and is far from 2,250.
+    assert!(
+        sum.barrier_timeouts <= 100 && sum.watchdog_holds <= 100,
+        "the stretch did not follow the ring's cycle: {}",
         sum.table()
     );
 }

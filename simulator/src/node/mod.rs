@@ -3,7 +3,8 @@
 //! Lockstep (default): publish tick k (`sim/tick` with every state, and each `agent/{id}/state`),
 //! wait for every alive agent's command for tick k (bounded by `cmd_timeout`), integrate, repeat —
 //! deterministic and faster than real time. Real time: the same, but never before the wall-clock
-//! beat, and past it at most `max_stretch` ([`crate::clock::Clock`]): a late fleet runs slower
+//! beat, and past it at most the clock's stretch, which follows the fleet's cycle
+//! ([`crate::clock::Clock`]): a late fleet runs slower
 //! than real time instead of driving on stale commands; a robot without its command at the end of
 //! the window is held.
 //!
@@ -12,7 +13,7 @@
 
 mod services;
 
-use crate::clock::{Clock, Window};
+use crate::clock::{Clock, StretchBounds, Window};
 use crate::commands::CommandGate;
 use crate::World;
 use anyhow::anyhow;
@@ -53,9 +54,10 @@ pub struct SimOptions {
     /// An alive agent that missed this many ticks in a row is no longer waited for (its robot
     /// stands still) until it sends a command again: a hung agent slows the fleet only briefly.
     pub max_missed_ticks: u32,
-    /// Real time: how long past its beat a tick may wait for a missing command before the robot
-    /// is held (see [`crate::clock::Clock`]).
-    pub max_stretch: Duration,
+    /// Real time: the least and the most a tick may wait past its beat for a missing command
+    /// before the robot is held; between them the clock follows the fleet's cycle (see
+    /// [`crate::clock::Clock`]).
+    pub stretch: StretchBounds,
     /// Wait (within `startup_timeout`) for this many observers (`alive/observer/*` tokens:
     /// loggers, scripts) before the first tick, so that they miss nothing.
     pub wait_observers: usize,
@@ -75,7 +77,7 @@ impl SimOptions {
             cmd_timeout: Duration::from_secs(2),
             chain_allowance: common::CHAIN_ALLOWANCE,
             max_missed_ticks: 3,
-            max_stretch: Duration::from_millis(300),
+            stretch: StretchBounds::default(),
             wait_observers: 0,
             keep_trajectory: false,
         }
@@ -181,20 +183,13 @@ async fn watch_plans(
 /// Ticks, states and the summary must never be dropped (docs/design.md, "Delivery").
 struct Outputs {
     tick: Publisher<'static>,
-    /// Real time: the clock's stretch, announced in every tick (agents take their waits from it).
-    max_stretch_ms: Option<u64>,
     metrics: Publisher<'static>,
     states: BTreeMap<u32, Publisher<'static>>,
     d_safe: f64,
 }
 
 impl Outputs {
-    async fn declare(
-        session: &Session,
-        keys: &Keys,
-        scenario: &Scenario,
-        max_stretch: Option<Duration>,
-    ) -> anyhow::Result<Self> {
+    async fn declare(session: &Session, keys: &Keys, scenario: &Scenario) -> anyhow::Result<Self> {
         let publisher = |key: String| {
             session
                 .declare_publisher(key)
@@ -207,15 +202,21 @@ impl Outputs {
         }
         Ok(Outputs {
             tick: publisher(keys.sim_tick()).await.map_err(z)?,
-            max_stretch_ms: max_stretch.map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)),
             metrics: publisher(keys.sim_metrics()).await.map_err(z)?,
             states,
             d_safe: scenario.d_safe,
         })
     }
 
-    /// Every robot's `agent/{id}/state`, then `sim/tick` (`done`: the run is over).
-    async fn tick(&self, world: &World, done: bool, alive: &AliveSet) -> anyhow::Result<()> {
+    /// Every robot's `agent/{id}/state`, then `sim/tick` (`done`: the run is over). Real time:
+    /// `stretch` is the clock's for this tick, announced (agents take their waits from it).
+    async fn tick(
+        &self,
+        world: &World,
+        done: bool,
+        alive: &AliveSet,
+        stretch: Option<Duration>,
+    ) -> anyhow::Result<()> {
         let states = world.states();
         for st in &states {
             self.states[&st.id]
@@ -229,7 +230,7 @@ impl Outputs {
             states,
             done,
             alive: Some(alive.lock().unwrap().iter().copied().collect()),
-            max_stretch_ms: self.max_stretch_ms,
+            max_stretch_ms: stretch.map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)),
         };
         self.tick.put(serde_json::to_vec(&msg)?).await.map_err(z)
     }
@@ -274,18 +275,26 @@ async fn wait_for_start(
 
 /// Offers tick `k`'s commands to the gate within the clock's window: until it has all it waits
 /// for, but not before `window.earliest` (real time keeps the beat), and not after
-/// `window.latest`. Returns when it stopped gathering.
+/// `window.latest`. Tells the clock when the tick's commands were complete and when a command
+/// for the tick before came too late for it (what its stretch follows). Returns when it stopped
+/// gathering.
 async fn gather_commands(
     gate: &mut CommandGate,
+    clock: &mut Clock,
     cmds: &Subscriber<FifoChannelHandler<Sample>>,
     alive: &AliveSet,
     keys: &Keys,
     k: u64,
     window: Window,
 ) -> Instant {
+    let mut was_complete = false;
     loop {
         let now = Instant::now();
         let complete = gate.complete(&alive.lock().unwrap());
+        if complete && !was_complete {
+            clock.commands_complete(now);
+            was_complete = true;
+        }
         if (complete && now >= window.earliest) || now >= window.latest {
             return now;
         }
@@ -300,6 +309,9 @@ async fn gather_commands(
                 let key_id = keys.agent_id_of(sample.key_expr().as_str());
                 // Rejections are counted by reason and reported once, at the end.
                 let _ = gate.offer(key_id, &sample.payload().to_bytes(), k);
+                if gate.take_just_late() {
+                    clock.command_for_previous_tick(Instant::now());
+                }
             }
             Ok(Err(_)) => return Instant::now(),
             Err(_) => {}
@@ -379,6 +391,7 @@ fn summarize(
     let (stretched, stretch) = clock.stretch();
     s.stretched_ticks = stretched;
     s.stretch_s = stretch.as_secs_f64();
+    s.peak_stretch_ms = u64::try_from(clock.peak_stretch().as_millis()).unwrap_or(u64::MAX);
     s.rejected_commands += gate.rejected_total();
     if !finished(world, opts.until, max_ticks) {
         s.ended = Ended::Stopped;
@@ -411,8 +424,7 @@ pub async fn run_simulator(
     let (_plan_sub, stats) = watch_plans(&session, &keys, &scenario, tick_now.clone()).await?;
     let cmds = session.declare_subscriber(keys.cmds()).await.map_err(z)?;
     let events = session.declare_subscriber(keys.events()).await.map_err(z)?;
-    let max_stretch = opts.realtime.then_some(opts.max_stretch);
-    let outputs = Outputs::declare(&session, &keys, &scenario, max_stretch).await?;
+    let outputs = Outputs::declare(&session, &keys, &scenario).await?;
     let _token = session
         .liveliness()
         .declare_token(keys.alive("simulator", "0"))
@@ -431,7 +443,7 @@ pub async fn run_simulator(
     let mut gate = CommandGate::new(ids.iter().copied(), opts.realtime, opts.max_missed_ticks);
     let mut clock = if opts.realtime {
         let dt = Duration::from_secs_f64(scenario.dt);
-        Clock::real_time(dt, opts.max_stretch, Instant::now())
+        Clock::real_time(dt, opts.stretch, Instant::now())
     } else {
         // The last command of a tick comes after everyone's cycle in the chain: the wait grows
         // with the fleet as the agents' barrier waits do.
@@ -445,10 +457,12 @@ pub async fn run_simulator(
     while !finished(&world, opts.until, max_ticks) && !opts.stop.load(Ordering::SeqCst) {
         let k = world.tick();
         tick_now.store(k, Ordering::SeqCst);
-        outputs.tick(&world, false, &alive).await?;
         // All waited-for agents' commands for tick k, within the clock's window.
         let window = clock.window(Instant::now());
-        let stepped = gather_commands(&mut gate, &cmds, &alive, &keys, k, window).await;
+        outputs
+            .tick(&world, false, &alive, clock.stretch_now())
+            .await?;
+        let stepped = gather_commands(&mut gate, &mut clock, &cmds, &alive, &keys, k, window).await;
         clock.stepped(stepped);
         apply_events(&events, &mut world, &keys, &ids);
         let alive_now = alive.lock().unwrap().clone();
@@ -463,7 +477,9 @@ pub async fn run_simulator(
     }
     // Let the last plans arrive, then tell the agents to stop.
     tokio::time::sleep(Duration::from_millis(50)).await;
-    outputs.tick(&world, true, &alive).await?;
+    outputs
+        .tick(&world, true, &alive, clock.stretch_now())
+        .await?;
     let wall_s = started.elapsed().as_secs_f64();
     let summary = summarize(
         &world,
