@@ -22,7 +22,8 @@ struct Args {
     #[arg(long, default_value = "demo")]
     fleet: String,
     /// Longest wait for the predecessor's plan, milliseconds (at most an hour) [default: as the
-    /// simulator's clock allows: 2000 in lockstep, ¾ of its --max-stretch-ms in real time].
+    /// simulator's clock allows: 2000 in lockstep, ¾ of the stretch each tick announces in real
+    /// time, at most 2000].
     #[arg(long, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     barrier_timeout_ms: Option<u64>,
     /// Added to the barrier timeout for each agent (or round) before this one in the cycle's

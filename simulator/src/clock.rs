@@ -19,11 +19,12 @@
 //! processes on 2 cores take ~260 ms) holds the last robots of the ring every tick, and their
 //! agents, waiting ¾ of the stretch for their predecessors, time out in turn — the ring never
 //! comes back into step. The factor is what those waits need: an agent waits ¾ of the stretch
-//! for its predecessor's plan, which comes at most a cycle after the tick, and ¾ × 1.5 > 1. A
-//! dead agent is not waited for after its first miss, so it does not lengthen the stretch; an
-//! agent that is slow but working does (its command for the tick just stepped comes in the next
-//! tick's window, [`Clock::command_for_previous_tick`]), and the fleet runs slower rather than
-//! without it.
+//! for its predecessor's plan, which comes at most a cycle after the tick, and ¾ × 1.5 > 1. An
+//! agent that is slow but working lengthens it (its command for the tick just stepped comes in
+//! the next tick's window, [`Clock::command_for_previous_tick`]), and the fleet runs slower
+//! rather than without it. A dead agent is not waited for after its first miss; its successor's
+//! one barrier timeout does count (a freeze lengthens the stretch by up to half, once, for
+//! [`CYCLE_WINDOW`] ticks). Only time is at stake: the world does not move while a tick waits.
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -41,8 +42,8 @@ pub struct StretchBounds {
     /// What a fleet whose cycles fit gets (`simulator --min-stretch-ms`, 300 ms): a dead agent
     /// costs this once.
     pub min: Duration,
-    /// The most, whatever the cycles measured (`simulator --max-stretch-ms`, 2 s: the agents'
-    /// lockstep barrier timeout, beyond which they would not wait anyway).
+    /// The most, whatever the cycles measured (`simulator --max-stretch-ms`, 2 s: the agents
+    /// then wait 1.5 s for a predecessor, and never more than their lockstep 2 s).
     pub max: Duration,
 }
 
@@ -344,9 +345,10 @@ mod tests {
         let (s, mut t) = tick(&mut c, at, Some(ms(20)));
         assert_eq!(s, ms(2000));
         assert_eq!(c.peak_stretch(), ms(2000));
-        // Once the slow ticks have left the window: the least again.
-        for _ in 0..CYCLE_WINDOW {
-            let (_, at) = tick(&mut c, t, Some(ms(20)));
+        // The slow tick stays in the window for CYCLE_WINDOW ticks, then the least again.
+        for _ in 1..CYCLE_WINDOW {
+            let (s, at) = tick(&mut c, t, Some(ms(20)));
+            assert_eq!(s, ms(2000));
             t = at;
         }
         assert_eq!(tick(&mut c, t, Some(ms(20))).0, ms(300));

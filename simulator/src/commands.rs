@@ -59,9 +59,13 @@ pub struct CommandGate {
     /// Consecutive ticks each alive agent missed, and how many make it no longer waited for.
     missed: BTreeMap<u32, u32>,
     max_missed: u32,
-    /// A command for the tick stepped last came since [`CommandGate::take_just_late`] was last
-    /// asked: its agent works, but the tick did not wait long enough for it (the real-time
-    /// clock lengthens its stretch, [`crate::clock::Clock::command_for_previous_tick`]).
+    /// Robots that got no command at the tick stepped last ([`CommandGate::take`]).
+    missed_last: BTreeSet<u32>,
+    /// A command for the tick stepped last came, from an agent whose robot missed it, since
+    /// [`CommandGate::take_just_late`] was last asked: its agent works, but the tick did not wait
+    /// long enough for it (the real-time clock lengthens its stretch,
+    /// [`crate::clock::Clock::command_for_previous_tick`]). Once per robot: a replay, or a rogue
+    /// put for a robot that had its command, says nothing.
     just_late: bool,
 }
 
@@ -78,6 +82,7 @@ impl CommandGate {
             held: 0,
             missed: BTreeMap::new(),
             max_missed: if realtime { 1 } else { max_missed.max(1) },
+            missed_last: BTreeSet::new(),
             just_late: false,
         }
     }
@@ -103,7 +108,9 @@ impl CommandGate {
             self.missed.remove(&c.id);
         }
         if c.tick < now {
-            self.just_late |= c.tick + 1 == now;
+            if c.tick + 1 == now && self.missed_last.remove(&c.id) {
+                self.just_late = true;
+            }
             return Err(Rejected::Stale);
         }
         self.current.insert(c.id, [c.v, c.omega]);
@@ -124,12 +131,14 @@ impl CommandGate {
     /// agents that are up (a missing command of a dead agent is not "late").
     pub fn take(&mut self, now: u64, alive: &BTreeSet<u32>) -> Vec<(u32, [f64; 2])> {
         let current = std::mem::take(&mut self.current);
+        self.missed_last.clear();
         for &i in &self.ids {
             if current.contains_key(&i) {
                 self.missed.remove(&i);
                 self.commanded.insert(i);
                 continue;
             }
+            self.missed_last.insert(i);
             if self.commanded.contains(&i) {
                 self.held += 1;
             }
@@ -268,15 +277,33 @@ mod tests {
         );
         assert_eq!(g.offer(Some(0), &cmd(0, 1, 0.2), 5), Err(Rejected::Stale));
         assert_eq!(g.rejected_total(), 5);
-        // None of them was a command for the tick just stepped: no sign of a slow agent.
         assert!(!g.take_just_late());
         assert!(g.take(5, &[0, 1].into()).is_empty());
         // An older command arriving after a newer one does not replace it.
         g.offer(Some(0), &cmd(0, 6, 0.2), 6).unwrap();
         assert_eq!(g.offer(Some(0), &cmd(0, 5, -0.2), 6), Err(Rejected::Stale));
         assert_eq!(g.take(6, &[0].into()), vec![(0, [0.2, 0.0])]);
-        // That one was, and is said once.
+    }
+
+    /// What tells the real-time clock that its stretch was too short for a working agent.
+    #[test]
+    fn a_command_just_too_late_is_said_once_per_robot_that_missed_its_tick() {
+        let alive: BTreeSet<u32> = [0, 1].into();
+        let mut g = CommandGate::new([0, 1], true, 3);
+        g.offer(Some(0), &cmd(0, 5, 0.2), 5).unwrap();
+        g.take(5, &alive); // robot 1 missed tick 5
+                           // Robot 0 had its command: a replay of it, on its key or another's, says nothing.
+        assert_eq!(g.offer(Some(0), &cmd(0, 5, 0.2), 6), Err(Rejected::Stale));
+        assert_eq!(g.offer(Some(1), &cmd(0, 5, 0.2), 6), Err(Rejected::WrongId));
+        assert!(!g.take_just_late());
+        // Robot 1's command for tick 5 comes at 6: once, and not again for a second copy.
+        assert_eq!(g.offer(Some(1), &cmd(1, 5, 0.1), 6), Err(Rejected::Stale));
         assert!(g.take_just_late());
+        assert_eq!(g.offer(Some(1), &cmd(1, 5, 0.1), 6), Err(Rejected::Stale));
+        assert!(!g.take_just_late());
+        // Older than the tick just stepped: a frozen agent coming back, not a short stretch.
+        g.take(6, &alive);
+        assert_eq!(g.offer(Some(1), &cmd(1, 4, 0.1), 7), Err(Rejected::Stale));
         assert!(!g.take_just_late());
     }
 

@@ -43,8 +43,9 @@ struct Args {
     /// Real time: the most a tick may wait past its wall-clock beat for a missing command before
     /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
     /// on a stale command; the stretch is in the summary. It follows the fleet's cycle (1.5 x the
-    /// longest of the last 50 ticks) between --min-stretch-ms and this. Every tick announces it,
-    /// and the agents wait ¾ of it for their predecessor's plan.
+    /// longest of the last 50 ticks) between --min-stretch-ms and this; the first tick, with no
+    /// cycle measured, may wait this long. Every tick announces it, and the agents wait ¾ of it
+    /// for their predecessor's plan.
     #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     max_stretch_ms: u64,
     /// Real time: the least stretch, what a fleet whose cycles fit gets (a dead agent costs it

@@ -287,14 +287,10 @@ async fn gather_commands(
     k: u64,
     window: Window,
 ) -> Instant {
-    let mut was_complete = false;
+    let mut timed = false;
     loop {
         let now = Instant::now();
         let complete = gate.complete(&alive.lock().unwrap());
-        if complete && !was_complete {
-            clock.commands_complete(now);
-            was_complete = true;
-        }
         if (complete && now >= window.earliest) || now >= window.latest {
             return now;
         }
@@ -308,7 +304,13 @@ async fn gather_commands(
             Ok(Ok(sample)) => {
                 let key_id = keys.agent_id_of(sample.key_expr().as_str());
                 // Rejections are counted by reason and reported once, at the end.
-                let _ = gate.offer(key_id, &sample.payload().to_bytes(), k);
+                let taken = gate.offer(key_id, &sample.payload().to_bytes(), k).is_ok();
+                // The tick's cycle ends with the command that completes it — not with an agent
+                // leaving the alive set, which also completes it.
+                if taken && !timed && gate.complete(&alive.lock().unwrap()) {
+                    clock.commands_complete(Instant::now());
+                    timed = true;
+                }
                 if gate.take_just_late() {
                     clock.command_for_previous_tick(Instant::now());
                 }
@@ -317,6 +319,28 @@ async fn gather_commands(
             Err(_) => {}
         }
     }
+}
+
+/// Real time: says in the log when the clock's stretch has doubled or halved since tick 1 or
+/// since it last said it (an operator sees a fleet that has become slower than its least
+/// stretch, and why its run is slower than real time). Returns the stretch last said.
+fn say_stretch(now: Option<Duration>, said: Option<Duration>, tick: u64) -> Option<Duration> {
+    // The first tick, with no cycle measured, may wait the most: not worth saying.
+    let Some(stretch) = now.filter(|_| tick > 0) else {
+        return said;
+    };
+    let changed = said.is_none_or(|s| stretch >= s * 2 || stretch * 2 <= s);
+    if !changed {
+        return said;
+    }
+    if said.is_some() {
+        tracing::info!(
+            tick,
+            stretch_ms = stretch.as_millis() as u64,
+            "the clock's stretch follows the fleet's cycle (1.5 x the longest of the last ticks)"
+        );
+    }
+    Some(stretch)
 }
 
 /// Accepted goals and cancels change what "arrived" means for that robot. Only an event whose
@@ -454,11 +478,13 @@ pub async fn run_simulator(
         )
     };
     outputs.metrics(&world).await?;
+    let mut said_stretch = None;
     while !finished(&world, opts.until, max_ticks) && !opts.stop.load(Ordering::SeqCst) {
         let k = world.tick();
         tick_now.store(k, Ordering::SeqCst);
         // All waited-for agents' commands for tick k, within the clock's window.
         let window = clock.window(Instant::now());
+        said_stretch = say_stretch(clock.stretch_now(), said_stretch, k);
         outputs
             .tick(&world, false, &alive, clock.stretch_now())
             .await?;
