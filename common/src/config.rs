@@ -199,7 +199,7 @@ pub fn prepare_outputs<'a>(
 
 /// The clock flags shared by `fleet run` and `simulator`.
 #[cfg(feature = "net")]
-#[derive(Debug, Clone, Default, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct ClockArgs {
     /// Step on the wall clock instead of lockstep; runs until stopped unless --until says
     /// otherwise, so that operators can drive the fleet.
@@ -209,10 +209,31 @@ pub struct ClockArgs {
     /// on sim/stop always ends it, with a summary.
     #[arg(long, value_enum)]
     pub until: Option<RunEnd>,
+    /// Real time: the most a tick may wait past its wall-clock beat for a missing command before
+    /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
+    /// on a stale command; the stretch is in the summary. It follows the fleet's cycle (1.5 x the
+    /// longest of the last 50 ticks) between --min-stretch-ms and this; the first tick, with no
+    /// cycle measured, may wait this long. Every tick announces it, and the agents wait ¾ of it
+    /// for their predecessor's plan.
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
+    pub max_stretch_ms: u64,
+    /// Real time: the least stretch, what a fleet whose cycles fit gets (a dead agent costs it
+    /// once), milliseconds; above --max-stretch-ms it is lowered to it (equal: a fixed stretch).
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
+    pub min_stretch_ms: u64,
 }
 
 #[cfg(feature = "net")]
 impl ClockArgs {
+    /// Real time: the least and the most stretch (`--min-stretch-ms`, `--max-stretch-ms`; the
+    /// simulator's `StretchBounds::new` lowers the least to the most where it is above it).
+    pub fn stretch_bounds(&self) -> (std::time::Duration, std::time::Duration) {
+        (
+            std::time::Duration::from_millis(self.min_stretch_ms),
+            std::time::Duration::from_millis(self.max_stretch_ms),
+        )
+    }
+
     /// `--until`, or what a run does when nobody says: lockstep runs end, real-time runs wait
     /// for operators.
     pub fn until(&self) -> RunEnd {

@@ -280,6 +280,8 @@ fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
     let mut opts = fleet::launcher::RunOptions::new(&args.fleet, args.zenoh);
     opts.realtime = args.clock.realtime;
     opts.until = args.clock.until();
+    let (least, most) = args.clock.stretch_bounds();
+    opts.stretch = simulator::clock::StretchBounds::new(least, most);
     opts.skip_agents = args.skip_agent;
     opts.agents_per_session = args.agents_per_session;
     opts.wait_observers = args.wait_observers;

@@ -40,18 +40,6 @@ struct Args {
     /// --chain-allowance-ms.
     #[arg(long, default_value_t = common::CHAIN_ALLOWANCE.as_millis() as u64, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
     chain_allowance_ms: u64,
-    /// Real time: the most a tick may wait past its wall-clock beat for a missing command before
-    /// the robot is held (zero input), milliseconds. The clock stretches rather than step a robot
-    /// on a stale command; the stretch is in the summary. It follows the fleet's cycle (1.5 x the
-    /// longest of the last 50 ticks) between --min-stretch-ms and this; the first tick, with no
-    /// cycle measured, may wait this long. Every tick announces it, and the agents wait ¾ of it
-    /// for their predecessor's plan.
-    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
-    max_stretch_ms: u64,
-    /// Real time: the least stretch, what a fleet whose cycles fit gets (a dead agent costs it
-    /// once), milliseconds; above --max-stretch-ms it is lowered to it (equal: a fixed stretch).
-    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(..=3_600_000))]
-    min_stretch_ms: u64,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -79,10 +67,8 @@ async fn main() -> ExitCode {
     opts.keep_trajectory = args.output.trace.is_some();
     opts.cmd_timeout = Duration::from_millis(args.cmd_timeout_ms);
     opts.chain_allowance = Duration::from_millis(args.chain_allowance_ms);
-    opts.stretch = simulator::clock::StretchBounds::new(
-        Duration::from_millis(args.min_stretch_ms),
-        Duration::from_millis(args.max_stretch_ms),
-    );
+    let (least, most) = args.clock.stretch_bounds();
+    opts.stretch = simulator::clock::StretchBounds::new(least, most);
     opts.startup_timeout = Duration::from_secs_f64(args.startup_timeout_s.max(0.0));
     let result = async {
         let session = open(&args.zenoh).await?;
