@@ -1004,6 +1004,78 @@ async fn a_ring_slower_than_the_least_stretch_is_waited_for_as_its_cycle_needs()
     );
 }
 
+/// The simulator's own side of a stretch that follows the cycle, with an agent that is slow but
+/// working: a stand-in for agent 0 answers every tick with a command, 5 ms after it for the first
+/// ten ticks, then 80 ms after it — past the tick's window (dt 20 ms, least stretch 20 ms). The
+/// command for the tick just stepped comes in the next tick's window; that must lengthen the
+/// stretch (`Clock::command_for_previous_tick`, via the gate's `take_just_late`), so that the
+/// robot is held for a few ticks, not from then on: without it every other tick after the tenth
+/// held the robot (each command came 40 ms after its window closed).
+#[tokio::test(flavor = "multi_thread")]
+async fn a_slow_but_working_agent_lengthens_the_stretch_instead_of_being_held() {
+    let fleet = "it-rt-slow-agent";
+    let text = "name = 'slow-agent'\ndt = 0.02\nmax_time = 4.0\n\
+        arena = { min = [-2, -2], max = [2, 2] }\n\
+        [[agents]]\nid = 0\nstart = [0, 0, 0]\ngoal = [1.5, 0]\n";
+    let scenario = common::Scenario::parse(text, "slow-agent", "slow-agent").unwrap();
+    let port = fleet::launcher::free_port().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut opts = fleet::launcher::RunOptions::new(
+        fleet,
+        ZenohArgs::loopback(vec![endpoint.clone()], vec![]),
+    );
+    opts.realtime = true;
+    opts.until = common::RunEnd::MaxTime;
+    opts.skip_agents = vec![0];
+    opts.stretch = simulator::clock::StretchBounds::new(
+        Duration::from_millis(20),
+        Duration::from_millis(2000),
+    );
+    let stand_in = tokio::spawn(async move {
+        let z = connect(&endpoint).await;
+        let keys = Keys::new(fleet);
+        let ticks = z.declare_subscriber(keys.sim_tick()).await.unwrap();
+        let _token = z
+            .liveliness()
+            .declare_token(keys.alive("agent", "0"))
+            .await
+            .unwrap();
+        while let Ok(sample) = ticks.recv_async().await {
+            let tick: common::messages::TickMsg =
+                serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+            let delay = Duration::from_millis(if tick.tick < 10 { 5 } else { 80 });
+            let cmd = serde_json::to_vec(&common::messages::CmdMsg {
+                id: 0,
+                tick: tick.tick,
+                v: 0.0,
+                omega: 0.0,
+            })
+            .unwrap();
+            let (z, key) = (z.clone(), keys.cmd(0));
+            tokio::spawn(async move {
+                tokio::time::sleep(delay).await;
+                let _ = z.put(key, cmd).await;
+            });
+        }
+    });
+    let (sum, _) = fleet::launcher::run_embedded(&scenario, &opts)
+        .await
+        .unwrap();
+    stand_in.abort();
+    assert_eq!(sum.ticks, 200, "{}", sum.table());
+    // 1.5 x the 80 ms cycle once it is measured.
+    assert!(sum.peak_stretch_ms >= 100, "{}", sum.table());
+    // The switch costs a few ticks (5–12 held of 200, measured, also beside another fleet's
+    // test); without the late command lengthening the stretch, 50 (the robot held every other
+    // tick, waited for again after each sign of life, until a tick it was waited for measured
+    // the cycle).
+    assert!(
+        sum.watchdog_holds <= 30,
+        "the slow agent's robot was held instead of waited for: {}",
+        sum.table()
+    );
+}
+
 /// Real time, embedded (every role a session of one process, as `fleet run` starts it): an
 /// operator's watcher (`scripts/watch_fleet.py`) is paused — Ctrl-Z, SIGSTOP — for the rest of
 /// the run. Its links stop being read; once its lease runs out every session drops its link to
