@@ -22,9 +22,10 @@
 //! for its predecessor's plan, which comes at most a cycle after the tick, and ¾ × 1.5 > 1. An
 //! agent that is slow but working lengthens it (its command for the tick just stepped comes in
 //! the next tick's window, [`Clock::command_for_previous_tick`]), and the fleet runs slower
-//! rather than without it. A dead agent is not waited for after its first miss; its successor's
-//! one barrier timeout does count (a freeze lengthens the stretch by up to half, once, for
-//! [`CYCLE_WINDOW`] ticks). Only time is at stake: the world does not move while a tick waits.
+//! rather than without it. A dead agent is not waited for after its first miss; one that comes
+//! back after a freeze is slow while it catches up, and that counts (a 3 s freeze raised the
+//! stretch to 0.7–1.05 s for [`CYCLE_WINDOW`] ticks, measured). Only time is at stake: the world
+//! does not move while a tick waits.
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
