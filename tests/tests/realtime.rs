@@ -1004,6 +1004,33 @@ async fn a_ring_slower_than_the_least_stretch_is_waited_for_as_its_cycle_needs()
     );
 }
 
+/// `scripts/realtime_by_hand.sh`, the probe behind the real-time figures of docs/design.md and
+/// docs/operations.md, runs as its header says: zenohd, the simulator and one agent process per
+/// robot, one of them frozen for a second; every robot home, the summary read back.
+#[test]
+fn the_by_hand_probe_script_runs_a_fleet_and_reads_its_summary() {
+    let out = tmp("by-hand-probe");
+    let run = std::process::Command::new("bash")
+        .arg(fleet_tests::repo().join("scripts/realtime_by_hand.sh"))
+        .args(["scenarios/crossing2.toml", "2"])
+        .env("OUT", &out)
+        .env("FREEZE", "1")
+        .env("FREEZE_AT", "3")
+        .env("FREEZE_FOR", "1")
+        .env("WALL", "120")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(text.starts_with("arrived 2/2  collisions 0"), "{text}");
+    let sum = read_summary(&out.join("summary.json"));
+    assert!(sum.success && sum.watchdog_holds > 0, "{}", sum.table());
+}
+
 /// The simulator's own side of a stretch that follows the cycle, with an agent that is slow but
 /// working: a stand-in for agent 0 answers every tick with a command, 5 ms after it for the first
 /// ten ticks, then 80 ms after it — past the tick's window (dt 20 ms, least stretch 20 ms). The
