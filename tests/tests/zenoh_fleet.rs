@@ -505,7 +505,7 @@ fn every_binary_answers_help() {
     );
     // Durations a `Duration` could not hold (or NaN) are refused by name, never a panic.
     let scenario = repo().join("scenarios/intersection4.toml");
-    let refused: [(&str, Vec<&str>); 5] = [
+    let refused: [(&str, Vec<&str>); 7] = [
         (
             "agent",
             vec!["--id", "0", "--chain-allowance-ms", "99999999999"],
@@ -517,6 +517,11 @@ fn every_binary_answers_help() {
             vec!["--cmd-timeout-ms", "18446744073709551615"],
         ),
         ("simulator", vec!["--chain-allowance-ms", "99999999999"]),
+        (
+            "simulator",
+            vec!["--realtime", "--max-stretch-ms", "99999999999"],
+        ),
+        ("simulator", vec!["--realtime", "--min-stretch-ms", "1.5"]),
     ];
     for (b, args) in refused {
         let mut c = Command::new(binary(b));
