@@ -74,6 +74,13 @@ def main() -> int:
     for t, v in zip(metrics.column("tick").to_pylist(), column(metrics, ":Scalars:scalars")):
         if v:
             out["min_distance"][str(int(t))] = float(v[0])
+    # Real time only: the clock's stretch announced in each tick (absent in lockstep).
+    out["stretch_ms"] = {}
+    stretch = cs.reader(index="tick", contents="/metrics/clock_stretch_ms").to_arrow_table()
+    if stretch.num_rows and any(n.endswith(":Scalars:scalars") for n in stretch.column_names):
+        for t, v in zip(stretch.column("tick").to_pylist(), column(stretch, ":Scalars:scalars")):
+            if v:
+                out["stretch_ms"][str(int(t))] = float(v[0])
     goals = cs.reader(index="tick", contents="/world/goals").to_arrow_table()
     if goals.num_rows:
         for t, p in zip(goals.column("tick").to_pylist(), column(goals, ":Points2D:positions")):

@@ -24,6 +24,8 @@ fn recorded_intersection_reads_back_in_python() {
     );
     let sum: Summary = read_summary(&summary);
     let r = read_rrd(&rrd);
+    // Lockstep has no stretch (the series is for real time only).
+    assert!(r["stretch_ms"].as_object().unwrap().is_empty());
     let ticks: Vec<u64> = r["ticks"]
         .as_array()
         .unwrap()
@@ -168,4 +170,13 @@ fn killed_logger_leaves_a_readable_file() {
         .unwrap()
         .values()
         .all(|n| n.as_u64() == Some(8)));
+    // Real time: the clock's stretch of every tick is in the recording, the first tick's the
+    // most (nothing measured yet), then what the cycles ask for, never under the least.
+    let stretch = r["stretch_ms"].as_object().unwrap();
+    assert!(stretch.len() >= ticks.len() - 1, "{stretch:?}");
+    assert_eq!(stretch["0"].as_f64(), Some(2000.0), "{stretch:?}");
+    assert!(
+        stretch.values().all(|v| v.as_f64().unwrap() >= 300.0),
+        "{stretch:?}"
+    );
 }

@@ -15,6 +15,9 @@
 //!   is active in its plan.
 //! * `metrics/min_distance` with `metrics/d_safe` (the threshold line); `metrics/distance_to_goal`,
 //!   `metrics/solve_us`, `metrics/barrier_wait_us`: one series per robot, named `r{id}`.
+//! * `metrics/clock_stretch_ms` (real time only): how long past its beat each tick may wait for a
+//!   missing command — the clock's stretch, which follows the fleet's cycle (docs/design.md, "Real
+//!   time"): where it rises, the fleet's cycles outgrew the least stretch and the run slowed.
 //! * `summary` (static text) at the end of the run.
 //!
 //! The recording carries a blueprint ([`blueprint`]): it opens with the world large and the
@@ -290,6 +293,10 @@ impl Logger {
             &rerun::SeriesLines::new().with_names(["min pairwise distance"]),
         )?;
         rec.log_static(
+            "metrics/clock_stretch_ms",
+            &rerun::SeriesLines::new().with_names(["clock stretch (ms)"]),
+        )?;
+        rec.log_static(
             "metrics/d_safe",
             &rerun::SeriesLines::new()
                 .with_names(["d_safe"])
@@ -377,6 +384,12 @@ impl Logger {
                 .with_colors(colors),
         )?;
         self.trails.log(&self.rec, tick.tick, &tick.states)?;
+        if let Some(ms) = tick.max_stretch_ms {
+            self.rec.log(
+                "metrics/clock_stretch_ms",
+                &rerun::Scalars::single(ms as f64),
+            )?;
+        }
         for s in &tick.states {
             self.positions.insert(s.id, [s.pose[0], s.pose[1]]);
         }
