@@ -16,7 +16,7 @@
 //! **The stretch follows the fleet's cycle** ([`StretchBounds`]): 1.5 × the longest cycle (a
 //! tick's publication to its last command) of the last [`CYCLE_WINDOW`] ticks, never below
 //! `min` and never above `max`. Why: a fixed stretch shorter than the ring's cycle (64 agent
-//! processes on 2 cores take ~260 ms) holds the last robots of the ring every tick, and their
+//! processes on 2 cores: 0.24–0.39 s of wall time a tick) holds the last robots of the ring every tick, and their
 //! agents, waiting ¾ of the stretch for their predecessors, time out in turn — the ring never
 //! comes back into step. The factor is what those waits need: an agent waits ¾ of the stretch
 //! for its predecessor's plan, which comes at most a cycle after the tick, and ¾ × 1.5 > 1. An
@@ -95,6 +95,11 @@ pub enum Clock {
         stretched: Duration,
         peak: Duration,
     },
+}
+
+/// A tick's cycle was at least `c`: the longest seen of it.
+fn lengthen(cycle: &mut Option<Duration>, c: Duration) {
+    *cycle = Some(cycle.map_or(c, |old| old.max(c)));
 }
 
 /// When one tick's commands are gathered: not before `earliest`, not after `latest`.
@@ -194,8 +199,7 @@ impl Clock {
             ..
         } = self
         {
-            let c = at.saturating_duration_since(*o);
-            *cycle = Some(cycle.map_or(c, |old| old.max(c)));
+            lengthen(cycle, at.saturating_duration_since(*o));
         }
     }
 
@@ -209,8 +213,7 @@ impl Clock {
         } = self
         {
             if let (Some(o), Some(last)) = (*opened_before, cycles.back_mut()) {
-                let c = at.saturating_duration_since(o);
-                *last = Some(last.map_or(c, |old| old.max(c)));
+                lengthen(last, at.saturating_duration_since(o));
             }
         }
     }
