@@ -193,7 +193,7 @@ impl Supervisor {
     /// that the robot keeps its pace) and returns the current one; `None` when idle.
     pub fn advance_route(&mut self, pose: &Pose, s: &MpcSettings) -> Option<[f64; 2]> {
         while self.waypoint + 1 < self.route.len()
-            && dist(pose, &self.route[self.waypoint]) <= s.goal_tolerance.max(0.1)
+            && dist(pose, &self.route[self.waypoint]) <= s.waypoint_pass_radius()
         {
             self.waypoint += 1;
             self.progress.clear();

@@ -436,6 +436,13 @@ pub struct SettingsError {
 }
 
 impl MpcSettings {
+    /// How close a robot must come to a waypoint that is not its route's last to pass it: the
+    /// goal tolerance, but at least 10 cm, so that the robot keeps its pace through the route
+    /// (the agent's supervisor and the bench's ORCA baseline both pass waypoints by it).
+    pub fn waypoint_pass_radius(&self) -> f64 {
+        self.goal_tolerance.max(0.1)
+    }
+
     /// Checks every field; the first problem found is returned.
     ///
     /// Long, on purpose: one range check per setting, each with its own message.

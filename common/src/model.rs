@@ -96,9 +96,32 @@ pub fn dist(a: &[f64], b: &[f64]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
+/// The length of a route driven straight from `from` through every waypoint in turn (the
+/// bench's bound, the path ratio's reference). A robot passes a waypoint that is not its last
+/// within `MpcSettings::waypoint_pass_radius`, so it can cut each by up to that much.
+pub fn route_length(from: &[f64], route: &[[f64; 2]]) -> f64 {
+    let mut prev = [from[0], from[1]];
+    let mut length = 0.0;
+    for w in route {
+        length += dist(&prev, w);
+        prev = *w;
+    }
+    length
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_route_is_as_long_as_its_legs() {
+        assert_eq!(route_length(&[0.0, 0.0, 1.0], &[]), 0.0);
+        assert_eq!(route_length(&[0.0, 0.0], &[[3.0, 4.0]]), 5.0);
+        assert_eq!(
+            route_length(&[0.0, 0.0], &[[3.0, 4.0], [3.0, 0.0], [0.0, 0.0]]),
+            12.0
+        );
+    }
 
     #[test]
     fn wrap_angle_range() {

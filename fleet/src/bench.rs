@@ -12,7 +12,7 @@
 use crate::orca::{self, OrcaRun};
 use crate::reference::ReferenceLoop;
 use anyhow::Context;
-use common::model::dist;
+use common::model::{dist, route_length};
 use common::scenario::{AgentSpec, MAX_GENERATED};
 use common::{CollisionMode, Scenario};
 use rand::{Rng, SeedableRng};
@@ -69,7 +69,8 @@ pub struct SceneResult {
     pub suite: String,
     pub scene: String,
     pub agents: usize,
-    /// Straight-line lower bound on the makespan: the longest start-to-goal distance at `v_max`.
+    /// Straight-line lower bound on the makespan: the longest route (start, waypoints, goal) at
+    /// `v_max`.
     pub bound_s: f64,
     pub mpc: MpcRun,
     pub orca: Option<OrcaRun>,
@@ -407,11 +408,12 @@ pub fn write_scenes(dir: &Path, scenes: &[Scene], spec: &BenchSpec) -> anyhow::R
     Ok(())
 }
 
-/// The straight-line lower bound on a scenario's makespan.
+/// The straight-line lower bound on a scenario's makespan: the longest route, driven straight
+/// from the start through each waypoint to the goal at `v_max` (for a plain goal, the line to it).
 pub fn straight_line_bound(s: &Scenario) -> f64 {
     s.agents
         .iter()
-        .filter_map(|a| a.route.last().map(|g| dist(&a.start, g)))
+        .map(|a| route_length(&a.start, &a.route))
         .fold(0.0, f64::max)
         / s.controller.v_max
 }
@@ -924,5 +926,45 @@ mod tests {
         assert_eq!((rows[1].controller, rows[1].success_pct), ("alone", 100.0));
         assert!(table(&rows).contains("| circles | 16 | 1 | alone | 100 % | 100 % | 100.0 % |"));
         assert!(table(&rows).lines().last().unwrap().ends_with("| — |"));
+    }
+
+    /// A route that comes back to its start: the bound is the route (1.6 m there and back at
+    /// 0.22 m/s), not the 0 m from start to goal it was, and both controllers drive out to the
+    /// waypoint before they are home (ORCA went straight to the last one, arriving at once).
+    #[test]
+    fn a_route_is_bounded_and_driven_waypoint_by_waypoint() {
+        let scene = Scenario::parse(
+            r#"
+            name = "out_and_back"
+            arena = { min = [-2.0, -2.0], max = [2.0, 2.0] }
+            [[agents]]
+            id = 0
+            start = [-0.8, 0.0, 0.0]
+            waypoints = [[0.0, 0.0], [-0.8, 0.0]]
+            [[agents]]
+            id = 1
+            start = [1.0, 0.5, 0.0]
+            goal = [1.0, -0.5]
+            "#,
+            "out_and_back.toml",
+            "out_and_back",
+        )
+        .unwrap();
+        let bound = straight_line_bound(&scene);
+        assert!((bound - 1.6 / 0.22).abs() < 1e-9, "{bound}");
+        let pass = scene.controller.waypoint_pass_radius();
+        // Passing the waypoint within its radius saves at most twice the radius of the route,
+        // and arriving within the tolerance the tolerance.
+        let least = (1.6 - 2.0 * pass - scene.controller.goal_tolerance) / scene.controller.v_max;
+        let ours = run_mpc(&scene);
+        assert!(ours.success, "{ours:?}");
+        assert!(ours.makespan_s >= least, "{ours:?} against {least:.2} s");
+        let orca = orca::run(&scene, scene.robot_radius);
+        assert_eq!(orca.arrived, 2, "{orca:?}");
+        assert!(orca.makespan_s >= least, "{orca:?} against {least:.2} s");
+        assert!(
+            orca.makespan_s <= 1.2 * bound,
+            "{orca:?} against {bound:.2} s"
+        );
     }
 }

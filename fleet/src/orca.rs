@@ -4,12 +4,13 @@
 //! no heading, no arena walls. Scored like our runs (d_safe pairs,
 //! contacts, arrival within the goal tolerance, makespan), so the two columns compare.
 //!
-//! Each tick every disc computes its velocity from everyone's current position and velocity
+//! Each disc follows its route (waypoints passed within `MpcSettings::waypoint_pass_radius`, as
+//! our robots pass them). Each tick every disc computes its velocity from everyone's current position and velocity
 //! (neighbours within 2.5 m, time horizon 2 s), then all move. The preferred velocity points at
 //! the goal at `v_max` (slower in the last step) and is nudged by 0.01 m/s to its left, as is
 //! usual with RVO2: without it, symmetric swaps stall (velocity obstacles cancel exactly).
 
-use common::model::dist;
+use common::model::{dist, route_length};
 use common::{MpcSettings, Scenario};
 use dodgy_2d::{Agent, AvoidanceOptions, Vec2};
 use std::borrow::Cow;
@@ -27,7 +28,7 @@ pub struct OrcaRun {
     pub min_distance: f64,
     /// Time the last robot arrived (the run's length if some never did).
     pub makespan_s: f64,
-    /// Driven path over the straight line, summed over robots.
+    /// Driven path over the straight route (start through every waypoint), summed over robots.
     pub path_ratio: f64,
 }
 
@@ -37,11 +38,17 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
     let s = &scenario.controller;
     let dt = scenario.dt;
     let n = scenario.agents.len();
-    let goals: Vec<[f64; 2]> = scenario
+    // Each disc follows its route as our robots do: an intermediate waypoint is passed within
+    // `waypoint_pass_radius`, and arrival is scored at the last one.
+    let routes: Vec<Vec<[f64; 2]>> = scenario
         .agents
         .iter()
-        .map(|a| a.route.last().copied().unwrap_or([a.start[0], a.start[1]]))
+        .map(|a| match a.route.is_empty() {
+            true => vec![[a.start[0], a.start[1]]],
+            false => a.route.clone(),
+        })
         .collect();
+    let mut leg = vec![0usize; n];
     let mut pos: Vec<[f64; 2]> = scenario
         .agents
         .iter()
@@ -49,13 +56,21 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
         .collect();
     let mut vel = vec![[0.0f64; 2]; n];
     let mut path = vec![0.0; n];
-    let straight: f64 = (0..n).map(|i| dist(&pos[i], &goals[i])).sum();
+    let straight: f64 = (0..n).map(|i| route_length(&pos[i], &routes[i])).sum();
     let mut arrived_at: Vec<Option<f64>> = vec![None; n];
     let mut closeness = Closeness::default();
     let max_ticks = scenario.max_ticks();
     let mut tick = 0;
     while tick < max_ticks {
-        vel = avoiding_velocities(&pos, &vel, &goals, radius, s, dt);
+        for i in 0..n {
+            while leg[i] + 1 < routes[i].len()
+                && dist(&pos[i], &routes[i][leg[i]]) <= s.waypoint_pass_radius()
+            {
+                leg[i] += 1;
+            }
+        }
+        let targets: Vec<[f64; 2]> = (0..n).map(|i| routes[i][leg[i]]).collect();
+        vel = avoiding_velocities(&pos, &vel, &targets, radius, s, dt);
         for i in 0..n {
             let p = [pos[i][0] + vel[i][0] * dt, pos[i][1] + vel[i][1] * dt];
             path[i] += dist(&pos[i], &p);
@@ -66,7 +81,8 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
         let t = tick as f64 * dt;
         let mut all = true;
         for i in 0..n {
-            let home = dist(&pos[i], &goals[i]) <= s.goal_tolerance;
+            let home = leg[i] + 1 == routes[i].len()
+                && dist(&pos[i], &routes[i][leg[i]]) <= s.goal_tolerance;
             match (home, arrived_at[i]) {
                 (true, None) => arrived_at[i] = Some(t),
                 (false, Some(_)) => arrived_at[i] = None,
@@ -134,7 +150,7 @@ impl Closeness {
     }
 }
 
-/// One ORCA step for every disc: the preferred velocity (straight to the goal at up to
+/// One ORCA step for every disc: the preferred velocity (straight to its waypoint at up to
 /// `v_max`, slowing to land on it, nudged 1 cm/s to the left to break exact symmetry) made
 /// collision-free against the discs within 2.5 m, as RVO2 does.
 fn avoiding_velocities(

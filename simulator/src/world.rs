@@ -2,7 +2,7 @@
 
 use common::messages::{AgentSummary, Ended, SolveStats, StateMsg, Summary};
 use common::metrics::LogHistogram;
-use common::model::{dist, step_exact, wrap_angle};
+use common::model::{dist, route_length, step_exact, wrap_angle};
 use common::scenario::{must_pass, single_file_axes, Scenario};
 use std::collections::BTreeSet;
 
@@ -62,25 +62,17 @@ impl World {
         let robots = scenario
             .agents
             .iter()
-            .map(|a| {
-                let mut prev = [a.start[0], a.start[1]];
-                let mut straight = 0.0;
-                for w in &a.route {
-                    straight += dist(&prev, w);
-                    prev = *w;
-                }
-                Robot {
-                    id: a.id,
-                    pose: [a.start[0], a.start[1], wrap_angle(a.start[2])],
-                    vel: [0.0, 0.0],
-                    final_goal: a.route.last().copied(),
-                    straight_line_m: straight,
-                    path_m: 0.0,
-                    min_distance: f64::INFINITY,
-                    arrived_at: None,
-                    goals_reached: 0,
-                    counted: false,
-                }
+            .map(|a| Robot {
+                id: a.id,
+                pose: [a.start[0], a.start[1], wrap_angle(a.start[2])],
+                vel: [0.0, 0.0],
+                final_goal: a.route.last().copied(),
+                straight_line_m: route_length(&a.start, &a.route),
+                path_m: 0.0,
+                min_distance: f64::INFINITY,
+                arrived_at: None,
+                goals_reached: 0,
+                counted: false,
             })
             .collect();
         let mut w = World {
@@ -203,11 +195,7 @@ impl World {
     /// the robot idle.
     pub fn set_route(&mut self, id: u32, route: &[[f64; 2]]) {
         if let Some(r) = self.robots.iter_mut().find(|r| r.id == id) {
-            let mut prev = [r.pose[0], r.pose[1]];
-            for w in route {
-                r.straight_line_m += dist(&prev, w);
-                prev = *w;
-            }
+            r.straight_line_m += route_length(&r.pose, route);
             r.final_goal = route.last().copied();
             r.arrived_at = None;
             r.counted = false;
