@@ -40,6 +40,9 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
     let n = scenario.agents.len();
     // Each disc follows its route as our robots do: an intermediate waypoint is passed within
     // `waypoint_pass_radius`, and arrival is scored at the last one.
+    // An idle robot holds its start, and counts as home wherever it is pushed, as the world
+    // scores it.
+    let idle: Vec<bool> = scenario.agents.iter().map(|a| a.route.is_empty()).collect();
     let routes: Vec<Vec<[f64; 2]>> = scenario
         .agents
         .iter()
@@ -81,8 +84,9 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
         let t = tick as f64 * dt;
         let mut all = true;
         for i in 0..n {
-            let home = leg[i] + 1 == routes[i].len()
-                && dist(&pos[i], &routes[i][leg[i]]) <= s.goal_tolerance;
+            let home = idle[i]
+                || (leg[i] + 1 == routes[i].len()
+                    && dist(&pos[i], &routes[i][leg[i]]) <= s.goal_tolerance);
             match (home, arrived_at[i]) {
                 (true, None) => arrived_at[i] = Some(t),
                 (false, Some(_)) => arrived_at[i] = None,

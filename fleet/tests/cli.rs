@@ -130,6 +130,60 @@ fn a_bench_scene_reruns_alone() {
     );
 }
 
+/// `--suite dir` runs a scene with idle robots among the travellers (they were left out without
+/// a word), scores the idle ones as home wherever they stand, for ORCA too, and says which file
+/// it leaves out because nobody in it has anywhere to go.
+#[test]
+fn bench_dir_keeps_idle_robots_and_says_what_it_leaves_out() {
+    let dir = tmp("dir-suite");
+    std::fs::create_dir_all(&dir).unwrap();
+    let head = "dt = 0.1\nmax_time = 40\narena = { min = [-2.0, -1.0], max = [2.0, 1.0] }\n";
+    let idle =
+        |id: u32, x: f64, y: f64| format!("[[agents]]\nid = {id}\nstart = [{x}, {y}, 0.0]\n");
+    std::fs::write(
+        dir.join("past_two_parked.toml"),
+        format!(
+            "name = \"past_two_parked\"\n{head}{}{}[[agents]]\nid = 2\nstart = [-1.5, 0.0, 0.0]\ngoal = [1.5, 0.0]\n",
+            idle(0, 0.0, 0.4),
+            idle(1, 0.0, -0.4)
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("nobody_drives.toml"),
+        format!("name = \"nobody_drives\"\n{head}{}", idle(0, 0.0, 0.0)),
+    )
+    .unwrap();
+    let csv = tmp("dir-suite.csv");
+    let r = fleet()
+        .args(["bench", "--suite", "dir", "--dir"])
+        .arg(&dir)
+        .arg("--csv")
+        .arg(&csv)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        stderr.contains("nobody_drives.toml: no robot has a goal, left out"),
+        "{stderr}"
+    );
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let row: Vec<&str> = lines[1].split(',').collect();
+    let col = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
+    assert_eq!(col("scene"), "past_two_parked");
+    assert_eq!(
+        (col("agents"), col("success"), col("arrived")),
+        ("3", "true", "3")
+    );
+    assert_eq!(col("orca_arrived"), "3", "{text}");
+    let bound: f64 = col("bound_s").parse().unwrap();
+    assert!((bound - 3.0 / 0.22).abs() < 0.01, "{text}");
+}
+
 /// `--alone` adds a row of every robot alone per suite, and its columns to the CSV.
 #[test]
 fn bench_alone_adds_a_row_and_csv_columns() {
