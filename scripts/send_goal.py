@@ -6,8 +6,14 @@
     python3 scripts/send_goal.py --id 1 --cancel
     python3 scripts/send_goal.py --id 1 --raw '{"x": 1}'      # any payload, to see the error reply
     python3 scripts/send_goal.py --id 1 --x 1 --y 1 --put     # fire and forget (errors become events)
+    python3 scripts/send_goal.py --all --cancel               # stop every robot of the fleet
 
-Exit status: 0 = accepted, 1 = rejected (the reason is printed), 2 = no answer.
+With --all the key is dmpc/{fleet}/agent/*/goal: every robot gets the payload and answers for
+itself, one JSON line each. Only a cancel is taken that way (a fleet-wide stop); a goal or route
+for several robots at once is refused by each, since no two of them can stand on one point.
+
+Exit status: 0 = accepted (by every robot that answered), 1 = rejected (the reason is printed),
+2 = no answer.
 """
 import argparse
 import json
@@ -22,7 +28,9 @@ def main() -> int:
     ap.add_argument("--connect", "-e", action="append", default=[])
     ap.add_argument("--mode", "-m", default="peer", choices=["peer", "client"])
     ap.add_argument("--fleet", default="demo")
-    ap.add_argument("--id", type=int, required=True)
+    who = ap.add_mutually_exclusive_group(required=True)
+    who.add_argument("--id", type=int)
+    who.add_argument("--all", action="store_true", help="every robot (agent/*/goal)")
     ap.add_argument("--x", type=float)
     ap.add_argument("--y", type=float)
     ap.add_argument("--theta", type=float)
@@ -56,8 +64,10 @@ def main() -> int:
     if args.connect:
         conf.insert_json5("connect/endpoints", json.dumps(args.connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    key = f"dmpc/{args.fleet}/agent/{args.id}/goal"
+    key = f"dmpc/{args.fleet}/agent/{'*' if args.all else args.id}/goal"
     with zenoh.open(conf) as session:
+        if args.all:
+            return to_every_robot(session, args, key, payload)
         # A get that reaches no queryable returns at once with no reply: first wait (briefly) for
         # the agent's liveliness token, i.e. for a route to it. An unknown id never shows one; the
         # simulator then answers the get with an error.
@@ -79,6 +89,38 @@ def main() -> int:
             return 1
     print(json.dumps({"ok": False, "error": f"no agent answered on {key}"}))
     return 2
+
+
+def to_every_robot(session, args, key, payload) -> int:
+    """Sends the payload to every robot whose agent is alive, and prints each one's answer."""
+    # As for one robot, wait (briefly) until the agents' liveliness tokens are seen, and their
+    # number holds for two looks: a get sent before reaches none or some of them.
+    tokens = f"dmpc/{args.fleet}/alive/agent/*"
+    deadline = time.monotonic() + min(args.timeout, 3.0)
+    seen = -1
+    while time.monotonic() < deadline:
+        now = sum(1 for r in session.liveliness().get(tokens, timeout=0.5) if r.ok is not None)
+        if now > 0 and now == seen:
+            break
+        seen = now
+        time.sleep(0.1)
+    if args.put:
+        session.put(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        print(json.dumps({"sent": True}))
+        return 0
+    answers = 0
+    refused = False
+    for reply in session.get(key, payload=payload, timeout=args.timeout):
+        answers += 1
+        if reply.ok is not None:
+            print(reply.ok.payload.to_string())
+        else:
+            print(reply.err.payload.to_string())
+            refused = True
+    if answers == 0:
+        print(json.dumps({"ok": False, "error": f"no agent answered on {key}"}))
+        return 2
+    return 1 if refused else 0
 
 
 if __name__ == "__main__":

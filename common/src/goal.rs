@@ -49,6 +49,37 @@ pub enum GoalError {
         "need {{x, y}}, {{x, y, theta}}, {{waypoints: [[x, y], ...]}} or {{cancel: true}}: {0}"
     )]
     Shape(String),
+    #[error(
+        "a goal or route is for one robot: put it on {own}, not on {key}, which names several \
+         (only {{\"cancel\": true}} may go to several robots at once)"
+    )]
+    ForSeveral { key: String, own: String },
+}
+
+/// Whether a key expression has wildcard chunks (`*`, `**`, `$*`), so that it may name several
+/// keys: a put or get on it reaches every robot whose key it matches.
+pub fn names_several(key: &str) -> bool {
+    key.split('/').any(|chunk| chunk.contains('*'))
+}
+
+/// [`parse_goal`] for a payload that came on the key expression `key` to the robot whose goal
+/// key is `own`. A key with wildcards reached every robot it matches, each with the same
+/// payload: a cancel is a fleet-wide stop and is taken, but a goal or route would send them all
+/// to the same points, which no two can reach, so it is refused by each.
+pub fn parse_goal_on(
+    key: &str,
+    own: &str,
+    bytes: &[u8],
+    arena: &Arena,
+    margin: f64,
+) -> Result<GoalRequest, GoalError> {
+    match parse_goal(bytes, arena, margin)? {
+        GoalRequest::Route { .. } if key != own => Err(GoalError::ForSeveral {
+            key: key.into(),
+            own: own.into(),
+        }),
+        g => Ok(g),
+    }
 }
 
 #[derive(Deserialize)]
@@ -164,6 +195,37 @@ mod tests {
 
     fn p(s: &str) -> Result<GoalRequest, GoalError> {
         parse_goal(s.as_bytes(), &A, 0.1)
+    }
+
+    /// A goal put on a key with wildcards reaches several robots: each refuses it, naming its own
+    /// key; a cancel is taken by each (a fleet-wide stop); the robot's own key takes both.
+    #[test]
+    fn a_goal_for_several_robots_is_refused_and_a_cancel_for_several_is_taken() {
+        let own = "dmpc/demo/agent/3/goal";
+        let on = |key: &str, body: &str| parse_goal_on(key, own, body.as_bytes(), &A, 0.1);
+        for key in [
+            "dmpc/demo/agent/*/goal",
+            "dmpc/demo/**",
+            "dmpc/demo/agent/$*3/goal",
+        ] {
+            assert!(names_several(key), "{key}");
+            let e = on(key, r#"{"x": 1, "y": 1}"#).unwrap_err();
+            assert_eq!(
+                e,
+                GoalError::ForSeveral {
+                    key: key.into(),
+                    own: own.into()
+                }
+            );
+            let text = e.to_string();
+            assert!(text.contains(own) && text.contains(key), "{text}");
+            assert_eq!(on(key, r#"{"cancel": true}"#), Ok(GoalRequest::Cancel));
+            // Bad input is still said as such, wherever it came.
+            assert!(matches!(on(key, "{"), Err(GoalError::Malformed(_))));
+        }
+        assert!(!names_several(own));
+        assert!(on(own, r#"{"waypoints": [[1, 1], [0, 0]]}"#).is_ok());
+        assert_eq!(on(own, r#"{"cancel": true}"#), Ok(GoalRequest::Cancel));
     }
 
     #[test]

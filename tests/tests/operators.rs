@@ -123,6 +123,88 @@ fn goals_from_python_accepted_rejected_and_reached() {
     );
 }
 
+/// One robot's answers to a `send_goal.py --all` get, one JSON line each, by robot id.
+fn answers_by_id(out: &std::process::Output) -> std::collections::BTreeMap<u64, serde_json::Value> {
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .map(|v| (v["id"].as_u64().unwrap_or(u64::MAX), v))
+        .collect()
+}
+
+/// A client that puts a goal on `agent/*/goal` reaches every robot with the same point. Each
+/// robot refuses it, naming its own key, and the simulator's catch-all for unknown ids says
+/// nothing (it used to answer "unknown agent id" beside them); a cancel sent that way is taken
+/// by every robot, and stops one that was on its way.
+#[test]
+fn a_goal_for_every_robot_is_refused_by_each_and_a_cancel_for_every_robot_stops_them() {
+    let fleet = "it-all";
+    let summary = tmp("all.json");
+    let RunningFleet {
+        child: mut run,
+        endpoint,
+    } = spawn_fleet("yard4.toml", fleet, &summary, &["--realtime"]);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    // Every agent answers before the test goes on (a get reaches only the agents alive).
+    let refused = loop {
+        let out = send_goal(&endpoint, fleet, &["--all", "--x", "-0.5", "--y", "0.5"]);
+        if answers_by_id(&out).len() == 4 || Instant::now() > deadline {
+            break out;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    };
+    assert_eq!(refused.status.code(), Some(1));
+    let answers = answers_by_id(&refused);
+    assert_eq!(
+        answers.keys().copied().collect::<Vec<_>>(),
+        [0, 1, 2, 3],
+        "{answers:?}"
+    );
+    for (id, a) in &answers {
+        assert_eq!(a["ok"], false, "{a}");
+        let error = a["error"].as_str().unwrap();
+        assert!(
+            error.contains("is for one robot")
+                && error.contains(&format!("dmpc/{fleet}/agent/{id}/goal"))
+                && error.contains(&format!("dmpc/{fleet}/agent/*/goal")),
+            "{error}"
+        );
+    }
+    // Robot 2 sets off across the yard (2.3 m: about 10 s), and is stopped on its way.
+    let sent = send_goal(
+        &endpoint,
+        fleet,
+        &["--id", "2", "--x", "-1.0", "--y", "-0.2"],
+    );
+    assert_eq!(sent.status.code(), Some(0), "{sent:?}");
+    std::thread::sleep(Duration::from_secs(2));
+    let stop = send_goal(&endpoint, fleet, &["--all", "--cancel"]);
+    assert_eq!(stop.status.code(), Some(0), "{stop:?}");
+    let answers = answers_by_id(&stop);
+    assert_eq!(answers.len(), 4, "{answers:?}");
+    assert!(
+        answers
+            .values()
+            .all(|a| a["ok"] == true && a["goal"] == "cancel"),
+        "{answers:?}"
+    );
+    std::thread::sleep(Duration::from_secs(1));
+    run.interrupt();
+    assert!(
+        run.wait_for(Duration::from_secs(20)).is_some(),
+        "the fleet did not stop"
+    );
+    let sum = read_summary(&summary);
+    let robot2 = sum.per_agent.iter().find(|a| a.id == 2).unwrap();
+    assert_eq!(robot2.goals_reached, 0, "{}", sum.table());
+    assert!(
+        robot2.path_m > 0.05 && robot2.path_m < 1.5,
+        "robot 2 should have set off and stopped: {}",
+        sum.table()
+    );
+    assert_eq!(sum.collisions, 0);
+}
+
 /// Robot 1 stands at its goal in the one gap of a wall of idle robots 0.5 m apart (nobody
 /// passes between two of them, nor between the wall's ends and the arena's edge); robot 0 must
 /// go through that gap.

@@ -1,6 +1,8 @@
 //! Operators' goals for this robot, from any Zenoh client: a `put` on `agent/{id}/goal`, or a
 //! `get` with the goal as payload (answered `{ok: true, ...}` or with an error reply saying why).
-//! Validated where they arrive (`common::goal::parse_goal`); accepted ones are handed to the
+//! Validated where they arrive (`common::goal::parse_goal_on`: a goal on a key with wildcards,
+//! which reaches several robots, is refused; a cancel on one is a fleet-wide stop); accepted ones
+//! are handed to the
 //! control loop, which applies them at the start of its next cycle. A rejected goal also becomes a
 //! `goal_rejected` event.
 //!
@@ -14,7 +16,7 @@
 //! late commands, and goals past 64 refused.
 
 use super::events::Events;
-use common::goal::{parse_goal, GoalError, GoalRequest};
+use common::goal::{parse_goal_on, GoalError, GoalRequest};
 use common::keys::Keys;
 use common::messages::EventKind;
 use common::scenario::Arena;
@@ -163,6 +165,7 @@ pub async fn serve(
         .await
         .map_err(|e| anyhow::anyhow!("goal subscriber: {e}"))?;
     let reply_key = keys.goal(id);
+    let own_key = reply_key.clone();
     let (in1, rej1) = (intake.clone(), rejections.clone());
     let get_task = tokio::spawn(async move {
         while let Ok(q) = queryable.recv_async().await {
@@ -170,7 +173,8 @@ pub async fn serve(
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
-            match parse_goal(&payload, &arena, margin).map(|g| in1.offer(g)) {
+            let key = q.key_expr().as_str();
+            match parse_goal_on(key, &reply_key, &payload, &arena, margin).map(|g| in1.offer(g)) {
                 Ok(g) => {
                     let body = serde_json::json!({"ok": true, "id": id, "goal": g});
                     let _ = q
@@ -192,8 +196,10 @@ pub async fn serve(
     let in2 = intake.clone();
     let put_task = tokio::spawn(async move {
         while let Ok(sample) = subscriber.recv_async().await {
+            let key = sample.key_expr().as_str();
+            let payload = sample.payload().to_bytes();
             if let Err(e) =
-                parse_goal(&sample.payload().to_bytes(), &arena, margin).map(|g| in2.offer(g))
+                parse_goal_on(key, &own_key, &payload, &arena, margin).map(|g| in2.offer(g))
             {
                 rejections.report(&e).await;
             }

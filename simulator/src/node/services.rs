@@ -1,6 +1,7 @@
 //! What the simulator answers besides ticks: the scenario (`sim/scenario`), goals for robots that
 //! do not exist (`agent/*/goal`, an error reply naming the ids), and `sim/stop`.
 
+use common::goal::names_several;
 use common::keys::Keys;
 use common::Scenario;
 use std::collections::BTreeSet;
@@ -38,6 +39,7 @@ pub async fn scenario(
 
 /// Answers goals for robots that are not in the scenario with an error reply (the agents answer
 /// their own; this queryable is not `complete`, so a get for a real agent reaches that agent).
+/// A get on a key with wildcards is left to the agents it reaches.
 pub async fn unknown_goals(
     session: &Session,
     keys: &Keys,
@@ -51,6 +53,11 @@ pub async fn unknown_goals(
     let keys = keys.clone();
     Ok(tokio::spawn(async move {
         while let Ok(q) = queryable.recv_async().await {
+            // A get on a key with wildcards (`agent/*/goal`) is for every robot it matches, and
+            // each alive one answers for itself; only a key naming one unknown robot is ours.
+            if names_several(q.key_expr().as_str()) {
+                continue;
+            }
             match keys.agent_id_of(q.key_expr().as_str()) {
                 Some(i) if ids.contains(&i) => {} // the agent answers
                 other => {
