@@ -492,7 +492,7 @@ fn detour_point(
     s: &MpcSettings,
 ) -> [f64; 2] {
     let heading = (towards[1] - pose[1]).atan2(towards[0] - pose[0]);
-    clear_point(pose, heading, &DETOUR, neighbours, arena, radius, s)
+    clear_point(pose, heading, &DETOUR, neighbours, &[], arena, radius, s)
 }
 
 /// How far beyond `d_min` a parked robot that gives way keeps from the traveller's way.
@@ -589,7 +589,11 @@ fn off_the_way(
             return p;
         }
     }
-    clear_point(pose, away, &GIVE_WAY, neighbours, arena, radius, s)
+    // Never onto the place the traveller is going: straight away from it, when we stand between
+    // it and its goal, is onto that goal (measured: grid25-s40055, robot 9 made room for 24 on
+    // 24's goal eight times, and the two traded places until the run's end).
+    let goal: Vec<[f64; 2]> = traveller.goal.into_iter().collect();
+    clear_point(pose, away, &GIVE_WAY, neighbours, &goal, arena, radius, s)
 }
 
 /// Goal planning that lets the robot with further to go through (setting `hold_short_s`): if the
@@ -671,13 +675,15 @@ const DETOUR: [f64; 7] = [-90.0, 90.0, -60.0, 60.0, -120.0, 120.0, 180.0];
 const GIVE_WAY: [f64; 7] = [0.0, -45.0, 45.0, -90.0, 90.0, -135.0, 135.0];
 
 /// The first point `detour_offset` away from `pose`, in direction `heading + deg` for `deg` in
-/// `directions`, that is inside the arena and clear of every neighbour by `d_min + 0.15`;
-/// failing that, the clearest one inside the arena.
+/// `directions`, that is inside the arena and clear of every neighbour and of every point of
+/// `keep_off` by `d_min + 0.15`; failing that, the clearest one inside the arena.
+#[allow(clippy::too_many_arguments)]
 fn clear_point(
     pose: &Pose,
     heading: f64,
     directions: &[f64],
     neighbours: &[Neighbour],
+    keep_off: &[[f64; 2]],
     arena: &Arena,
     radius: f64,
     s: &MpcSettings,
@@ -694,8 +700,9 @@ fn clear_point(
         let inside = p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
         let clearance = neighbours
             .iter()
-            .filter_map(|n| n.poses.first())
-            .map(|q| dist(&p, q))
+            .filter_map(|n| n.poses.first().map(|q| [q[0], q[1]]))
+            .chain(keep_off.iter().copied())
+            .map(|q| dist(&p, &q))
             .fold(f64::INFINITY, f64::min);
         if inside && clearance >= s.d_min + 0.15 {
             return p;
@@ -839,6 +846,39 @@ mod tests {
         );
         assert!((0.105..=1.895).contains(&p[0]) && (0.105..=1.895).contains(&p[1]));
         assert!(dist(&pose, &p) <= 0.6 + 1e-9);
+    }
+
+    /// Boxed in, with no point off the traveller's way clear of the others (robots 0.5 m either
+    /// side, two more behind): the fallback, straight away from the traveller, was onto its goal
+    /// 0.5 m beyond us (0.1 m from it; grid25-s40055, where robot 9 made room for robot 24 on 24's
+    /// goal eight times and the two traded places to the end of the run). The point chosen keeps
+    /// off that goal as off any neighbour.
+    #[test]
+    fn a_robot_boxed_in_never_makes_room_onto_the_travellers_goal() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [-2.0, -2.0],
+            max: [2.0, 2.0],
+        };
+        let pose = [0.0, 0.0, 0.0];
+        let goal_of_traveller = [0.5, 0.0];
+        let traveller = travelling(24, [-0.3, 0.0], goal_of_traveller);
+        let others = [
+            traveller.clone(),
+            standing(1, [0.0, 0.5]),
+            standing(2, [0.0, -0.5]),
+            standing(3, [-0.6, 0.35]),
+            standing(4, [-0.6, -0.35]),
+        ];
+        let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
+        let keep = s.d_min + 0.15;
+        assert!(
+            dist(&p, &goal_of_traveller) >= keep - 1e-9,
+            "{p:?} is on the traveller's goal"
+        );
+        for n in &others {
+            assert!(dist(&p, &n.poses[0]) >= keep - 1e-9, "{p:?} onto {}", n.id);
+        }
     }
 
     /// The knot of probe seed 23004 (16 robots, one per 0.4 m², goals 0.4 m apart), tick 99:
