@@ -58,6 +58,9 @@ def main() -> int:
         payload = json.dumps(goal)
     else:
         ap.error("give --x and --y, --waypoints, --cancel, --raw or --raw-file")
+    if args.all and args.put and not args.cancel:
+        # Every robot refuses it, and a put has no answer to say so: say it here.
+        ap.error("--all --put takes only --cancel: a goal for every robot is refused by each")
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(args.mode))

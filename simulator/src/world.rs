@@ -4,6 +4,7 @@ use common::messages::{AgentSummary, Ended, SolveStats, StateMsg, Summary};
 use common::metrics::LogHistogram;
 use common::model::{dist, route_length, step_exact, wrap_angle};
 use common::scenario::{must_pass, single_file_axes, Scenario};
+use common::MpcSettings;
 use std::collections::BTreeSet;
 
 /// Per-robot bookkeeping.
@@ -14,6 +15,12 @@ struct Robot {
     vel: [f64; 2],
     /// `None`: idle (no goal yet, or cancelled) — counts as arrived, there is nothing to do.
     final_goal: Option<[f64; 2]>,
+    /// The current route, and the waypoint the robot is on its way to: the waypoints before it
+    /// are passed (within `MpcSettings::waypoint_pass_radius`, as the robot's supervisor passes
+    /// them), so a route is home only once its last leg is reached, not when the robot happens
+    /// to cross its last point earlier (a route back to the start was home at tick 0).
+    route: Vec<[f64; 2]>,
+    leg: usize,
     straight_line_m: f64,
     path_m: f64,
     min_distance: f64,
@@ -27,11 +34,17 @@ struct Robot {
 }
 
 impl Robot {
-    /// Arrival at the current final goal (an idle robot has arrived).
-    fn update_arrival(&mut self, tolerance: f64, tick: u64) {
+    /// Arrival at the current final goal (an idle robot has arrived), on the route's last leg.
+    fn update_arrival(&mut self, s: &MpcSettings, tick: u64) {
+        while self.leg + 1 < self.route.len()
+            && dist(&self.pose, &self.route[self.leg]) <= s.waypoint_pass_radius()
+        {
+            self.leg += 1;
+        }
+        let on_last_leg = self.leg + 1 >= self.route.len();
         let inside = self
             .final_goal
-            .is_none_or(|g| dist(&self.pose, &g) <= tolerance);
+            .is_none_or(|g| on_last_leg && dist(&self.pose, &g) <= s.goal_tolerance);
         match (inside, self.arrived_at) {
             (true, None) => self.arrived_at = Some(tick),
             (false, Some(_)) => self.arrived_at = None,
@@ -67,6 +80,8 @@ impl World {
                 pose: [a.start[0], a.start[1], wrap_angle(a.start[2])],
                 vel: [0.0, 0.0],
                 final_goal: a.route.last().copied(),
+                route: a.route.clone(),
+                leg: 0,
                 straight_line_m: route_length(&a.start, &a.route),
                 path_m: 0.0,
                 min_distance: f64::INFINITY,
@@ -183,10 +198,9 @@ impl World {
         }
         self.min_distance = self.min_distance.min(tick_min);
         self.tick_min_distance = tick_min;
-        let tol = self.scenario.controller.goal_tolerance;
         let tick = self.tick;
         for r in &mut self.robots {
-            r.update_arrival(tol, tick);
+            r.update_arrival(&self.scenario.controller, tick);
         }
     }
 
@@ -197,9 +211,11 @@ impl World {
         if let Some(r) = self.robots.iter_mut().find(|r| r.id == id) {
             r.straight_line_m += route_length(&r.pose, route);
             r.final_goal = route.last().copied();
+            r.route = route.to_vec();
+            r.leg = 0;
             r.arrived_at = None;
             r.counted = false;
-            r.update_arrival(self.scenario.controller.goal_tolerance, self.tick);
+            r.update_arrival(&self.scenario.controller, self.tick);
         }
     }
 
@@ -366,6 +382,31 @@ mod tests {
         wide.step(&[]);
         wide.set_route(0, &[[1.5, 0.0]]);
         assert!(!blocked(&wide));
+    }
+
+    /// A route out to (0.5, 0) and back to the start is not home at the start, where it begins,
+    /// nor on the way out; it is once the robot has passed the waypoint (within 10 cm) and come
+    /// back (the bench scored such a route home at tick 0, makespan 0).
+    #[test]
+    fn a_route_is_home_only_on_its_last_leg() {
+        let text = "arena = { min = [-2, -2], max = [2, 2] }\nmax_time = 10.0\n[[agents]]\nstart = [0, 0, 0]\nwaypoints = [[0.5, 0], [0, 0]]\n";
+        let mut w = World::new(&Scenario::parse(text, "w", "w").unwrap());
+        assert_eq!(w.arrived(), 0);
+        // Out at 0.2 m/s: 0.4 m in 20 ticks, within the 10 cm that passes the waypoint.
+        for _ in 0..20 {
+            w.step(&[(0, [0.2, 0.0])]);
+            assert_eq!(w.arrived(), 0);
+        }
+        for _ in 0..20 {
+            w.step(&[(0, [-0.2, 0.0])]);
+        }
+        w.step(&[]);
+        let s = w.summary(0.0, &LogHistogram::default(), 0, 0, 0);
+        assert_eq!(
+            (s.per_agent[0].arrived, s.per_agent[0].goals_reached),
+            (true, 1),
+            "{s:?}"
+        );
     }
 
     #[test]
