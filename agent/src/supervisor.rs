@@ -523,7 +523,8 @@ fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSet
 /// traveller, is along its way and often onto its goal (measured: the robot that gave way parked
 /// on the traveller's goal and the two traded places for 15 s, tuning seed 1000). Candidates
 /// 0.3–0.6 m away, turned up to 60° backwards or forwards from square to the way, inside the
-/// arena and clear of every neighbour; none such: away from the traveller, as before.
+/// arena and clear of every neighbour; none such: away from the traveller, as before, but never
+/// onto the traveller's goal ([`clear_point`] keeps off it as off a neighbour).
 fn off_the_way(
     pose: &Pose,
     traveller: &Neighbour,
