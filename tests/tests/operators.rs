@@ -188,7 +188,15 @@ fn a_goal_for_every_robot_is_refused_by_each_and_a_cancel_for_every_robot_stops_
             .all(|a| a["ok"] == true && a["goal"] == "cancel"),
         "{answers:?}"
     );
-    std::thread::sleep(Duration::from_secs(1));
+    // The same goal put (fire and forget) on the wildcard, from plain eclipse-zenoh: refused by
+    // each robot too (counted in the summary), and nobody moves for it.
+    let put = Command::new("python3")
+        .args(["-c", WILDCARD_PUT, &endpoint])
+        .arg(format!("dmpc/{fleet}/agent/*/goal"))
+        .output()
+        .unwrap();
+    assert!(put.status.success(), "{put:?}");
+    std::thread::sleep(Duration::from_secs(2));
     run.interrupt();
     assert!(
         run.wait_for(Duration::from_secs(20)).is_some(),
@@ -203,7 +211,30 @@ fn a_goal_for_every_robot_is_refused_by_each_and_a_cancel_for_every_robot_stops_
         sum.table()
     );
     assert_eq!(sum.collisions, 0);
+    for a in sum.per_agent.iter().filter(|a| a.id != 2) {
+        assert!(a.path_m < 0.05, "robot {} moved: {}", a.id, sum.table());
+    }
+    // Four refusals of the last get, four of the put (and any of the gets before all answered).
+    assert!(sum.rejected_by_agents >= 8, "{}", sum.rejected_by_agents);
 }
+
+/// Puts `{"x": -0.5, "y": 0.5}` on the key `argv[2]` through a peer session to `argv[1]`, once
+/// the session sees the four agents' tokens.
+const WILDCARD_PUT: &str = r#"
+import json, sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+with zenoh.open(conf) as s:
+    fleet = sys.argv[2].split("/")[1]
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        alive = s.liveliness().get(f"dmpc/{fleet}/alive/agent/*", timeout=0.5)
+        if sum(1 for r in alive if r.ok is not None) == 4:
+            break
+    s.put(sys.argv[2], json.dumps({"x": -0.5, "y": 0.5}))
+    time.sleep(0.5)
+"#;
 
 /// Robot 1 stands at its goal in the one gap of a wall of idle robots 0.5 m apart (nobody
 /// passes between two of them, nor between the wall's ends and the arena's edge); robot 0 must
