@@ -40,7 +40,8 @@ pub struct Neighbour {
     /// `heading_for`.
     pub goal: Option<[f64; 2]>,
     /// It stands at its goal and gives way to a robot on its way that presses against it (its
-    /// plan says so: at its goal, not idle), so a way through it is a way (`crate::planner`).
+    /// plan says so: at its goal, or idle where idle robots make room, setting
+    /// `idle_makes_room`), so a way through it is a way (`crate::planner`).
     pub parked: bool,
     /// It steps aside for a robot on its way (its plan says so): parked robots do not give way
     /// to it in turn.
@@ -255,7 +256,12 @@ impl Controller {
             &self.arena,
             self.robot_radius,
         );
-        let Some(goal) = self.supervisor.advance_route(&obs.pose, &self.settings) else {
+        let route_goal = self.supervisor.advance_route(&obs.pose, &self.settings);
+        let at_rest = nominal_inputs.iter().all(|u| *u == [0.0, 0.0]);
+        let Some(goal) = route_goal.or_else(|| {
+            self.supervisor
+                .station_to_hold(&obs.pose, at_rest, obs.tick, &self.settings)
+        }) else {
             // Idle: stop here if that is safe, else run the previous plan out (it ends at rest).
             let out = certify(
                 &obs.pose,

@@ -153,7 +153,8 @@ pub fn wanted_cycle(me: u32, j: u32, order: &SolveOrder, k: u64) -> Option<u64> 
 
 /// What a controller is told about neighbour `id` at `tick`: its prediction ([`predict`]) and
 /// whether it is on its way somewhere. The one rule both the reference loop and the Zenoh node
-/// use, so that they give the controller the same observation.
+/// use, so that they give the controller the same observation. `idle_makes_room` is the fleet's
+/// setting: an idle robot then makes room as a parked one does, so it counts as parked.
 pub fn observe(
     id: u32,
     plan: Option<&common::PlanMsg>,
@@ -161,13 +162,16 @@ pub fn observe(
     tick: u64,
     horizon: usize,
     dt: f64,
+    idle_makes_room: bool,
 ) -> crate::Neighbour {
     crate::Neighbour {
         id,
         poses: predict(plan, state, tick, horizon, dt),
         heading_for: plan.filter(|p| p.en_route).map(heading_for),
         goal: plan.filter(|p| p.en_route).and_then(|p| p.goal),
-        parked: plan.is_some_and(|p| !p.en_route && p.status != common::ControlStatus::Idle),
+        parked: plan.is_some_and(|p| {
+            !p.en_route && (idle_makes_room || p.status != common::ControlStatus::Idle)
+        }),
         giving_way: plan.is_some_and(|p| p.en_route && p.giving_way),
     }
 }

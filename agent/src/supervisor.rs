@@ -40,7 +40,8 @@ struct Detour {
 /// where the time of a run went).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Steering {
-    /// No route, or nothing planned yet.
+    /// No route, or nothing planned yet (standing, or going back to its station after making
+    /// room: [`Supervisor::station_to_hold`]).
     Idle,
     /// Straight for the current waypoint.
     Waypoint,
@@ -105,6 +106,9 @@ pub struct Supervisor {
     roundabout: Option<planner::Roundabout>,
     /// The robot this one waits short of its goal for, this cycle ([`hold_short_of_goal`]).
     holding_short_for: Option<u32>,
+    /// Without a route: the place the robot holds, as a parked robot holds its goal
+    /// ([`Supervisor::station_to_hold`]). Set where it comes to rest; cleared by a new route.
+    station: Option<[f64; 2]>,
 }
 
 impl Supervisor {
@@ -125,6 +129,7 @@ impl Supervisor {
             waypoint_around: None,
             roundabout: None,
             holding_short_for: None,
+            station: None,
         }
     }
 
@@ -153,6 +158,7 @@ impl Supervisor {
                 _,
             ) => Steering::GivingWay { to },
             (Some(_), _) => Steering::OutOfJam,
+            (None, Some(_)) if self.route.is_empty() => Steering::Idle,
             (None, Some(t)) if Some(t) == self.current_goal() => Steering::Waypoint,
             (None, Some(_)) => match (self.holding_short_for, &self.roundabout) {
                 (Some(to), _) => Steering::HoldingShort { to },
@@ -187,6 +193,43 @@ impl Supervisor {
         self.stalls = 0;
         self.waypoint_around = None;
         self.roundabout = None;
+        self.station = None;
+    }
+
+    /// Responsive wait (setting `idle_makes_room`): a robot without a route holds its
+    /// *station*, the place where it came to rest (`at_rest`: the plan it runs out ends where it
+    /// stands; the station is its look-ahead point there, the point the cost puts on a goal), as
+    /// a robot parked at its goal holds its goal: pressed by a robot on its way for half a stall
+    /// window, it makes room off that robot's way ([`off_the_way`]) and comes back. Returns the
+    /// station while there is something to do about it — pressed that long, making room, or off
+    /// the station — and `None` otherwise: then the robot stands with zero inputs, as an idle
+    /// robot always did, so an idle robot nobody presses costs no QP and stands exactly still.
+    /// Without it, an idle robot was a wall: one standing in a gangway stopped every robot that
+    /// had to pass it, for good (`an_idle_robot_in_a_gangway_makes_room_and_comes_back`).
+    pub fn station_to_hold(
+        &mut self,
+        pose: &Pose,
+        at_rest: bool,
+        tick: u64,
+        s: &MpcSettings,
+    ) -> Option<[f64; 2]> {
+        if !s.idle_makes_room || !self.route.is_empty() {
+            return None;
+        }
+        if self.station.is_none() && at_rest {
+            self.station = Some(crate::formulation::lookahead_point(pose, s.lookahead));
+        }
+        let station = self.station?;
+        let pressed = self
+            .pressed_by_traveller
+            .is_some_and(|(_, since)| tick >= since + (self.window(s) / 2) as u64);
+        (pressed || self.detour.is_some() || dist(pose, &station) > s.goal_tolerance)
+            .then_some(station)
+    }
+
+    /// Whether the robot has no route and holds a station ([`Supervisor::station_to_hold`]).
+    fn holds_station(&self) -> bool {
+        self.route.is_empty() && self.station.is_some()
     }
 
     /// Passes the waypoints the robot has reached (intermediate ones with a looser tolerance, so
@@ -333,6 +376,14 @@ impl Supervisor {
         if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
             return steer;
         }
+        if self.holds_station() {
+            // On its way back to its station and stuck (a robot has parked on the place, say):
+            // the place where it stands becomes its station, rather than a detour round a place
+            // it cannot have, and back, for as long as the other stays.
+            let here = crate::formulation::lookahead_point(pose, s.lookahead);
+            self.station = Some(here);
+            return here;
+        }
         // Out of the way of the robot that goes first: sideways to the line towards it (in a
         // head-on jam, backing off along that line only leads it on, measured: a pair of
         // robots swapped back and forth 0.5 m for 100 s). Alone in the jam's lead, sideways to the
@@ -421,7 +472,8 @@ impl Supervisor {
         s: &MpcSettings,
     ) -> Option<([f64; 2], u32)> {
         let (id, since) = self.pressed_by_traveller?;
-        let parked = self.on_final_waypoint() && d_goal <= 2.0 * s.goal_tolerance;
+        let parked =
+            (self.on_final_waypoint() || self.holds_station()) && d_goal <= 2.0 * s.goal_tolerance;
         if !parked || obs.tick < since + (window / 2) as u64 {
             return None;
         }
@@ -1020,6 +1072,80 @@ mod tests {
 
     /// What `--steering` reports follows the supervisor's state: no target, the waypoint, some
     /// other point, a detour out of a jam, giving way to a robot.
+    /// Responsive wait: an idle robot (no route) holds the place where it came to rest. Nobody
+    /// pressing, there is nothing to do (the controller sends zero inputs); pressed by a
+    /// traveller for half a window, it steers off that traveller's way and says so; away from its
+    /// station, back to it. A new route ends it; with `idle_makes_room` off there is no station.
+    #[test]
+    fn an_idle_robot_holds_its_station_and_makes_room_when_pressed() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [-2.0, -2.0],
+            max: [2.0, 2.0],
+        };
+        let pose = [0.0, 0.0, 0.0];
+        let mut sup = Supervisor::new(3, vec![]);
+        // Still running a plan out: no station yet. At rest: its look-ahead point, and nothing
+        // to do.
+        assert_eq!(sup.station_to_hold(&pose, false, 0, &s), None);
+        assert_eq!(sup.station_to_hold(&pose, true, 1, &s), None);
+        let station = crate::formulation::lookahead_point(&pose, s.lookahead);
+        // Robot 1 drives along the x axis through us and presses from tick 2 on.
+        let traveller = travelling(1, [-0.27, 0.0], [2.0, 0.0]);
+        let pressed_at = 2 + (sup.window(&s) / 2) as u64;
+        for tick in 2..pressed_at {
+            sup.note_pressure(tick, &[1], &[1], &[], &s);
+            assert_eq!(sup.station_to_hold(&pose, true, tick, &s), None, "{tick}");
+        }
+        sup.note_pressure(pressed_at, &[1], &[1], &[], &s);
+        assert_eq!(
+            sup.station_to_hold(&pose, true, pressed_at, &s),
+            Some(station)
+        );
+        let neighbours = [traveller];
+        let obs = |tick, pose, neighbours| Observation {
+            tick,
+            pose,
+            neighbours,
+        };
+        let point = sup.target(
+            &obs(pressed_at, pose, &neighbours),
+            station,
+            &arena,
+            0.105,
+            &s,
+        );
+        assert_eq!(sup.steering(Some(point)), Steering::GivingWay { to: 1 });
+        let room = s.d_min + GIVE_WAY_CLEARANCE;
+        assert!(
+            planner::segment_distance([-0.27, 0.0], [2.0, 0.0], point) >= room - 1e-9,
+            "{point:?} is in the traveller's way"
+        );
+        // Out there once the trip is over (at most twice `detour_ticks`; the traveller has gone
+        // by): back to the station.
+        let out = [point[0], point[1], 1.0];
+        let over = pressed_at + 2 * s.detour_ticks as u64;
+        assert_eq!(sup.station_to_hold(&out, true, over, &s), Some(station));
+        let back = sup.target(&obs(over, out, &[]), station, &arena, 0.105, &s);
+        assert_eq!(back, station);
+        assert_eq!(sup.steering(Some(back)), Steering::Idle);
+        // Home again: nothing to do. A new route ends the station.
+        sup.note_pressure(over + 1, &[], &[], &[], &s);
+        assert_eq!(sup.station_to_hold(&pose, true, over + 1, &s), None);
+        sup.set_route(vec![[1.0, 1.0]], None);
+        assert_eq!(sup.station_to_hold(&pose, true, over + 2, &s), None);
+        // Off: no station, pressed or not.
+        let walls = MpcSettings {
+            idle_makes_room: false,
+            ..s.clone()
+        };
+        let mut sup = Supervisor::new(3, vec![]);
+        for tick in 0..=pressed_at {
+            sup.note_pressure(tick, &[1], &[1], &[], &walls);
+            assert_eq!(sup.station_to_hold(&pose, true, tick, &walls), None);
+        }
+    }
+
     #[test]
     fn steering_says_why_the_robot_steers_where_it_does() {
         let s = MpcSettings::default();

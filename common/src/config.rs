@@ -348,6 +348,13 @@ pub struct MpcSettings {
     /// (0: never; see `agent::supervisor`, `hold_short_of_goal`). Without it the robot parks on
     /// the other's way, is pressed, and has to give way and come back (a median 3.5 s).
     pub hold_short_s: f64,
+    /// Responsive wait: a robot without a task (none in its scenario, or cancelled) holds the
+    /// place where it came to rest, its *station*, as a robot parked at its goal holds its goal:
+    /// pressed by a robot on its way, it makes room off that robot's way and comes back (see
+    /// `agent::supervisor`, `Supervisor::station_to_hold`). Off (`false`): an idle robot never
+    /// moves, and is a wall for the others (a goal beside it is `blocked`). Until 2026-12-24 it
+    /// was always off: a robot idle in a gangway stopped every robot that had to pass it.
+    pub idle_makes_room: bool,
     /// Where the cycle's plan barely moves (under 10 cm over the horizon), also linearise the QP
     /// about turn-then-drive guesses (towards the target, ±45°, ±90° off it) and send the
     /// certified plan whose exact rollout costs least: about a plan at rest the QP cannot see
@@ -415,6 +422,7 @@ impl Default for MpcSettings {
             pass_range: 1.6,
             roundabout: true,
             hold_short_s: 2.0,
+            idle_makes_room: true,
             turn_first: true,
             turn_first_backoff: 8,
             stall_window: 30,

@@ -103,6 +103,7 @@ impl ReferenceLoop {
                 tick,
                 s.horizon,
                 self.world.scenario().dt,
+                s.idle_makes_room,
             ))
         })
         .collect()

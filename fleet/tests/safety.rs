@@ -290,11 +290,28 @@ fn a_goal_beyond_a_robot_that_cannot_be_passed_is_reported_blocked() {
 }
 
 /// A goal another robot occupies cannot be reached: the run says so (`blocked`), for that robot
-/// only, and the controller names the robot in the way.
+/// only, and the controller names the robot in the way. The robot in the way is idle, with idle
+/// robots that never move (`idle_makes_room = false`); where they make room (the default), the
+/// same goal is reached and nobody is blocked.
 #[test]
 fn an_occupied_goal_is_reported_blocked() {
     // Robot 1 is idle (no goal) and stands 0.2 m from robot 0's goal.
-    let s = Scenario::parse("name='occupied'\nmax_time=15\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1,0,0]\ngoal=[1,0]\n[[agents]]\nstart=[1.2,0,0]\n", "x", "x").unwrap();
+    let scene = "name='occupied'\nmax_time=15\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1,0,0]\ngoal=[1,0]\n[[agents]]\nstart=[1.2,0,0]\n";
+    let s = Scenario::parse(scene, "x", "x").unwrap();
+    let sum = ReferenceLoop::new(&s).run();
+    assert!(
+        sum.success && !sum.per_agent.iter().any(|a| a.blocked),
+        "{}",
+        sum.table()
+    );
+    assert!(
+        sum.min_distance >= s.controller.d_min - 1e-3,
+        "{}",
+        sum.table()
+    );
+
+    let walls = format!("{scene}[controller]\nidle_makes_room = false\n");
+    let s = Scenario::parse(&walls, "x", "x").unwrap();
     let mut r = ReferenceLoop::new(&s);
     let sum = r.run();
     assert!(!sum.success);

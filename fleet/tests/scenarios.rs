@@ -153,6 +153,80 @@ fn parked_robot_lets_another_through() {
     check(s, CollisionMode::Hyperplane);
 }
 
+/// A wall of idle robots 0.5 m apart across the arena (nobody passes between two of them, nor
+/// between its ends and the arena's edge), its one gap held by an idle robot too: robot 0 must
+/// go through. Idle robots make room as robots parked at their goals do (setting
+/// `idle_makes_room`, "responsive wait"): robot 0 arrives, no pair comes closer than `d_min`, and
+/// once it has passed every idle robot is back where it stood. With the setting off (as it
+/// always was until 2026-12-24) the wall never opens: robot 0 stands at it until `max_time`,
+/// and every idle robot stands exactly still.
+#[test]
+fn an_idle_robot_in_a_gangway_makes_room_and_comes_back() {
+    let wall = inline(
+        "name='idle_wall'\nmax_time=40\narena={min=[-2.0,-1.8],max=[2.0,1.8]}\n\
+         [[agents]]\nstart=[-1.0,0.0,0.0]\ngoal=[1.0,0.0]\n\
+         [[agents]]\nstart=[0.0,0.0,1.5708]\n[[agents]]\nstart=[0.0,0.5,1.5708]\n\
+         [[agents]]\nstart=[0.0,-0.5,1.5708]\n[[agents]]\nstart=[0.0,1.0,1.5708]\n\
+         [[agents]]\nstart=[0.0,-1.0,1.5708]\n[[agents]]\nstart=[0.0,1.5,1.5708]\n\
+         [[agents]]\nstart=[0.0,-1.5,1.5708]\n",
+    );
+    let closest = |r: &ReferenceLoop| {
+        r.trajectory
+            .iter()
+            .flat_map(|poses| {
+                (0..poses.len()).flat_map(move |i| {
+                    (i + 1..poses.len()).map(move |j| common::model::dist(&poses[i], &poses[j]))
+                })
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+
+    let mut r = ReferenceLoop::new(&wall);
+    let sum = r.run();
+    println!("{}", sum.table());
+    assert!(sum.success, "{}", sum.table());
+    // Run on for 10 s after the arrival: the idle robots go back to where they stood.
+    for _ in 0..100 {
+        r.step();
+    }
+    let last = r.trajectory.last().unwrap();
+    for (a, pose) in wall.agents.iter().zip(last).skip(1) {
+        let off = common::model::dist(&a.start, pose);
+        assert!(
+            off < 0.1,
+            "idle robot {} ended {off:.3} m from where it stood",
+            a.id
+        );
+    }
+    assert!(common::model::dist(&last[0], &[1.0, 0.0]) <= wall.controller.goal_tolerance);
+    let min = closest(&r);
+    assert!(
+        min >= wall.controller.d_min - 1e-3,
+        "closest pair {min:.3} m"
+    );
+    let moved = (1..wall.agents.len())
+        .filter(|&i| {
+            r.trajectory
+                .iter()
+                .any(|p| common::model::dist(&p[i], &wall.agents[i].start) > 0.1)
+        })
+        .count();
+    assert!(moved >= 1, "nobody made room");
+
+    let mut walls = wall.clone();
+    walls.controller.idle_makes_room = false;
+    let mut r = ReferenceLoop::new(&walls);
+    let sum = r.run();
+    assert!(!sum.success && !sum.per_agent[0].arrived, "{}", sum.table());
+    let drift = r
+        .trajectory
+        .iter()
+        .flat_map(|poses| poses[1..].iter().zip(&walls.agents[1..]))
+        .map(|(p, a)| common::model::dist(p, &a.start) + (p[2] - a.start[2]).abs())
+        .fold(0.0, f64::max);
+    assert!(drift < 1e-12, "an idle robot moved: {drift:e}");
+}
+
 /// A goal held between two parked robots (their goals 0.252 m from it, legal): the rows stop
 /// the traveller 7 cm off its goal, between one and two goal tolerances, where its plan ends
 /// for good and it is never stalled. Believed as "arriving beside us" for ever, that plan left

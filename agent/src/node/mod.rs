@@ -730,6 +730,7 @@ impl AgentNode {
         if timed_out && !sequential {
             self.report.barrier_timeouts += 1;
         }
+        let idle_makes_room = self.controller.settings().idle_makes_room;
         let mut c = self.cache.lock();
         let observed = wanted
             .iter()
@@ -745,6 +746,7 @@ impl AgentNode {
                     k,
                     self.horizon,
                     self.dt,
+                    idle_makes_room,
                 ))
             })
             .collect();
