@@ -233,6 +233,9 @@ impl Controller {
     /// Replaces the route (operators' goals); the plan continues from where the robot is. With
     /// a `heading`, the robot turns to face it at the last waypoint.
     pub fn set_route(&mut self, route: Vec<[f64; 2]>, heading: Option<f64>) {
+        // The old goal's block ends with it (the node says `goal_unblocked` now, not when the
+        // robot next plans for a goal).
+        self.blocked_by = None;
         self.supervisor.set_route(route, heading);
     }
 

@@ -1,5 +1,5 @@
 //! Goal planning around robots that stand still: the MPC's cost pulls towards its target in a
-//! straight line, and a row of parked robots (arrived at their goals, idle, or stopped in a jam)
+//! straight line, and a row of standing robots (arrived at their goals, idle, or stopped in a jam)
 //! between the robot and its goal is a local minimum no horizon of 2 s sees past — measured: in
 //! random scenes robots pressed against a parked neighbour by a wall, or against two parked
 //! neighbours 0.52 m apart, for the rest of the run. The planner gives the MPC a target it can
@@ -38,10 +38,12 @@ pub fn is_standing(n: &Neighbour) -> bool {
 /// or through.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Standing {
-    /// Robots that will not move for us (stuck on their way, idle, or without a plan we know).
+    /// Robots that will not move for us (stuck on their way, idle where idle robots never move,
+    /// or without a plan we know).
     pub fixed: Vec<[f64; 2]>,
-    /// Robots parked at their goals: each gives way to a robot on its way that presses against
-    /// it (`crate::supervisor`), so the planner may lead through one, at a price.
+    /// Robots parked at their goals, or idle where idle robots make room (setting
+    /// `idle_makes_room`): each gives way to a robot on its way that presses against it
+    /// (`crate::supervisor`), so the planner may lead through one, at a price.
     pub parked: Vec<[f64; 2]>,
 }
 

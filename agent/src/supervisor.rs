@@ -21,7 +21,7 @@ use crate::planner;
 use common::messages::Pose;
 use common::model::dist;
 use common::scenario::Arena;
-use common::MpcSettings;
+use common::{CollisionMode, MpcSettings};
 use std::collections::VecDeque;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -213,7 +213,9 @@ impl Supervisor {
         tick: u64,
         s: &MpcSettings,
     ) -> Option<[f64; 2]> {
-        if !s.idle_makes_room || !self.route.is_empty() {
+        // Not in the paper's mode: its plans are sent unfiltered (it is kept to show that its
+        // constraint fails), and an idle robot must not start driving on one.
+        if !s.idle_makes_room || !self.route.is_empty() || s.collision == CollisionMode::Paper {
             return None;
         }
         if self.station.is_none() && at_rest {
@@ -223,8 +225,14 @@ impl Supervisor {
         let pressed = self
             .pressed_by_traveller
             .is_some_and(|(_, since)| tick >= since + (self.window(s) / 2) as u64);
-        (pressed || self.detour.is_some() || dist(pose, &station) > s.goal_tolerance)
-            .then_some(station)
+        let busy = pressed || self.detour.is_some() || dist(pose, &station) > s.goal_tolerance;
+        if !busy {
+            // Home: the next trip starts with no stall counted from this one.
+            self.progress.clear();
+            self.stalls = 0;
+            self.roundabout = None;
+        }
+        busy.then_some(station)
     }
 
     /// Whether the robot has no route and holds a station ([`Supervisor::station_to_hold`]).
@@ -421,7 +429,15 @@ impl Supervisor {
         radius: f64,
         s: &MpcSettings,
     ) -> [f64; 2] {
-        let standing = planner::standing(obs.neighbours);
+        let mut standing = planner::standing(obs.neighbours);
+        if self.holds_station() {
+            // Going back to its station the robot is not on its way anywhere, so nobody makes
+            // room for it: a way through a parked robot is no way.
+            standing = planner::Standing {
+                fixed: standing.all(),
+                parked: Vec::new(),
+            };
+        }
         let all = standing.all();
         if let Some(w) = self.waypoint_around {
             // A waypoint beyond a parked robot stays worth driving to: that robot gives way.
@@ -1144,6 +1160,48 @@ mod tests {
             sup.note_pressure(tick, &[1], &[1], &[], &walls);
             assert_eq!(sup.station_to_hold(&pose, true, tick, &walls), None);
         }
+    }
+
+    /// An idle robot kept from its station (a robot has parked on the place) takes where it
+    /// is stuck as its new station once it has stalled there, instead of pressing on or
+    /// detouring round a place it cannot have; then it has nothing more to do.
+    #[test]
+    fn an_idle_robot_kept_from_its_station_takes_a_new_one() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [-2.0, -2.0],
+            max: [2.0, 2.0],
+        };
+        let mut sup = Supervisor::new(9, vec![]);
+        assert_eq!(sup.station_to_hold(&[0.0, 0.0, 0.0], true, 0, &s), None);
+        let station = crate::formulation::lookahead_point(&[0.0, 0.0, 0.0], s.lookahead);
+        // Back from making room, 0.4 m off, with robot 5 parked 0.15 m from the station.
+        let out = [0.4, 0.0, std::f64::consts::PI];
+        let mut five = standing(5, [0.15, 0.0]);
+        five.parked = true;
+        let neighbours = [five];
+        let obs = |tick| Observation {
+            tick,
+            pose: out,
+            neighbours: &neighbours,
+        };
+        let mut tick = 1;
+        let renewed = loop {
+            assert_eq!(sup.station_to_hold(&out, true, tick, &s), Some(station));
+            sup.note_pressure(tick, &[5], &[], &[], &s);
+            let target = sup.target(&obs(tick), station, &arena, 0.105, &s);
+            if target != station && sup.station != Some(station) {
+                break target;
+            }
+            tick += 1;
+            assert!(tick < 200, "never took a new station");
+        };
+        assert_eq!(
+            renewed,
+            crate::formulation::lookahead_point(&out, s.lookahead)
+        );
+        assert!(tick as usize <= sup.window(&s) + 2, "after {tick} ticks");
+        assert_eq!(sup.station_to_hold(&out, true, tick + 1, &s), None);
     }
 
     #[test]

@@ -151,7 +151,8 @@ pub enum EventKind {
     GoalReached,
     /// The last waypoint of the route was reached.
     RouteFinished,
-    /// The route was cancelled: the robot holds still.
+    /// The route was cancelled: the robot stops and holds where it stops (making room when
+    /// pressed, as any idle robot does, unless `idle_makes_room` is off).
     Cancelled,
     /// A cycle ended without a solved plan (detail: the `ControlStatus`).
     Fallback,

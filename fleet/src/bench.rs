@@ -369,8 +369,8 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                         .map_or("scenario".into(), |s| s.to_string_lossy());
                     let s = Scenario::parse(&source, &f.display().to_string(), &stem)
                         .map_err(|e| anyhow::anyhow!("{e}"))?;
-                    // Idle robots (no goal) stay in the scene: they hold where they stand (they
-                    // do not give way; only robots parked at their goals do). A scene with nobody
+                    // Idle robots (no goal) stay in the scene: they hold where they stand, making
+                    // room when pressed (setting `idle_makes_room`). A scene with nobody
                     // to drive anywhere has no makespan to compare, and is said and left out.
                     if s.agents.iter().any(|a| !a.route.is_empty()) {
                         push("dir", s, source)?;

@@ -86,6 +86,17 @@ async fn a_fleet_whose_robots_step_aside_equals_the_reference() {
     assert!(sum.detours > 0, "{}", sum.table());
 }
 
+/// A wall of idle robots that opens for the robots crossing it (`scenarios/probes-idle`): idle
+/// robots make room and come back, which reaches the others through their plans (status,
+/// `en_route`) and the fleet's setting, never through anything the reference loop has and the
+/// node lacks. The same run, bit for bit, with idle robots that did make room.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_fleet_whose_idle_robots_make_room_equals_the_reference() {
+    let (_, s) = scenario("probes-idle/wall14-s43000.toml");
+    let sum = embedded_equals_reference(&s, "it-idle-room").await;
+    assert!(sum.success && sum.detours > 0, "{}", sum.table());
+}
+
 /// Agents grouped onto shared sessions (3, 3 and 2 robots: one host serving several robots),
 /// so that some barrier queries and plans stay inside one session and others cross TCP: the
 /// same run, bit for bit.
