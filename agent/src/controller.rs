@@ -740,6 +740,18 @@ impl Controller {
             .filter(|n| pressing.contains(&n.id) && n.en_route() && !n.giving_way)
             .partition(|n| n.arriving(self.settings.goal_tolerance));
         let ids = |ns: Vec<&Neighbour>| ns.iter().map(|n| n.id).collect::<Vec<u32>>();
+        let here = [obs.pose[0], obs.pose[1]];
+        let through: Vec<u32> = travellers
+            .iter()
+            .filter(|n| {
+                n.heading_for.is_some_and(|to| {
+                    let from = [n.poses[0][0], n.poses[0][1]];
+                    crate::planner::segment_distance(from, to, here) < self.settings.d_min
+                })
+            })
+            .map(|n| n.id)
+            .collect();
+        self.supervisor.note_ways_through(through);
         self.supervisor.note_pressure(
             obs.tick,
             &pressing,

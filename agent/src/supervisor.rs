@@ -109,6 +109,9 @@ pub struct Supervisor {
     /// Without a route: the place the robot holds, as a parked robot holds its goal
     /// ([`Supervisor::station_to_hold`]). Set where it comes to rest; cleared by a new route.
     station: Option<[f64; 2]>,
+    /// Travellers pressing against this robot whose way (from where each stands to the point it
+    /// steers for) runs through it, this cycle ([`Supervisor::note_ways_through`]).
+    ways_through: Vec<u32>,
 }
 
 impl Supervisor {
@@ -130,6 +133,7 @@ impl Supervisor {
             roundabout: None,
             holding_short_for: None,
             station: None,
+            ways_through: Vec::new(),
         }
     }
 
@@ -199,8 +203,9 @@ impl Supervisor {
     /// Responsive wait (setting `idle_makes_room`): a robot without a route holds its
     /// *station*, the place where it came to rest (`at_rest`: the plan it runs out ends where it
     /// stands; the station is its look-ahead point there, the point the cost puts on a goal), as
-    /// a robot parked at its goal holds its goal: pressed by a robot on its way for half a stall
-    /// window, it makes room off that robot's way ([`off_the_way`]) and comes back. Returns the
+    /// a robot parked at its goal holds its goal: pressed by a robot on its way for long enough
+    /// (`pressed_long_enough`), it makes room off that robot's way ([`off_the_way`]) and comes
+    /// back. Returns the
     /// station while there is something to do about it — pressed that long, making room, or off
     /// the station — and `None` otherwise: then the robot stands with zero inputs, as an idle
     /// robot always did, so an idle robot nobody presses costs no QP and stands exactly still.
@@ -222,9 +227,7 @@ impl Supervisor {
             self.station = Some(crate::formulation::lookahead_point(pose, s.lookahead));
         }
         let station = self.station?;
-        let pressed = self
-            .pressed_by_traveller
-            .is_some_and(|(_, since)| tick >= since + (self.window(s) / 2) as u64);
+        let pressed = self.pressed_long_enough(tick, s).is_some();
         let busy = pressed || self.detour.is_some() || dist(pose, &station) > s.goal_tolerance;
         if !busy {
             // Home: the next trip starts with no stall counted from this one.
@@ -233,6 +236,25 @@ impl Supervisor {
             self.roundabout = None;
         }
         busy.then_some(station)
+    }
+
+    /// Records which of the travellers pressing against this robot have ways that run through
+    /// it (the line from each to the point it steers for passes within `d_min`).
+    pub fn note_ways_through(&mut self, ids: Vec<u32>) {
+        self.ways_through = ids;
+    }
+
+    /// The traveller this robot has been pressed by for long enough to make room for it, if
+    /// any: half a stall window, or `give_way_through_ticks` for one whose way runs through it
+    /// (it has nowhere else to go).
+    fn pressed_long_enough(&self, tick: u64, s: &MpcSettings) -> Option<u32> {
+        let (id, since) = self.pressed_by_traveller?;
+        let wait = if self.ways_through.contains(&id) {
+            s.give_way_through_ticks.min(self.window(s) / 2)
+        } else {
+            self.window(s) / 2
+        };
+        (tick >= since + wait as u64).then_some(id)
     }
 
     /// Whether the robot has no route and holds a station ([`Supervisor::station_to_hold`]).
@@ -355,7 +377,7 @@ impl Supervisor {
         }
         let window = self.window(s);
         let d_goal = dist(pose, &goal);
-        if let Some((point, id)) = self.give_way_point(obs, d_goal, window, arena, radius, s) {
+        if let Some((point, id)) = self.give_way_point(obs, d_goal, arena, radius, s) {
             self.pressed_by_traveller = None;
             return self.start_detour(point, tick, s, Some(id));
         }
@@ -475,25 +497,37 @@ impl Supervisor {
         point
     }
 
-    /// Parked at its goal in the way of a robot that is going somewhere, for half a window: the
-    /// point to give way to ([`off_the_way`] of that robot), and the robot's id (a parked robot
+    /// Parked at its goal (or idle at its station) in the way of a robot that is going somewhere,
+    /// pressed long enough (`pressed_long_enough`): the point to give way to ([`off_the_way`] of that robot), and the robot's id (a parked robot
     /// is the one member of a jam that has nothing to lose by moving).
     fn give_way_point(
         &self,
         obs: &Observation,
         d_goal: f64,
-        window: usize,
         arena: &Arena,
         radius: f64,
         s: &MpcSettings,
     ) -> Option<([f64; 2], u32)> {
-        let (id, since) = self.pressed_by_traveller?;
         let parked =
             (self.on_final_waypoint() || self.holds_station()) && d_goal <= 2.0 * s.goal_tolerance;
-        if !parked || obs.tick < since + (window / 2) as u64 {
+        if !parked {
             return None;
         }
+        let id = self.pressed_long_enough(obs.tick, s)?;
         let traveller = obs.neighbours.iter().find(|n| n.id == id)?;
+        // In an arena too narrow to pass another robot, a traveller whose goal lies beyond us
+        // cannot get there whatever we do (its goal is reported `blocked`), and making room
+        // along the arena only leads it on: we stay.
+        let here = [obs.pose[0], obs.pose[1]];
+        let from = [traveller.poses[0][0], traveller.poses[0][1]];
+        let beyond_us = traveller.goal.is_some_and(|g| {
+            common::scenario::single_file_axes(arena, radius, s.d_min)
+                .into_iter()
+                .any(|axis| common::scenario::must_pass(axis, (from, g), (here, here)))
+        });
+        if beyond_us {
+            return None;
+        }
         Some((
             off_the_way(&obs.pose, traveller, obs.neighbours, arena, radius, s),
             id,
@@ -1160,6 +1194,33 @@ mod tests {
             sup.note_pressure(tick, &[1], &[1], &[], &walls);
             assert_eq!(sup.station_to_hold(&pose, true, tick, &walls), None);
         }
+    }
+
+    /// A parked robot pressed by a traveller whose way runs through it makes room after
+    /// `give_way_through_ticks`; pressed by one whose way passes beside it, after half a window.
+    #[test]
+    fn a_parked_robot_makes_room_sooner_for_a_traveller_whose_way_runs_through_it() {
+        let s = MpcSettings::default();
+        let half = |sup: &Supervisor| (sup.window(&s) / 2) as u64;
+        for (through, ids) in [(true, vec![1]), (false, vec![])] {
+            let mut sup = Supervisor::new(3, vec![[0.0, 0.0]]);
+            let mut made_room_at = None;
+            for tick in 0..100 {
+                sup.note_ways_through(ids.clone());
+                sup.note_pressure(tick, &[1], &[1], &[], &s);
+                if sup.pressed_long_enough(tick, &s).is_some() {
+                    made_room_at = Some(tick);
+                    break;
+                }
+            }
+            let expected = if through {
+                s.give_way_through_ticks as u64
+            } else {
+                half(&sup)
+            };
+            assert_eq!(made_room_at, Some(expected), "through: {through}");
+        }
+        assert!((s.give_way_through_ticks as u64) < half(&Supervisor::new(0, vec![])));
     }
 
     /// An idle robot kept from its station (a robot has parked on the place) takes where it

@@ -355,6 +355,14 @@ pub struct MpcSettings {
     /// moves, and is a wall for the others (a goal beside it is `blocked`). Until 2026-12-24 it
     /// was always off: a robot idle in a gangway stopped every robot that had to pass it.
     pub idle_makes_room: bool,
+    /// How many ticks a parked (or idle) robot is pressed by a traveller whose way runs through
+    /// it — the line from the traveller to the point it steers for passes within `d_min` — before
+    /// it makes room; for a traveller passing beside it, half a stall window (1.5–2.2 s), as for
+    /// every traveller before 2026-12-24. Such a traveller has nowhere else to go, and every tick
+    /// of waiting is a tick both stand: with 5 instead of half a window, formation changes on the
+    /// tuning seeds took 6.7 % less summed time (grids 15–16 %), random scenes 0.3 % (0 and 10:
+    /// 3.7 and 3.9 % on formations; docs/benchmarks.md, "Making room at once").
+    pub give_way_through_ticks: usize,
     /// Where the cycle's plan barely moves (under 10 cm over the horizon), also linearise the QP
     /// about turn-then-drive guesses (towards the target, ±45°, ±90° off it) and send the
     /// certified plan whose exact rollout costs least: about a plan at rest the QP cannot see
@@ -423,6 +431,7 @@ impl Default for MpcSettings {
             roundabout: true,
             hold_short_s: 2.0,
             idle_makes_room: true,
+            give_way_through_ticks: 5,
             turn_first: true,
             turn_first_backoff: 8,
             stall_window: 30,
