@@ -740,9 +740,21 @@ impl Controller {
             .filter(|n| pressing.contains(&n.id) && n.en_route() && !n.giving_way)
             .partition(|n| n.arriving(self.settings.goal_tolerance));
         let ids = |ns: Vec<&Neighbour>| ns.iter().map(|n| n.id).collect::<Vec<u32>>();
+        // Travellers whose way runs through us (we make room for them sooner). Not in an arena
+        // too narrow to pass (single file): there making room only moves us along the arena,
+        // ahead of the traveller, and at once it hid the block of a goal beyond us (test
+        // `a_goal_beyond_a_robot_that_cannot_be_passed_is_reported_blocked`): as before, half a
+        // window.
         let here = [obs.pose[0], obs.pose[1]];
+        let single_file = !common::scenario::single_file_axes(
+            &self.arena,
+            self.robot_radius,
+            self.settings.d_min,
+        )
+        .is_empty();
         let through: Vec<u32> = travellers
             .iter()
+            .filter(|_| !single_file)
             .filter(|n| {
                 n.heading_for.is_some_and(|to| {
                     let from = [n.poses[0][0], n.poses[0][1]];

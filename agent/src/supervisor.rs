@@ -515,19 +515,6 @@ impl Supervisor {
         }
         let id = self.pressed_long_enough(obs.tick, s)?;
         let traveller = obs.neighbours.iter().find(|n| n.id == id)?;
-        // In an arena too narrow to pass another robot, a traveller whose goal lies beyond us
-        // cannot get there whatever we do (its goal is reported `blocked`), and making room
-        // along the arena only leads it on: we stay.
-        let here = [obs.pose[0], obs.pose[1]];
-        let from = [traveller.poses[0][0], traveller.poses[0][1]];
-        let beyond_us = traveller.goal.is_some_and(|g| {
-            common::scenario::single_file_axes(arena, radius, s.d_min)
-                .into_iter()
-                .any(|axis| common::scenario::must_pass(axis, (from, g), (here, here)))
-        });
-        if beyond_us {
-            return None;
-        }
         Some((
             off_the_way(&obs.pose, traveller, obs.neighbours, arena, radius, s),
             id,

@@ -361,7 +361,9 @@ pub struct MpcSettings {
     /// every traveller before 2026-12-24. Such a traveller has nowhere else to go, and every tick
     /// of waiting is a tick both stand: with 5 instead of half a window, formation changes on the
     /// tuning seeds took 6.7 % less summed time (grids 15–16 %), random scenes 0.3 % (0 and 10:
-    /// 3.7 and 3.9 % on formations; docs/benchmarks.md, "Making room at once").
+    /// 3.7 and 3.9 % on formations; docs/benchmarks.md, "Making room at once"). At most half a
+    /// stall window (a larger value is that); not in a single-file arena, where it is half a
+    /// window for everybody.
     pub give_way_through_ticks: usize,
     /// Where the cycle's plan barely moves (under 10 cm over the horizon), also linearise the QP
     /// about turn-then-drive guesses (towards the target, ±45°, ±90° off it) and send the

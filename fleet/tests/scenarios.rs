@@ -227,6 +227,45 @@ fn an_idle_robot_in_a_gangway_makes_room_and_comes_back() {
     assert!(drift < 1e-12, "an idle robot moved: {drift:e}");
 }
 
+/// A traveller whose way runs through a parked robot — robot 1, parked in the one gap of a wall
+/// of robots that never move (idle, with `idle_makes_room` off) — is made room for after
+/// `give_way_through_ticks` (5), not half a stall window (15 for robot 1) as for a traveller
+/// passing beside: robot 1 steps aside sooner (tick 17, not 28). Not faster here, though: robot
+/// 0 is home at 10.3 s, not 9.2 s. Decided while robot 0 was still 0.6 m off (its plan pressed),
+/// the way off robot 0's line that robot 1 found, boxed in by the wall, led along it, ahead of
+/// robot 0, which then had to go round it (docs/benchmarks.md, "Making room at once").
+#[test]
+fn a_parked_robot_in_the_travellers_way_makes_room_at_once() {
+    let wall = inline(
+        "name='gap'\nmax_time=40\narena={min=[-2.0,-1.8],max=[2.0,1.8]}\n\
+         [[agents]]\nstart=[-1.0,0.0,0.0]\ngoal=[1.0,0.0]\n\
+         [[agents]]\nstart=[0.0,0.0,1.5708]\ngoal=[0.0,0.0]\n\
+         [[agents]]\nstart=[0.0,0.5,1.5708]\n[[agents]]\nstart=[0.0,-0.5,1.5708]\n\
+         [[agents]]\nstart=[0.0,1.0,1.5708]\n[[agents]]\nstart=[0.0,-1.0,1.5708]\n\
+         [[agents]]\nstart=[0.0,1.5,1.5708]\n[[agents]]\nstart=[0.0,-1.5,1.5708]\n\
+         [controller]\nidle_makes_room = false\n",
+    );
+    let run = |ticks: usize| {
+        let mut s = wall.clone();
+        s.controller.give_way_through_ticks = ticks;
+        let mut r = ReferenceLoop::new(&s);
+        let sum = r.run();
+        assert!(sum.success, "{}", sum.table());
+        let gave_way = r
+            .steering
+            .iter()
+            .position(|row| row[1].0 == Steering::GivingWay { to: 0 })
+            .expect("robot 1 never made room");
+        (gave_way, sum.makespan_s)
+    };
+    let (soon, home_soon) = run(5);
+    let (late, home_late) = run(100);
+    assert!(
+        soon + 8 <= late,
+        "made room at tick {soon}, {late} with half a window (home at {home_soon} s, {home_late} s)"
+    );
+}
+
 /// A goal held between two parked robots (their goals 0.252 m from it, legal): the rows stop
 /// the traveller 7 cm off its goal, between one and two goal tolerances, where its plan ends
 /// for good and it is never stalled. Believed as "arriving beside us" for ever, that plan left
