@@ -374,8 +374,9 @@ pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: 
 /// What a way through a parked robot costs, per metre inside its disc, in metres of the way
 /// around: going through costs the traveller a wait (half a stall window until 2026-12-24; now
 /// 0.5 s, `give_way_through_ticks`, since its way runs through the parked robot — the price was
-/// not tuned again) and the parked robot a move and back, a few seconds in all; round a group of parked robots, the way led along an
-/// arena edge for 8 m (tuning seed 1007, 16 robots, one per 0.5 m²).
+/// not tuned again) and the parked robot a move and back, a few seconds in all; round a group
+/// of parked robots, the way led along an arena edge for 8 m (tuning seed 1007, 16 robots, one
+/// per 0.5 m²).
 const THROUGH_PARKED: f64 = 3.0;
 
 /// The point to steer for: `goal` if the way there is clear of standing robots, else the

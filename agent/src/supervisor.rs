@@ -205,10 +205,10 @@ impl Supervisor {
     /// stands; the station is its look-ahead point there, the point the cost puts on a goal), as
     /// a robot parked at its goal holds its goal: pressed by a robot on its way for long enough
     /// (`pressed_long_enough`), it makes room off that robot's way ([`off_the_way`]) and comes
-    /// back. Returns the
-    /// station while there is something to do about it — pressed that long, making room, or off
-    /// the station — and `None` otherwise: then the robot stands with zero inputs, as an idle
-    /// robot always did, so an idle robot nobody presses costs no QP and stands exactly still.
+    /// back. Returns the station while there is something to do about it — pressed that long,
+    /// making room, or off the station — and `None` otherwise: then the robot stands with zero
+    /// inputs, as an idle robot always did, so an idle robot nobody presses costs no QP and
+    /// stands exactly still.
     /// Without it, an idle robot was a wall: one standing in a gangway stopped every robot that
     /// had to pass it, for good (`an_idle_robot_in_a_gangway_makes_room_and_comes_back`).
     pub fn station_to_hold(
@@ -498,8 +498,9 @@ impl Supervisor {
     }
 
     /// Parked at its goal (or idle at its station) in the way of a robot that is going somewhere,
-    /// pressed long enough (`pressed_long_enough`): the point to give way to ([`off_the_way`] of that robot), and the robot's id (a parked robot
-    /// is the one member of a jam that has nothing to lose by moving).
+    /// pressed long enough (`pressed_long_enough`): the point to give way to ([`off_the_way`] of
+    /// that robot), and the robot's id (a parked robot is the one member of a jam that has
+    /// nothing to lose by moving).
     fn give_way_point(
         &self,
         obs: &Observation,
@@ -1107,8 +1108,6 @@ mod tests {
         assert!(way_is_clear_of(goal, 9, &[], &s), "gone");
     }
 
-    /// What `--steering` reports follows the supervisor's state: no target, the waypoint, some
-    /// other point, a detour out of a jam, giving way to a robot.
     /// Responsive wait: an idle robot (no route) holds the place where it came to rest. Nobody
     /// pressing, there is nothing to do (the controller sends zero inputs); pressed by a
     /// traveller for half a window, it steers off that traveller's way and says so; away from its
@@ -1252,6 +1251,8 @@ mod tests {
         assert_eq!(sup.station_to_hold(&out, true, tick + 1, &s), None);
     }
 
+    /// What `--steering` reports follows the supervisor's state: no target, the waypoint, some
+    /// other point, a detour out of a jam, giving way to a robot.
     #[test]
     fn steering_says_why_the_robot_steers_where_it_does() {
         let s = MpcSettings::default();
