@@ -613,8 +613,9 @@ fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSet
 /// traveller, is along its way and often onto its goal (measured: the robot that gave way parked
 /// on the traveller's goal and the two traded places for 15 s, tuning seed 1000). Candidates
 /// 0.3–0.6 m away, turned up to 60° backwards or forwards from square to the way, inside the
-/// arena and clear of every neighbour; none such: away from the traveller, as before, but never
-/// onto the traveller's goal ([`clear_point`] keeps off it as off a neighbour).
+/// arena, clear of every neighbour and at least `d_min` from the traveller's goal; none such: away
+/// from the traveller, as before, but never onto the traveller's goal ([`clear_point`] keeps off
+/// it as off a neighbour).
 fn off_the_way(
     pose: &Pose,
     traveller: &Neighbour,
@@ -662,7 +663,14 @@ fn off_the_way(
                     .all(|n| dist(&p, &n.poses[0]) >= room);
                 let off_first_line =
                     planner::segment_distance(from, to, p) >= room && dist(&p, &from) >= room;
-                if !(inside && clear_of_others && off_first_line) {
+                // Never where the traveller could not arrive with us there, within `d_min` of its
+                // goal (measured: random16-a0.8-s27013, robot 7 by the arena's edge made room
+                // for robot 12, whose way ran along the edge, to a point 0.19 m from 12's goal,
+                // twice: 12 arrived 10 s late). Not `room`: where goals are packed 0.35 m apart
+                // that left no point but straight away, and longer trips (row_to_corner9
+                // 26.9 → 43.0 s).
+                let off_its_goal = traveller.goal.is_none_or(|g| dist(&p, &g) >= s.d_min);
+                if !(inside && clear_of_others && off_first_line && off_its_goal) {
                     continue;
                 }
                 let cost = offset + 0.15 * rank as f64;
@@ -970,6 +978,42 @@ mod tests {
         for n in &others {
             assert!(dist(&p, &n.poses[0]) >= keep - 1e-9, "{p:?} onto {}", n.id);
         }
+    }
+
+    /// Never onto the traveller's goal: robot 7 (here at its goal by the arena's left edge) is
+    /// pressed by robot 12, which steers for a point beyond that edge to pass it on the right,
+    /// while its goal lies 0.5 m below robot 7. No point clears both lines inside the arena, and
+    /// the nearest off the first, below us along the edge, was 0.19 m from robot 12's goal
+    /// (measured, `random16-a0.8-s27013`: robot 12 arrived 10 s late). What we take keeps
+    /// `d_min` from that goal, so robot 12 can arrive with us standing there.
+    #[test]
+    fn a_parked_robot_never_makes_room_onto_the_travellers_goal() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [0.0, 0.0],
+            max: [3.58, 3.58],
+        };
+        let pose = [0.19, 2.09, 1.6];
+        let (from, to, goal_of_traveller) = ([0.46, 2.24], [-0.20, 2.12], [0.21, 1.61]);
+        let traveller = Neighbour {
+            id: 12,
+            poses: vec![[from[0], from[1], -2.9]; 21],
+            heading_for: Some(to),
+            goal: Some(goal_of_traveller),
+            parked: false,
+            giving_way: false,
+        };
+        let others = [traveller.clone(), standing(13, [0.69, 1.96])];
+        let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
+        assert!(
+            dist(&p, &goal_of_traveller) >= s.d_min - 1e-9,
+            "{p:?} is {:.2} m from the traveller's goal",
+            dist(&p, &goal_of_traveller)
+        );
+        let inner = |q: [f64; 2]| {
+            (0.105..=3.58 - 0.105).contains(&q[0]) && (0.105..=3.58 - 0.105).contains(&q[1])
+        };
+        assert!(inner(p), "{p:?} is outside the arena");
     }
 
     /// The knot of probe seed 23004 (16 robots, one per 0.4 m², goals 0.4 m apart), tick 99:
