@@ -121,16 +121,18 @@ const PASS_CLEARANCE: f64 = 0.05;
 const MAX_PASS_TURN: f64 = std::f64::consts::FRAC_PI_3;
 
 /// Keep right: the direction to `steer` turned clockwise, just enough to pass every *oncoming*
-/// robot ahead within `range` (one that is not moving our way) along the right tangent of its disc of
-/// `d_min + PASS_CLEARANCE`, at most a quarter turn. Two robots that meet head on both turn right
-/// and pass; four that meet at a crossing circulate counter-clockwise, like a roundabout. Without
-/// it, each cost pulls its robot straight into the other's half-plane, the rows' turn fades to
-/// nothing as the robots close in (it must, to keep the shifted plan feasible, see
-/// `crate::collision::yield_angle`), and a symmetric jam waits for the stall timers (measured: the
-/// paper's four-robot intersection stood 8 s in the centre). The rule picks the same side for
+/// robot ahead within `range` (one that is not moving our way) along the right tangent of its disc
+/// of `d_min + PASS_CLEARANCE`, at most [`MAX_PASS_TURN`] (60°). Two robots that meet head on both
+/// turn right and pass; four that meet at a crossing circulate counter-clockwise, like a
+/// roundabout. Without it, each cost pulls its robot straight into the other's half-plane, the
+/// rows' turn fades to nothing as the robots close in (it must, to keep the shifted plan feasible,
+/// see `crate::collision::yield_angle`), and a symmetric jam waits for the stall timers (measured:
+/// the paper's four-robot intersection stood 8 s in the centre). The rule picks the same side for
 /// both robots of every pair, so it never turns one into the other; robots moving our way
 /// (followers, leaders) and crossing traffic are left to the rows. It moves a target only, so
-/// safety never depends on it.
+/// safety never depends on it. By a wall on the right the target may lie beyond the wall, on
+/// purpose: it pulls the robot against the wall, and in a corridor each robot needs only that
+/// half of the lane (keeping it inside was tried and cost corridors, docs/controller.md).
 pub fn pass_on_the_right(
     pose: &Pose,
     steer: [f64; 2],

@@ -614,8 +614,8 @@ fn way_is_clear_of(goal: [f64; 2], id: u32, neighbours: &[Neighbour], s: &MpcSet
 /// on the traveller's goal and the two traded places for 15 s, tuning seed 1000). Candidates
 /// 0.3–0.6 m away, turned up to 60° backwards or forwards from square to the way, inside the
 /// arena, clear of every neighbour and at least `d_min` from the traveller's goal; none such: away
-/// from the traveller, as before, but never onto the traveller's goal ([`clear_point`] keeps off
-/// it as off a neighbour).
+/// from the traveller, as before, keeping off the traveller's goal as off a neighbour
+/// ([`clear_point`]: the clearest turn it finds).
 fn off_the_way(
     pose: &Pose,
     traveller: &Neighbour,
@@ -985,7 +985,8 @@ mod tests {
     /// while its goal lies 0.5 m below robot 7. No point clears both lines inside the arena, and
     /// the nearest off the first, below us along the edge, was 0.19 m from robot 12's goal
     /// (measured, `random16-a0.8-s27013`: robot 12 arrived 10 s late). What we take keeps
-    /// `d_min` from that goal, so robot 12 can arrive with us standing there.
+    /// `d_min` from that goal, so robot 12 can arrive with us standing there: here no point
+    /// square off the way is left, and the robot goes away from the traveller ([`clear_point`]).
     #[test]
     fn a_parked_robot_never_makes_room_onto_the_travellers_goal() {
         let s = MpcSettings::default();
@@ -1014,6 +1015,11 @@ mod tests {
             (0.105..=3.58 - 0.105).contains(&q[0]) && (0.105..=3.58 - 0.105).contains(&q[1])
         };
         assert!(inner(p), "{p:?} is outside the arena");
+        let room = s.d_min + GIVE_WAY_CLEARANCE;
+        assert!(
+            dist(&p, &from) >= room,
+            "{p:?} is not away from the traveller"
+        );
     }
 
     /// The knot of probe seed 23004 (16 robots, one per 0.4 m², goals 0.4 m apart), tick 99:
