@@ -252,7 +252,12 @@ impl ScenarioFile {
         let arena = self.checked_arena(&e)?;
         let controller = self.checked_controller(&e, dt)?;
         let mut agents = self.listed_agents(&e)?;
-        let mut next_id = agents.iter().map(|(_, a)| a.id + 1).max().unwrap_or(0);
+        // u64: a listed id of u32::MAX leaves no id for generated robots, an error, not a wrap.
+        let mut next_id = agents
+            .iter()
+            .map(|(_, a)| u64::from(a.id) + 1)
+            .max()
+            .unwrap_or(0);
         if let Some(c) = &self.circle {
             let circle = circle_agents(c, &mut next_id, &e)?;
             agents.extend(circle);
@@ -401,10 +406,26 @@ impl Errors<'_> {
     }
 }
 
+/// The next free id for a generated robot (one above every id before it), or an error where the
+/// ids would run past `u32::MAX`.
+fn take_id(next_id: &mut u64, field: &str, e: &Errors) -> Result<u32, ScenarioError> {
+    let id = u32::try_from(*next_id).map_err(|_| {
+        e.at(
+            field,
+            format!(
+                "no id left for a generated robot: ids run past {}",
+                u32::MAX
+            ),
+        )
+    })?;
+    *next_id += 1;
+    Ok(id)
+}
+
 /// `[circle]`: `n` robots evenly on a circle, each going to the antipodal point.
 fn circle_agents(
     c: &CircleGen,
-    next_id: &mut u32,
+    next_id: &mut u64,
     e: &Errors,
 ) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
     if c.n == 0
@@ -432,12 +453,11 @@ fn circle_agents(
         agents.push((
             format!("circle[{k}]"),
             AgentSpec {
-                id: *next_id,
+                id: take_id(next_id, "circle", e)?,
                 start,
                 route: vec![goal],
             },
         ));
-        *next_id += 1;
     }
     Ok(agents)
 }
@@ -448,7 +468,7 @@ fn random_agents(
     r: &RandomGen,
     arena: &Arena,
     placed: &[(String, AgentSpec)],
-    next_id: &mut u32,
+    next_id: &mut u64,
     e: &Errors,
 ) -> Result<Vec<(String, AgentSpec)>, ScenarioError> {
     if r.n == 0
@@ -503,12 +523,11 @@ fn random_agents(
         agents.push((
             format!("random[{k}]"),
             AgentSpec {
-                id: *next_id,
+                id: take_id(next_id, "random", e)?,
                 start: [s[0], s[1], heading],
                 route: vec![g],
             },
         ));
-        *next_id += 1;
     }
     Ok(agents)
 }
@@ -806,5 +825,22 @@ waypoints = [[0, 1], [-1, 0]]
         assert_eq!(a.agents.len(), 13);
         let g = a.agents[0].route[0];
         assert!((g[0] + 1.8).abs() < 1e-12 && g[1].abs() < 1e-12);
+    }
+
+    /// The largest id is a legal id; generated robots take ids above the listed ones, so after
+    /// it there is none left: an error that says so, not an overflow (a panic, before).
+    #[test]
+    fn the_largest_id_leaves_none_for_generated_robots() {
+        let listed = "arena = { min = [-3, -3], max = [3, 3] }\n[[agents]]\nid = 4294967295\nstart = [0, 0, 0]\ngoal = [1, 1]\n";
+        let s = Scenario::parse(listed, "t.toml", "t").unwrap();
+        assert_eq!(s.ids(), vec![u32::MAX]);
+        let e = bad(&format!("{listed}[circle]\nn = 4\nradius = 1.8\n"));
+        assert_eq!(e.field, "circle", "{e}");
+        assert!(e.problem.contains("no id left"), "{e}");
+        let e = bad(&format!("{listed}[random]\nn = 2\nseed = 1\n"));
+        assert_eq!(e.field, "random", "{e}");
+        let below = listed.replace("4294967295", "4294967294");
+        let s = Scenario::parse(&format!("{below}[random]\nn = 1\nseed = 1\n"), "t", "t").unwrap();
+        assert_eq!(s.ids(), vec![u32::MAX - 1, u32::MAX]);
     }
 }
