@@ -430,9 +430,17 @@ impl Summary {
                 self.stretched_ticks, self.stretch_s, self.peak_stretch_ms
             );
         }
+        // As wide as the widest id (any u32 is a legal id), at least 4.
+        let w = self
+            .per_agent
+            .iter()
+            .map(|a| a.id.to_string().len())
+            .max()
+            .unwrap_or(0)
+            .max(4);
         let _ = writeln!(
             s,
-            "{:>4} {:>8} {:>9} {:>8} {:>9} {:>6}",
+            "{:>w$} {:>8} {:>9} {:>8} {:>9} {:>6}",
             "id", "arrived", "time_s", "path_m", "min_dist", "goals"
         );
         for a in &self.per_agent {
@@ -442,7 +450,7 @@ impl Summary {
                 .unwrap_or_else(|| "-".into());
             let _ = writeln!(
                 s,
-                "{:>4} {:>8} {:>9} {:>8.2} {:>9.3} {:>6}{}",
+                "{:>w$} {:>8} {:>9} {:>8.2} {:>9.3} {:>6}{}",
                 a.id,
                 a.arrived,
                 t,
