@@ -7,6 +7,7 @@ Prints {"ticks": [...], "robots_per_tick": {tick: n}, "positions": {tick: [[x, y
 "min_distance": {tick: d}, "goals": {tick: [[x, y], ...]}, "events": [[tick, text], ...],
 "summary": text or null}: every robot's logged position per tick, the logged minimum pairwise
 distance series, the goal points each time they changed, the agents' events and the run's summary,
+"plans_per_tick" ({tick: how many robots' plans the file shows at that tick}),
 plus "trails" (each `world/trails/{k}` piece as last logged: one strip per robot) and "views"
 ({name: [kind, origin]} of the blueprint the file carries).
 Works on a file whose writer was killed (no footer) as well.
@@ -70,6 +71,13 @@ def main() -> int:
         out["ticks"].append(int(t))
         out["robots_per_tick"][str(int(t))] = len(p)
         out["positions"][str(int(t))] = [list(map(float, xy)) for xy in p]
+    # What a viewer shows at each tick: the latest row logged there (plans come in batches).
+    out["plans_per_tick"] = {}
+    plans = cs.reader(index="tick", contents="/world/plans").to_arrow_table()
+    if plans.num_rows:
+        for t, strips in zip(plans.column("tick").to_pylist(), column(plans, ":LineStrips2D:strips")):
+            if strips is not None:
+                out["plans_per_tick"][str(int(t))] = len(strips)
     metrics = cs.reader(index="tick", contents="/metrics/min_distance").to_arrow_table()
     for t, v in zip(metrics.column("tick").to_pylist(), column(metrics, ":Scalars:scalars")):
         if v:

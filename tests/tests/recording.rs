@@ -6,8 +6,8 @@ use fleet_tests::{binary, read_rrd, read_summary, repo, rrd_event_texts, run_ok,
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// From the file alone: every robot's position at every tick, and the minimum-distance series
-/// equal to the summary's (f32 in the file).
+/// From the file alone: every robot's position at every tick, every robot's plan at every tick
+/// but the last, and the minimum-distance series equal to the summary's (f32 in the file).
 #[test]
 fn recorded_intersection_reads_back_in_python() {
     let (rrd, summary, trace) = (tmp("i4.rrd"), tmp("i4.json"), tmp("i4.csv"));
@@ -52,6 +52,26 @@ fn recorded_intersection_reads_back_in_python() {
             );
         }
     }
+    // What a viewer shows at every tick a plan was made for: every robot's plan. Plans and ticks
+    // come from different processes, so a plan can arrive after the next tick (it did, in 12 of
+    // 196 ticks: the file then showed one plan of four there) or before its own.
+    let plans = r["plans_per_tick"].as_object().unwrap();
+    let short: Vec<(u64, u64)> = (0..sum.ticks)
+        .map(|k| {
+            (
+                k,
+                plans
+                    .get(&k.to_string())
+                    .and_then(|n| n.as_u64())
+                    .unwrap_or(0),
+            )
+        })
+        .filter(|(_, n)| *n != 4)
+        .collect();
+    assert!(
+        short.is_empty(),
+        "(tick, plans shown) short of 4: {short:?}"
+    );
     // The paths so far: the trail pieces, joined, are every robot's logged position at every
     // tick, in order (each piece after the first starts where the previous one ended).
     let pieces = r["trails"].as_array().unwrap();

@@ -198,10 +198,22 @@ impl Trails {
 /// The plans of one tick, logged together.
 #[derive(Default)]
 struct PlanBatch {
-    tick: u64,
     t: f64,
     plans: BTreeMap<u32, PlanMsg>,
 }
+
+/// A tick's plans are logged once the simulator's clock is this many ticks past it. Plans come
+/// from every agent and the tick from the simulator, on links of their own, so a robot's plan
+/// for tick k can arrive after the simulator's tick k + 1 (measured: 12 of 196 ticks of the
+/// four-robot intersection). Logged then, at k + 1, a tick's batch was split in two rows, and
+/// what a viewer shows at a time is the latest row: one plan of four.
+const PLAN_DELAY_TICKS: u64 = 2;
+/// How far from the simulator's clock a plan's tick may be: behind, a batch logged already that a
+/// late plan joins (logged again, whole); ahead, plans that came before the tick did (measured:
+/// three ticks ahead, the simulator's ticks queued behind the agents' plans). Further off it is
+/// not a plan of this run's present (or a forged one): skipped, counted as malformed. It bounds
+/// what a flood of forged plans can make the logger hold.
+const PLAN_KEEP_TICKS: u64 = 16;
 
 /// The logging thread's state: the recording, and what a message needs from earlier ones. One
 /// method per message kind.
@@ -214,7 +226,12 @@ struct Logger {
     /// Every robot's current route (operators' goals replace them).
     routes: BTreeMap<u32, Vec<[f64; 2]>>,
     trails: Trails,
-    batch: PlanBatch,
+    /// Plans by tick: those not logged yet, and the last logged ones (`PLAN_KEEP_TICKS`).
+    plans: BTreeMap<u64, PlanBatch>,
+    /// The last tick whose plans are logged (`None`: none yet).
+    plans_logged_through: Option<u64>,
+    /// The simulator's latest tick.
+    clock: u64,
     report: ViewerReport,
     /// Agents whose liveliness tokens are up.
     agents_up: BTreeSet<u32>,
@@ -236,7 +253,9 @@ impl Logger {
             positions: BTreeMap::new(),
             routes,
             trails: Trails::default(),
-            batch: PlanBatch::default(),
+            plans: BTreeMap::new(),
+            plans_logged_through: None,
+            clock: 0,
             report: ViewerReport::default(),
             agents_up: BTreeSet::new(),
         };
@@ -354,8 +373,9 @@ impl Logger {
 
     fn on_tick(&mut self, tick: TickMsg) -> anyhow::Result<()> {
         tracing::debug!(tick = tick.tick, done = tick.done, "tick");
-        if tick.tick > self.batch.tick {
-            self.flush_plans()?;
+        self.clock = self.clock.max(tick.tick);
+        if let Some(through) = self.clock.checked_sub(PLAN_DELAY_TICKS) {
+            self.flush_plans(through)?;
         }
         self.set_time(tick.tick, tick.t);
         let pts: Vec<[f32; 2]> = tick
@@ -415,26 +435,71 @@ impl Logger {
     }
 
     fn on_plan(&mut self, p: PlanMsg) -> anyhow::Result<()> {
-        if p.tick != self.batch.tick {
-            self.flush_plans()?;
-            self.batch.tick = p.tick;
-            self.batch.t = p.tick as f64 * p.dt;
+        if !self.ids.contains(&p.id) {
+            anyhow::bail!("plan from unknown robot {}", p.id);
         }
-        self.batch.plans.insert(p.id, p);
+        let (earliest, latest) = (
+            self.clock.saturating_sub(PLAN_KEEP_TICKS),
+            self.clock.saturating_add(PLAN_KEEP_TICKS),
+        );
+        if p.tick < earliest || p.tick > latest {
+            anyhow::bail!(
+                "robot {}'s plan for tick {}: the clock is at {}",
+                p.id,
+                p.tick,
+                self.clock
+            );
+        }
+        let tick = p.tick;
+        let batch = self.plans.entry(tick).or_default();
+        batch.t = tick as f64 * p.dt;
+        batch.plans.insert(p.id, p);
         self.report.plans += 1;
+        if self.plans_logged_through.is_some_and(|done| tick <= done) {
+            // Late: its tick is logged already. Logged again, whole, it is the latest row there.
+            self.log_plans(tick)?;
+        }
         Ok(())
     }
 
-    /// Logs the batched plans of one tick: a handful of log calls per tick instead of a few per
-    /// robot, which is what keeps 64 robots cheap.
-    fn flush_plans(&mut self) -> anyhow::Result<()> {
-        if self.batch.plans.is_empty() {
+    /// Logs the batches of every tick up to `through` not logged yet, and forgets those too old
+    /// to be joined by a late plan.
+    fn flush_plans(&mut self, through: u64) -> anyhow::Result<()> {
+        let first = self.plans_logged_through.map_or(0, |done| done + 1);
+        let due: Vec<u64> = self.plans.range(first..=through).map(|(k, _)| *k).collect();
+        for tick in due {
+            self.log_plans(tick)?;
+        }
+        if first <= through {
+            self.plans_logged_through = Some(through);
+        }
+        let keep_from = through.saturating_sub(PLAN_KEEP_TICKS);
+        self.plans = self.plans.split_off(&keep_from);
+        Ok(())
+    }
+
+    /// Logs the plans of one tick: a handful of log calls per tick instead of a few per robot,
+    /// which is what keeps 64 robots cheap. The constraint segments join the robots where their
+    /// plans start (where each stood at that tick).
+    fn log_plans(&mut self, tick: u64) -> anyhow::Result<()> {
+        let Some(batch) = self.plans.get(&tick) else {
+            return Ok(());
+        };
+        if batch.plans.is_empty() {
             return Ok(());
         }
-        self.set_time(self.batch.tick, self.batch.t);
+        self.set_time(tick, batch.t);
+        let at = |id: &u32| {
+            batch
+                .plans
+                .get(id)
+                .and_then(|p| p.poses.first())
+                .map(|q| [q[0], q[1]])
+                .or_else(|| self.positions.get(id).copied())
+        };
         let (mut strips, mut colors, mut segments, mut seg_colors) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for p in self.batch.plans.values() {
+        for p in batch.plans.values() {
             strips.push(
                 p.poses
                     .iter()
@@ -443,7 +508,7 @@ impl Logger {
             );
             colors.push(color(p.id));
             for j in &p.active {
-                if let (Some(a), Some(b)) = (self.positions.get(&p.id), self.positions.get(j)) {
+                if let (Some(a), Some(b)) = (at(&p.id), at(j)) {
                     segments.push(vec![[a[0] as f32, a[1] as f32], [b[0] as f32, b[1] as f32]]);
                     seg_colors.push(color(p.id));
                 }
@@ -460,7 +525,7 @@ impl Logger {
         let per_robot = |f: &dyn Fn(&PlanMsg) -> f64| {
             self.ids
                 .iter()
-                .map(|i| self.batch.plans.get(i).map_or(f64::NAN, f))
+                .map(|i| batch.plans.get(i).map_or(f64::NAN, f))
                 .collect::<Vec<f64>>()
         };
         self.rec.log(
@@ -471,7 +536,6 @@ impl Logger {
             "metrics/barrier_wait_us",
             &rerun::Scalars::new(per_robot(&|p| p.barrier_wait_us as f64)),
         )?;
-        self.batch.plans.clear();
         Ok(())
     }
 
@@ -529,7 +593,7 @@ impl Logger {
 
     /// Logs the last plans, flushes, and closes the file (its footer is written on drop).
     fn finish(mut self) -> ViewerReport {
-        if let Err(e) = self.flush_plans() {
+        if let Err(e) = self.flush_plans(u64::MAX) {
             tracing::warn!("viewer: last plans: {e:#}");
         }
         if let Err(e) = self.rec.flush_blocking() {
@@ -699,4 +763,65 @@ pub async fn run_viewer(session: Session, opts: ViewerOptions) -> anyhow::Result
         .await?
         .map_err(|_| anyhow!("the logger thread panicked"))?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SCENE: &str = "arena = { min = [-2, -2], max = [2, 2] }\n[[agents]]\nid = 0\nstart = [-1, 0, 0]\ngoal = [1, 0]\n[[agents]]\nid = 1\nstart = [1, 1, 3.14]\ngoal = [-1, 1]\n";
+
+    fn logger() -> Logger {
+        let (rec, _storage) = rerun::RecordingStreamBuilder::new("viewer-test")
+            .memory()
+            .unwrap();
+        Logger::new(rec, Scenario::parse(SCENE, "t.toml", "t").unwrap()).unwrap()
+    }
+
+    fn plan(id: u32, tick: u64) -> PlanMsg {
+        let poses = vec![[0.0, 0.0, 0.0]; 21];
+        serde_json::from_value(serde_json::json!({
+            "id": id, "cycle": tick, "tick": tick, "dt": 0.1, "poses": poses,
+            "inputs": vec![[0.0, 0.0]; 20], "active": [1 - id.min(1)], "solve_us": 5,
+            "status": "solved",
+        }))
+        .unwrap()
+    }
+
+    /// A tick's plans are logged together once the clock is `PLAN_DELAY_TICKS` past it; one that
+    /// comes later still joins its tick (logged again, whole); plans of robots not in the run, or
+    /// of ticks far from the clock (forged), are refused and never held.
+    #[test]
+    fn plans_are_logged_by_tick_late_ones_join_and_strangers_are_refused() {
+        let mut l = logger();
+        l.on_plan(plan(0, 0)).unwrap();
+        l.clock = PLAN_DELAY_TICKS;
+        l.flush_plans(0).unwrap();
+        assert_eq!(l.plans_logged_through, Some(0));
+        // Robot 1's plan for tick 0 comes after the tick was logged: it joins the batch.
+        l.on_plan(plan(1, 0)).unwrap();
+        assert_eq!(l.plans[&0].plans.len(), 2);
+        assert_eq!(l.report.plans, 2);
+        // Strangers and plans far from the clock.
+        assert!(l
+            .on_plan(plan(7, 1))
+            .unwrap_err()
+            .to_string()
+            .contains("unknown robot"));
+        let ahead = PLAN_DELAY_TICKS + PLAN_KEEP_TICKS + 1;
+        assert!(l.on_plan(plan(0, ahead)).is_err());
+        assert!(l.on_plan(plan(0, u64::MAX)).is_err());
+        l.clock = 1000;
+        assert!(l.on_plan(plan(0, 1000 - PLAN_KEEP_TICKS - 1)).is_err());
+        assert_eq!(l.report.plans, 2);
+        // Far on, the old batches are forgotten: what the logger holds stays bounded.
+        l.on_plan(plan(0, 1000)).unwrap();
+        l.flush_plans(1000 - PLAN_DELAY_TICKS).unwrap();
+        assert!(
+            l.plans.keys().all(|&k| k + PLAN_KEEP_TICKS >= 998),
+            "{:?}",
+            l.plans.keys()
+        );
+        l.flush_plans(u64::MAX).unwrap();
+    }
 }
