@@ -228,9 +228,10 @@ struct Logger {
     trails: Trails,
     /// Plans by tick: those not logged yet, and the last logged ones (`PLAN_KEEP_TICKS`).
     plans: BTreeMap<u64, PlanBatch>,
-    /// The last tick whose plans are logged (`None`: none yet).
-    plans_logged_through: Option<u64>,
-    /// The simulator's latest tick.
+    /// The ticks among `plans` whose batches are logged.
+    logged: BTreeSet<u64>,
+    /// The simulator's latest tick (the last one received: not the largest ever, so that one
+    /// forged tick far ahead costs the plans of a tick or two, not the rest of the run).
     clock: u64,
     report: ViewerReport,
     /// Agents whose liveliness tokens are up.
@@ -254,7 +255,7 @@ impl Logger {
             routes,
             trails: Trails::default(),
             plans: BTreeMap::new(),
-            plans_logged_through: None,
+            logged: BTreeSet::new(),
             clock: 0,
             report: ViewerReport::default(),
             agents_up: BTreeSet::new(),
@@ -373,7 +374,7 @@ impl Logger {
 
     fn on_tick(&mut self, tick: TickMsg) -> anyhow::Result<()> {
         tracing::debug!(tick = tick.tick, done = tick.done, "tick");
-        self.clock = self.clock.max(tick.tick);
+        self.clock = tick.tick;
         if let Some(through) = self.clock.checked_sub(PLAN_DELAY_TICKS) {
             self.flush_plans(through)?;
         }
@@ -455,7 +456,7 @@ impl Logger {
         batch.t = tick as f64 * p.dt;
         batch.plans.insert(p.id, p);
         self.report.plans += 1;
-        if self.plans_logged_through.is_some_and(|done| tick <= done) {
+        if self.logged.contains(&tick) {
             // Late: its tick is logged already. Logged again, whole, it is the latest row there.
             self.log_plans(tick)?;
         }
@@ -465,16 +466,19 @@ impl Logger {
     /// Logs the batches of every tick up to `through` not logged yet, and forgets those too old
     /// to be joined by a late plan.
     fn flush_plans(&mut self, through: u64) -> anyhow::Result<()> {
-        let first = self.plans_logged_through.map_or(0, |done| done + 1);
-        let due: Vec<u64> = self.plans.range(first..=through).map(|(k, _)| *k).collect();
+        let due: Vec<u64> = self
+            .plans
+            .range(..=through)
+            .map(|(k, _)| *k)
+            .filter(|k| !self.logged.contains(k))
+            .collect();
         for tick in due {
             self.log_plans(tick)?;
-        }
-        if first <= through {
-            self.plans_logged_through = Some(through);
+            self.logged.insert(tick);
         }
         let keep_from = through.saturating_sub(PLAN_KEEP_TICKS);
         self.plans = self.plans.split_off(&keep_from);
+        self.logged = self.logged.split_off(&keep_from);
         Ok(())
     }
 
@@ -797,7 +801,7 @@ mod tests {
         l.on_plan(plan(0, 0)).unwrap();
         l.clock = PLAN_DELAY_TICKS;
         l.flush_plans(0).unwrap();
-        assert_eq!(l.plans_logged_through, Some(0));
+        assert!(l.logged.contains(&0));
         // Robot 1's plan for tick 0 comes after the tick was logged: it joins the batch.
         l.on_plan(plan(1, 0)).unwrap();
         assert_eq!(l.plans[&0].plans.len(), 2);
