@@ -43,7 +43,8 @@ pub struct Standing {
     pub fixed: Vec<[f64; 2]>,
     /// Robots parked at their goals, or idle where idle robots make room (setting
     /// `idle_makes_room`): each gives way to a robot on its way that presses against it
-    /// (`crate::supervisor`), so the planner may lead through one, at a price.
+    /// (`crate::supervisor`), so the planner leads through one as over open floor
+    /// ([`THROUGH_PARKED`]).
     pub parked: Vec<[f64; 2]>,
 }
 
@@ -374,12 +375,16 @@ pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: 
 }
 
 /// What a way through a parked robot costs, per metre inside its disc, in metres of the way
-/// around: going through costs the traveller a wait (half a stall window until 2026-12-24; now
-/// 0.5 s, `give_way_through_ticks`, since its way runs through the parked robot — the price was
-/// not tuned again) and the parked robot a move and back, a few seconds in all; round a group
-/// of parked robots, the way led along an arena edge for 8 m (tuning seed 1007, 16 robots, one
-/// per 0.5 m²).
-const THROUGH_PARKED: f64 = 3.0;
+/// around: 1, no more than open floor, so the planner never leads round a parked robot, only
+/// round robots that will not move. Going through costs the traveller half a second
+/// (`give_way_through_ticks`: the parked robot makes room that soon for a way that runs through
+/// it) and the parked robot a trip out and back, which the traveller does not wait for; the way
+/// round, the traveller's own metres, and round a group of parked robots it led along an arena
+/// edge for 8 m (tuning seed 1007, 16 robots, one per 0.5 m²). Measured (docs/benchmarks.md,
+/// "The price of a way through a parked robot"): summed makespans fell steadily with the price,
+/// 6 → 3 → 2 → 1.5 → 1, on every tuning set, and at 1 on fresh seeds 47000 by 2.4 % (random)
+/// and 2.3 % (formations). It was 3 since the wait was half a stall window.
+const THROUGH_PARKED: f64 = 1.0;
 
 /// The point to steer for: `goal` if the way there is clear of standing robots, else the
 /// farthest point of an A* path around them (or through a parked one, see [`THROUGH_PARKED`])
@@ -449,7 +454,7 @@ fn plan(
 
 /// The planning grid: `CELL` cells over the box around start and goal widened by `WINDOW`,
 /// within the arena shrunk by the robot's radius; a cell is blocked when its centre is inside a
-/// fixed obstacle's disc, dear (`THROUGH_PARKED`) inside a parked one's.
+/// fixed obstacle's disc, marked (priced by `THROUGH_PARKED`) inside a parked one's.
 struct Grid {
     lo: [f64; 2],
     nx: usize,
@@ -652,33 +657,27 @@ mod tests {
         }
     }
 
+    /// Two robots 0.52 m apart straight between start and goal (the gap too narrow to pass
+    /// without pressing both): robots that will not move are walked around; parked at their
+    /// goals, they are driven through (each makes room when pressed), straight for the goal.
     #[test]
-    fn a_wall_of_parked_robots_is_walked_around() {
-        // Two robots 0.52 m apart straight between start and goal: the gap is too narrow.
+    fn a_pair_of_fixed_robots_is_walked_around_a_parked_pair_driven_through() {
         let obstacles = [[1.0, 0.75], [1.0, 1.27]];
-        let t = target(
-            &[0.4, 1.0, 0.0],
-            [1.6, 1.0],
-            &fixed(&obstacles),
-            &ARENA,
-            0.105,
-            0.3,
-        )
-        .unwrap();
-        assert_ne!(t, [1.6, 1.0]);
+        let (pose, goal) = ([0.4, 1.0, 0.0], [1.6, 1.0]);
+        let t = target(&pose, goal, &fixed(&obstacles), &ARENA, 0.105, 0.3).unwrap();
+        assert_ne!(t, goal);
         assert!(clear([0.4, 1.0], t, &obstacles, 0.36), "{t:?}");
         // It leads above or below the pair, not through the gap.
         assert!(
             t[1] > 1.27 + 0.2 || t[1] < 0.75 - 0.2 || t[0] < 1.0 - 0.2,
             "{t:?}"
         );
-        // Parked at their goals, the same pair is walked around too: the way round is short.
         let parked = Standing {
             fixed: vec![],
             parked: obstacles.to_vec(),
         };
-        let t = target(&[0.4, 1.0, 0.0], [1.6, 1.0], &parked, &ARENA, 0.105, 0.3).unwrap();
-        assert!(clear([0.4, 1.0], t, &obstacles, 0.36), "{t:?}");
+        let t = target(&pose, goal, &parked, &ARENA, 0.105, 0.3).unwrap();
+        assert_eq!(t, goal, "through the parked pair, straight for the goal");
     }
 
     /// A wall of parked robots across the arena, with no gap: the way leads through one of them
