@@ -212,7 +212,9 @@ const PLAN_DELAY_TICKS: u64 = 2;
 /// late plan joins (logged again, whole); ahead, plans that came before the tick did (measured:
 /// three ticks ahead, the simulator's ticks queued behind the agents' plans). Further off it is
 /// not a plan of this run's present (or a forged one): skipped, counted as malformed. It bounds
-/// what a flood of forged plans can make the logger hold.
+/// what a flood of forged plans can make the logger hold: batches outside this window round the
+/// clock are forgotten (logged first, if they were not), and before the first tick at most
+/// `2 * PLAN_KEEP_TICKS + 1` ticks' plans are held.
 const PLAN_KEEP_TICKS: u64 = 16;
 
 /// The logging thread's state: the recording, and what a message needs from earlier ones. One
@@ -230,9 +232,15 @@ struct Logger {
     plans: BTreeMap<u64, PlanBatch>,
     /// The ticks among `plans` whose batches are logged.
     logged: BTreeSet<u64>,
-    /// The simulator's latest tick (the last one received: not the largest ever, so that one
-    /// forged tick far ahead costs the plans of a tick or two, not the rest of the run).
-    clock: u64,
+    /// The simulator's clock, as far as plans go: the last tick received that follows the one
+    /// before within `PLAN_KEEP_TICKS` (`None` before the first: a logger may join a running
+    /// fleet). A tick further off is believed only when the next tick follows it (a restarted
+    /// simulator's); one forged tick alone moves nothing.
+    clock: Option<u64>,
+    /// A tick far from the clock, not believed yet ([`Logger::advance_clock`]).
+    jump: Option<u64>,
+    /// Rows of plans logged (a tick's batch logged again counts again).
+    plan_rows: u64,
     report: ViewerReport,
     /// Agents whose liveliness tokens are up.
     agents_up: BTreeSet<u32>,
@@ -256,7 +264,9 @@ impl Logger {
             trails: Trails::default(),
             plans: BTreeMap::new(),
             logged: BTreeSet::new(),
-            clock: 0,
+            clock: None,
+            jump: None,
+            plan_rows: 0,
             report: ViewerReport::default(),
             agents_up: BTreeSet::new(),
         };
@@ -374,10 +384,7 @@ impl Logger {
 
     fn on_tick(&mut self, tick: TickMsg) -> anyhow::Result<()> {
         tracing::debug!(tick = tick.tick, done = tick.done, "tick");
-        self.clock = tick.tick;
-        if let Some(through) = self.clock.checked_sub(PLAN_DELAY_TICKS) {
-            self.flush_plans(through)?;
-        }
+        self.advance_clock(tick.tick)?;
         self.set_time(tick.tick, tick.t);
         let pts: Vec<[f32; 2]> = tick
             .states
@@ -435,21 +442,53 @@ impl Logger {
         Ok(())
     }
 
+    /// Moves the plans' clock to `tick` if it is believed (see `clock`), logs the batches now
+    /// `PLAN_DELAY_TICKS` behind it, and forgets those outside the window round it (after a
+    /// believed jump, every batch before it is logged first).
+    fn advance_clock(&mut self, tick: u64) -> anyhow::Result<()> {
+        let near = self
+            .clock
+            .is_none_or(|c| tick.abs_diff(c) <= PLAN_KEEP_TICKS);
+        let confirmed = self.jump.is_some_and(|j| j.checked_add(1) == Some(tick));
+        if !near && !confirmed {
+            self.jump = Some(tick);
+            return Ok(());
+        }
+        if !near {
+            self.flush_plans(u64::MAX)?;
+        }
+        self.jump = None;
+        self.clock = Some(tick);
+        if let Some(through) = tick.checked_sub(PLAN_DELAY_TICKS) {
+            self.flush_plans(through)?;
+        }
+        let beyond = tick.saturating_add(PLAN_KEEP_TICKS).saturating_add(1);
+        self.plans.split_off(&beyond);
+        self.logged.split_off(&beyond);
+        Ok(())
+    }
+
     fn on_plan(&mut self, p: PlanMsg) -> anyhow::Result<()> {
         if !self.ids.contains(&p.id) {
             anyhow::bail!("plan from unknown robot {}", p.id);
         }
-        let (earliest, latest) = (
-            self.clock.saturating_sub(PLAN_KEEP_TICKS),
-            self.clock.saturating_add(PLAN_KEEP_TICKS),
-        );
-        if p.tick < earliest || p.tick > latest {
-            anyhow::bail!(
-                "robot {}'s plan for tick {}: the clock is at {}",
+        match self.clock {
+            Some(c) if p.tick.abs_diff(c) > PLAN_KEEP_TICKS => anyhow::bail!(
+                "robot {}'s plan for tick {}: the clock is at {c}",
                 p.id,
-                p.tick,
-                self.clock
-            );
+                p.tick
+            ),
+            None if !self.plans.contains_key(&p.tick)
+                && self.plans.len() as u64 > 2 * PLAN_KEEP_TICKS =>
+            {
+                anyhow::bail!(
+                    "robot {}'s plan for tick {}: no tick yet, and plans of {} ticks held",
+                    p.id,
+                    p.tick,
+                    self.plans.len()
+                )
+            }
+            _ => {}
         }
         let tick = p.tick;
         let batch = self.plans.entry(tick).or_default();
@@ -484,7 +523,8 @@ impl Logger {
 
     /// Logs the plans of one tick: a handful of log calls per tick instead of a few per robot,
     /// which is what keeps 64 robots cheap. The constraint segments join the robots where their
-    /// plans start (where each stood at that tick).
+    /// plans start (where each stood at that tick; a neighbour without a plan there, where it
+    /// was last seen).
     fn log_plans(&mut self, tick: u64) -> anyhow::Result<()> {
         let Some(batch) = self.plans.get(&tick) else {
             return Ok(());
@@ -540,6 +580,7 @@ impl Logger {
             "metrics/barrier_wait_us",
             &rerun::Scalars::new(per_robot(&|p| p.barrier_wait_us as f64)),
         )?;
+        self.plan_rows += 1;
         Ok(())
     }
 
@@ -645,7 +686,8 @@ fn log_loop(mut logger: Logger, rx: mpsc::Receiver<Msg>) -> ViewerReport {
             break;
         };
         match rx.recv_timeout(left) {
-            Ok(msg @ (Msg::Event(_) | Msg::Agent { .. })) => {
+            // The last tick's plans too: a plan can come after the summary.
+            Ok(msg @ (Msg::Event(_) | Msg::Agent { .. } | Msg::Plan(_))) => {
                 handle(&mut logger, msg);
             }
             Ok(Msg::Interrupt) => break,
@@ -792,6 +834,11 @@ mod tests {
         .unwrap()
     }
 
+    fn tick(k: u64) -> TickMsg {
+        serde_json::from_value(serde_json::json!({"tick": k, "t": k as f64 * 0.1, "states": []}))
+            .unwrap()
+    }
+
     /// A tick's plans are logged together once the clock is `PLAN_DELAY_TICKS` past it; one that
     /// comes later still joins its tick (logged again, whole); plans of robots not in the run, or
     /// of ticks far from the clock (forged), are refused and never held.
@@ -799,33 +846,77 @@ mod tests {
     fn plans_are_logged_by_tick_late_ones_join_and_strangers_are_refused() {
         let mut l = logger();
         l.on_plan(plan(0, 0)).unwrap();
-        l.clock = PLAN_DELAY_TICKS;
-        l.flush_plans(0).unwrap();
+        l.on_tick(tick(0)).unwrap();
+        l.on_tick(tick(1)).unwrap();
+        assert_eq!(l.plan_rows, 0, "tick 0 waits for tick {PLAN_DELAY_TICKS}");
+        l.on_tick(tick(2)).unwrap();
         assert!(l.logged.contains(&0));
-        // Robot 1's plan for tick 0 comes after the tick was logged: it joins the batch.
+        assert_eq!(l.plan_rows, 1);
+        // Robot 1's plan for tick 0 comes after the tick was logged: it joins, and tick 0 is
+        // logged again with both plans; and so 15 ticks late.
         l.on_plan(plan(1, 0)).unwrap();
-        assert_eq!(l.plans[&0].plans.len(), 2);
-        assert_eq!(l.report.plans, 2);
+        assert_eq!((l.plans[&0].plans.len(), l.plan_rows), (2, 2));
+        l.on_plan(plan(0, 3)).unwrap();
+        for k in 3..=(3 + PLAN_KEEP_TICKS) {
+            l.on_tick(tick(k)).unwrap();
+        }
+        l.on_plan(plan(1, 3)).unwrap();
+        assert_eq!((l.plans[&3].plans.len(), l.plan_rows), (2, 4));
+        assert_eq!(l.report.plans, 4);
         // Strangers and plans far from the clock.
+        let c = 3 + PLAN_KEEP_TICKS;
+        assert_eq!(l.clock, Some(c));
         assert!(l
-            .on_plan(plan(7, 1))
+            .on_plan(plan(7, c))
             .unwrap_err()
             .to_string()
             .contains("unknown robot"));
-        let ahead = PLAN_DELAY_TICKS + PLAN_KEEP_TICKS + 1;
-        assert!(l.on_plan(plan(0, ahead)).is_err());
+        assert!(l.on_plan(plan(0, c + PLAN_KEEP_TICKS + 1)).is_err());
         assert!(l.on_plan(plan(0, u64::MAX)).is_err());
-        l.clock = 1000;
-        assert!(l.on_plan(plan(0, 1000 - PLAN_KEEP_TICKS - 1)).is_err());
-        assert_eq!(l.report.plans, 2);
-        // Far on, the old batches are forgotten: what the logger holds stays bounded.
-        l.on_plan(plan(0, 1000)).unwrap();
-        l.flush_plans(1000 - PLAN_DELAY_TICKS).unwrap();
-        assert!(
-            l.plans.keys().all(|&k| k + PLAN_KEEP_TICKS >= 998),
-            "{:?}",
-            l.plans.keys()
-        );
-        l.flush_plans(u64::MAX).unwrap();
+        assert!(l.on_plan(plan(0, c - PLAN_KEEP_TICKS - 1)).is_err());
+        assert_eq!(l.report.plans, 4);
+    }
+
+    /// One forged tick far ahead moves nothing: the plans of the real ticks around
+    /// it are logged whole. Two ticks in a row far off are a new clock (a restarted simulator),
+    /// and what was held before is logged first.
+    #[test]
+    fn one_forged_tick_moves_no_plan_and_a_new_clock_is_believed_on_the_next_tick() {
+        let mut l = logger();
+        for k in 0..=10 {
+            l.on_plan(plan(0, k)).unwrap();
+            l.on_plan(plan(1, k)).unwrap();
+            l.on_tick(tick(k)).unwrap();
+            for forged in [u64::MAX, 1_000_000 + k, 10 + k + PLAN_KEEP_TICKS + 1] {
+                l.on_tick(tick(forged)).unwrap();
+            }
+        }
+        assert_eq!(l.clock, Some(10));
+        // Every logged tick was logged once, whole: no batch was cut short.
+        assert_eq!(l.plan_rows, 9);
+        assert!(l.plans.values().all(|b| b.plans.len() == 2));
+        // A restart: ticks from 5000 on. The first is not believed, the second is.
+        l.on_plan(plan(0, 5000)).unwrap_err();
+        l.on_tick(tick(5000)).unwrap();
+        assert_eq!(l.clock, Some(10));
+        l.on_tick(tick(5001)).unwrap();
+        assert_eq!(l.clock, Some(5001));
+        assert_eq!(l.plan_rows, 11, "ticks 9 and 10 logged before the jump");
+        assert!(l.plans.is_empty());
+        l.on_plan(plan(0, 5001)).unwrap();
+    }
+
+    /// Before the first tick (a logger that joins a running fleet) plans are held, of at most
+    /// `2 * PLAN_KEEP_TICKS + 1` ticks.
+    #[test]
+    fn before_the_first_tick_plans_are_held_within_a_bound() {
+        let mut l = logger();
+        for k in 0..=(2 * PLAN_KEEP_TICKS) {
+            l.on_plan(plan(0, 7000 + k)).unwrap();
+        }
+        assert!(l.on_plan(plan(0, 1)).is_err());
+        l.on_plan(plan(1, 7000)).unwrap();
+        l.on_tick(tick(7000 + 2 * PLAN_KEEP_TICKS)).unwrap();
+        assert_eq!(l.clock, Some(7000 + 2 * PLAN_KEEP_TICKS));
     }
 }
