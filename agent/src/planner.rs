@@ -382,8 +382,9 @@ pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: 
 /// round, the traveller's own metres, and round a group of parked robots it led along an arena
 /// edge for 8 m (tuning seed 1007, 16 robots, one per 0.5 m²). Measured (docs/benchmarks.md,
 /// "The price of a way through a parked robot"): summed makespans fell steadily with the price,
-/// 6 → 3 → 2 → 1.5 → 1, on every tuning set, and at 1 on fresh seeds 47000 by 2.4 % (random)
-/// and 2.3 % (formations). It was 3 since the wait was half a stall window.
+/// 6 → 3 → 2 → 1.5 → 1, on every tuning set; at 1 on fresh seeds 47000 (which chose 1 over 1.5)
+/// by 2.4 % (random) and 2.3 % (formations), and on 48000, drawn after, by 1.1 % and 3.0 %. It
+/// was 3 since the wait was half a stall window.
 const THROUGH_PARKED: f64 = 1.0;
 
 /// The point to steer for: `goal` if the way there is clear of standing robots, else the
