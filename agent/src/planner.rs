@@ -381,8 +381,9 @@ pub fn still_clear(pose: &Pose, point: [f64; 2], obstacles: &[[f64; 2]], d_min: 
 /// it) and the parked robot a trip out and back, which the traveller does not wait for; the way
 /// round, the traveller's own metres, and round a group of parked robots it led along an arena
 /// edge for 8 m (tuning seed 1007, 16 robots, one per 0.5 m²). Measured (docs/benchmarks.md,
-/// "The price of a way through a parked robot"): summed makespans fell steadily with the price,
-/// 6 → 3 → 2 → 1.5 → 1, on every tuning set; at 1 on fresh seeds 47000 (which chose 1 over 1.5)
+/// "The price of a way through a parked robot"): of 6, 3, 2, 1.5 and 1, the summed makespans
+/// were lower at 1 than at 3 on every tuning set and higher at 6 (falling steadily with the price
+/// on two of the four); at 1 on fresh seeds 47000 (which chose 1 over 1.5)
 /// by 2.4 % (random) and 2.3 % (formations), and on 48000, drawn after, by 1.1 % and 3.0 %. It
 /// was 3 since the wait was half a stall window.
 const THROUGH_PARKED: f64 = 1.0;
