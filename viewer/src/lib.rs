@@ -200,6 +200,8 @@ impl Trails {
 struct PlanBatch {
     t: f64,
     plans: BTreeMap<u32, PlanMsg>,
+    /// Logged once already: a plan that joins it now is late, and the batch is logged again.
+    logged: bool,
 }
 
 /// A tick's plans are logged once the simulator's clock is this many ticks past it. Plans come
@@ -230,8 +232,6 @@ struct Logger {
     trails: Trails,
     /// Plans by tick: those not logged yet, and the last logged ones (`PLAN_KEEP_TICKS`).
     plans: BTreeMap<u64, PlanBatch>,
-    /// The ticks among `plans` whose batches are logged.
-    logged: BTreeSet<u64>,
     /// The simulator's clock, as far as plans go: the last tick received that follows the one
     /// before within `PLAN_KEEP_TICKS` (`None` before the first: a logger may join a running
     /// fleet). A tick further off is believed only when the next tick follows it (a restarted
@@ -263,7 +263,6 @@ impl Logger {
             routes,
             trails: Trails::default(),
             plans: BTreeMap::new(),
-            logged: BTreeSet::new(),
             clock: None,
             jump: None,
             plan_rows: 0,
@@ -464,7 +463,6 @@ impl Logger {
         }
         let beyond = tick.saturating_add(PLAN_KEEP_TICKS).saturating_add(1);
         self.plans.split_off(&beyond);
-        self.logged.split_off(&beyond);
         Ok(())
     }
 
@@ -494,8 +492,9 @@ impl Logger {
         let batch = self.plans.entry(tick).or_default();
         batch.t = tick as f64 * p.dt;
         batch.plans.insert(p.id, p);
+        let late = batch.logged;
         self.report.plans += 1;
-        if self.logged.contains(&tick) {
+        if late {
             // Late: its tick is logged already. Logged again, whole, it is the latest row there.
             self.log_plans(tick)?;
         }
@@ -508,16 +507,17 @@ impl Logger {
         let due: Vec<u64> = self
             .plans
             .range(..=through)
+            .filter(|(_, b)| !b.logged)
             .map(|(k, _)| *k)
-            .filter(|k| !self.logged.contains(k))
             .collect();
         for tick in due {
             self.log_plans(tick)?;
-            self.logged.insert(tick);
+            if let Some(b) = self.plans.get_mut(&tick) {
+                b.logged = true;
+            }
         }
         let keep_from = through.saturating_sub(PLAN_KEEP_TICKS);
         self.plans = self.plans.split_off(&keep_from);
-        self.logged = self.logged.split_off(&keep_from);
         Ok(())
     }
 
@@ -850,10 +850,10 @@ mod tests {
         l.on_tick(tick(1)).unwrap();
         assert_eq!(l.plan_rows, 0, "tick 0 waits for tick {PLAN_DELAY_TICKS}");
         l.on_tick(tick(2)).unwrap();
-        assert!(l.logged.contains(&0));
+        assert!(l.plans[&0].logged);
         assert_eq!(l.plan_rows, 1);
         // Robot 1's plan for tick 0 comes after the tick was logged: it joins, and tick 0 is
-        // logged again with both plans; and so 15 ticks late.
+        // logged again with both plans; and so 16 ticks late.
         l.on_plan(plan(1, 0)).unwrap();
         assert_eq!((l.plans[&0].plans.len(), l.plan_rows), (2, 2));
         l.on_plan(plan(0, 3)).unwrap();
