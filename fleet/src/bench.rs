@@ -289,6 +289,15 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
             u64::MAX
         )
     })?;
+    if let Some(dir) = &spec.dir {
+        // Given and not run, the user's scenes would be skipped without a word.
+        anyhow::ensure!(
+            spec.suites.iter().any(|s| s == "dir"),
+            "--dir {} is for the suite dir, which --suite {} leaves out (add dir to it)",
+            dir.display(),
+            spec.suites.join(",")
+        );
+    }
     let mut out = Vec::new();
     let mut push = |suite: &str, mut scenario: Scenario, source: String| -> anyhow::Result<()> {
         if let Some(c) = spec.collision {

@@ -104,9 +104,10 @@ struct RunArgs {
 
 #[derive(clap::Args)]
 struct BenchArgs {
-    /// Suites to run, comma-separated: paper, circles, random, formations, dir.
-    #[arg(long, value_delimiter = ',', default_value = "paper,circles,random")]
-    suite: Vec<String>,
+    /// Suites to run, comma-separated: paper, circles, random, formations, dir [default:
+    /// paper,circles,random; with --dir, dir alone].
+    #[arg(long, value_delimiter = ',')]
+    suite: Option<Vec<String>>,
     /// Robot counts of the random suites.
     #[arg(long, value_delimiter = ',', default_value = "8,16,32,64")]
     sizes: Vec<usize>,
@@ -329,8 +330,17 @@ fn run_fleet(args: RunArgs) -> anyhow::Result<bool> {
 
 /// `fleet bench`: generated scenes beside ORCA, a table per suite.
 fn bench(args: BenchArgs) -> anyhow::Result<bool> {
+    // `--dir DIR` alone is the user's own scenes: run those, not the generated suites beside.
+    let suites = args.suite.unwrap_or_else(|| {
+        let default: &[&str] = if args.dir.is_some() {
+            &["dir"]
+        } else {
+            &["paper", "circles", "random"]
+        };
+        default.iter().map(|s| s.to_string()).collect()
+    });
     let spec = fleet::bench::BenchSpec {
-        suites: args.suite,
+        suites,
         sizes: args.sizes,
         circle_sizes: args.circles,
         seeds: args.seeds,

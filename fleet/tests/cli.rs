@@ -132,7 +132,7 @@ fn a_bench_scene_reruns_alone() {
 
 /// `--suite dir` runs a scene with idle robots among the travellers (they were left out without
 /// a word), scores the idle ones as home wherever they stand, for ORCA too, and says which file
-/// it leaves out because nobody in it has anywhere to go.
+/// it leaves out because nobody in it has anywhere to go. `--dir` alone is that suite alone.
 #[test]
 fn bench_dir_keeps_idle_robots_and_says_what_it_leaves_out() {
     let dir = tmp("dir-suite");
@@ -156,7 +156,7 @@ fn bench_dir_keeps_idle_robots_and_says_what_it_leaves_out() {
     .unwrap();
     let csv = tmp("dir-suite.csv");
     let r = fleet()
-        .args(["bench", "--suite", "dir", "--dir"])
+        .args(["bench", "--dir"])
         .arg(&dir)
         .arg("--csv")
         .arg(&csv)
@@ -401,12 +401,17 @@ fn bad_scenarios_exit_two_naming_file_and_field() {
 /// Bad `fleet bench` arguments exit 2 with the flag and the reason, before any scene runs: a
 /// robot count of 0 used to panic inside the generator (a message about the arena), a missing
 /// `--dir` said only "No such file or directory", a seed base near the last seed panicked on
-/// the overflow, and a billion seeds would have been drawn into memory before any ran.
+/// the overflow, and a billion seeds would have been drawn into memory before any ran; `--dir`
+/// beside suites without `dir` was ignored, and the generated scenes ran instead of the user's.
 #[test]
 fn bad_bench_arguments_exit_two_naming_the_flag() {
     let empty = tmp("empty-dir");
     std::fs::create_dir_all(&empty).unwrap();
-    let cases: [(Vec<&str>, &str); 7] = [
+    let cases: [(Vec<&str>, &str); 8] = [
+        (
+            vec!["--suite", "random", "--dir", empty.to_str().unwrap()],
+            "leaves out",
+        ),
         (vec!["--suite", "random", "--sizes", "8,0"], "--sizes"),
         (vec!["--suite", "circles", "--circles", "1001"], "--circles"),
         (
