@@ -54,6 +54,15 @@ impl Neighbour {
         self.heading_for.is_some()
     }
 
+    /// How far its plan carries it over the horizon (m): from its first predicted pose to its
+    /// last.
+    pub fn travel(&self) -> f64 {
+        match (self.poses.first(), self.poses.last()) {
+            (Some(a), Some(b)) => common::model::dist(a, b),
+            _ => 0.0,
+        }
+    }
+
     /// Whether its plan ends at its waypoint: its last predicted pose within `2 × goal_tolerance`
     /// of it, the zone in which the supervisor counts a robot as parked. A parked robot pressed
     /// by such a robot believes the plan for one horizon before it makes room
@@ -100,6 +109,17 @@ struct PreviousPlan {
 const TURN_FIRST_BELOW_M: f64 = 0.1;
 const TURN_FIRST_HEADINGS_DEG: [f64; 5] = [0.0, -45.0, 45.0, -90.0, 90.0];
 const TURN_FIRST_SPEED: f64 = 0.5;
+
+/// A traveller pressing against a parked robot is getting past it on its own — the parked robot
+/// does not make room for it — while its plan carries it at least this fraction of the way a
+/// plan at `v_max` would (0.15 m and 0.25 m over the default 2 s): past a robot beside its way,
+/// and through one in its way, which it has to get through and slows for as it comes up.
+/// Measured against making room whatever the traveller did (docs/benchmarks.md, "Making room
+/// only for a robot that is stuck"): with 0.05 m through, formation changes took 4 % longer;
+/// with 0.15 m through, one 16-robot grid of 720 shut a robot in for good (boxed-in parked
+/// robots round it, a trap that other timings open).
+const GETTING_PAST_BESIDE: f64 = 0.34;
+const GETTING_PAST_THROUGH: f64 = 0.57;
 
 /// One robot's controller state between cycles.
 #[derive(Debug, Clone)]
@@ -763,6 +783,24 @@ impl Controller {
             })
             .map(|n| n.id)
             .collect();
+        // Of those, the ones getting past on their own: making room for a robot that would have
+        // driven past anyway is a trip out and back for nothing, and most trips were such
+        // (tuning seeds: 2,543 detours in 167 random scenes, 837 without them).
+        let full_travel = self.settings.v_max * self.dt * (poses.len() - 1) as f64;
+        let getting_past: Vec<u32> = travellers
+            .iter()
+            .chain(&arriving)
+            .filter(|n| {
+                let fraction = if through.contains(&n.id) {
+                    GETTING_PAST_THROUGH
+                } else {
+                    GETTING_PAST_BESIDE
+                };
+                n.travel() >= fraction * full_travel
+            })
+            .map(|n| n.id)
+            .collect();
+        self.supervisor.note_getting_past(getting_past);
         self.supervisor.note_ways_through(through);
         self.supervisor.note_pressure(
             obs.tick,

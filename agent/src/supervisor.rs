@@ -92,9 +92,14 @@ pub struct Supervisor {
     constrained_by: Vec<(u32, u64)>,
     /// Consecutive stall windows without progress.
     stalls: u32,
-    /// A robot on its way somewhere that this robot's plans have been pressed against since the
-    /// given tick, without a break.
+    /// A robot on its way somewhere, and not getting past on its own, that this robot's plans
+    /// have been pressed against since the given tick, without a break.
     pressed_by_traveller: Option<(u32, u64)>,
+    /// The same for any robot on its way, getting past or not: the net under `getting_past`.
+    pressed_by_any_traveller: Option<(u32, u64)>,
+    /// Travellers pressing against this robot that are getting past it on their own this cycle
+    /// ([`Supervisor::note_getting_past`]).
+    getting_past: Vec<u32>,
     /// Robots on their way whose plans end at their waypoints, pressed against since the given
     /// tick without a break ([`Supervisor::note_pressure`]).
     arriving_since: Vec<(u32, u64)>,
@@ -127,6 +132,8 @@ impl Supervisor {
             constrained_by: Vec::new(),
             stalls: 0,
             pressed_by_traveller: None,
+            pressed_by_any_traveller: None,
+            getting_past: Vec::new(),
             arriving_since: Vec::new(),
             detours: 0,
             waypoint_around: None,
@@ -244,17 +251,32 @@ impl Supervisor {
         self.ways_through = ids;
     }
 
+    /// Records which of the travellers pressing against this robot are getting past it on their
+    /// own (their plans carry them far enough, `crate::controller`): the robot does not make
+    /// room for those.
+    pub fn note_getting_past(&mut self, ids: Vec<u32>) {
+        self.getting_past = ids;
+    }
+
     /// The traveller this robot has been pressed by for long enough to make room for it, if
-    /// any: half a stall window, or `give_way_through_ticks` for one whose way runs through it
-    /// (it has nowhere else to go).
+    /// any: one not getting past on its own, for half a stall window, or for
+    /// `give_way_through_ticks` if its way runs through this robot (it has nowhere else to go);
+    /// or any traveller, for two whole windows. That last is the net under `getting_past`, which
+    /// believes plans: a robot whose plans say it drives on but which stays (one the simulator
+    /// holds, say) is made room for as one that is stuck.
     fn pressed_long_enough(&self, tick: u64, s: &MpcSettings) -> Option<u32> {
-        let (id, since) = self.pressed_by_traveller?;
-        let wait = if self.ways_through.contains(&id) {
-            s.give_way_through_ticks.min(self.window(s) / 2)
-        } else {
-            self.window(s) / 2
-        };
-        (tick >= since + wait as u64).then_some(id)
+        let stuck = self.pressed_by_traveller.and_then(|(id, since)| {
+            let wait = if self.ways_through.contains(&id) {
+                s.give_way_through_ticks.min(self.window(s) / 2)
+            } else {
+                self.window(s) / 2
+            };
+            (tick >= since + wait as u64).then_some(id)
+        });
+        stuck.or_else(|| {
+            let (id, since) = self.pressed_by_any_traveller?;
+            (tick >= since + 2 * self.window(s) as u64).then_some(id)
+        })
     }
 
     /// Whether the robot has no route and holds a station ([`Supervisor::station_to_hold`]).
@@ -328,11 +350,14 @@ impl Supervisor {
             .filter(|(_, since)| tick >= since + s.horizon as u64)
             .map(|(id, _)| *id);
         let travellers: Vec<u32> = travellers.iter().copied().chain(overdue).collect();
-        self.pressed_by_traveller = match (self.pressed_by_traveller, travellers.first()) {
-            (Some((id, since)), _) if travellers.contains(&id) => Some((id, since)),
-            (_, Some(&id)) => Some((id, tick)),
-            (_, None) => None,
-        };
+        let stuck: Vec<u32> = travellers
+            .iter()
+            .copied()
+            .filter(|id| !self.getting_past.contains(id))
+            .collect();
+        self.pressed_by_any_traveller =
+            still_pressing(self.pressed_by_any_traveller, &travellers, tick);
+        self.pressed_by_traveller = still_pressing(self.pressed_by_traveller, &stuck, tick);
         self.note_constraints(tick, pressing, s);
     }
 
@@ -379,6 +404,7 @@ impl Supervisor {
         let d_goal = dist(pose, &goal);
         if let Some((point, id)) = self.give_way_point(obs, d_goal, arena, radius, s) {
             self.pressed_by_traveller = None;
+            self.pressed_by_any_traveller = None;
             return self.start_detour(point, tick, s, Some(id));
         }
         let around = self.way_around_standing(pose, goal, obs, arena, radius, s);
@@ -566,6 +592,16 @@ impl Supervisor {
         }
         self.stalls = 0;
         true
+    }
+}
+
+/// The robot pressed against since a tick: the one of `pressing` it was, while it still is
+/// (since the same tick), else the first of `pressing` (since now).
+fn still_pressing(held: Option<(u32, u64)>, pressing: &[u32], tick: u64) -> Option<(u32, u64)> {
+    match (held, pressing.first()) {
+        (Some((id, since)), _) if pressing.contains(&id) => Some((id, since)),
+        (_, Some(&id)) => Some((id, tick)),
+        (_, None) => None,
     }
 }
 

@@ -577,9 +577,11 @@ fn a_plan_carries_the_current_waypoint_while_en_route_and_none_once_parked() {
 /// A robot parked at its goal makes room for a traveller pressed against it whose way leads
 /// through it; for a robot whose plan ends at its own goal beside it (goals 0.26 m apart are
 /// legal) only once that plan has failed to come true for a whole horizon (here it never does:
-/// the neighbour's plan is held fixed); and never for a robot that is itself stepping aside for
-/// somebody (it is en route only back to where it stood). Making room at once for the last two
-/// made chains and pairs of parked robots leave their goals for each other in dense formations.
+/// the neighbour's plan is held fixed) — and as that plan drives 0.22 m, it reads as getting past
+/// on its own, so only after two stall windows more, the net under plans that do not come true;
+/// and never for a robot that is itself stepping aside for somebody (it is en route only back to
+/// where it stood). Making room at once for the last two made chains and pairs of parked robots
+/// leave their goals for each other in dense formations.
 #[test]
 fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_through_it() {
     let gives_way = |goal: [f64; 2], poses: Vec<[f64; 3]>, giving_way: bool| {
@@ -596,7 +598,7 @@ fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_throug
             giving_way,
         }];
         let mut x = [0.0, 0.0, 0.0];
-        for tick in 0..80 {
+        for tick in 0..120 {
             let out = c.step(&Observation {
                 tick,
                 pose: x,
@@ -623,12 +625,13 @@ fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_throug
     println!(
         "gives way: through {through:?}, beside {beside:?}, stepping aside {stepping_aside:?}"
     );
-    let horizon = MpcSettings::default().horizon as u64;
+    let settings = MpcSettings::default();
+    let (horizon, window) = (settings.horizon as u64, settings.stall_window as u64);
     let through = through.expect("a traveller whose way leads through us");
     let beside = beside.expect("a robot whose plan to arrive beside us never comes true");
     assert!(
-        beside >= through + horizon,
-        "believed for a horizon: {beside} against {through}"
+        beside >= through + horizon + 2 * window - settings.give_way_through_ticks as u64,
+        "believed for a horizon and two windows: {beside} against {through}"
     );
     assert_eq!(stepping_aside, None, "a robot stepping aside itself");
 }

@@ -228,21 +228,24 @@ fn an_idle_robot_in_a_gangway_makes_room_and_comes_back() {
 }
 
 /// A traveller whose way runs through a parked robot — robot 1, parked in the one gap of a wall
-/// of robots that never move (idle, with `idle_makes_room` off) — is made room for after
-/// `give_way_through_ticks` (5), not half a stall window (15 for robot 1) as for a traveller
-/// passing beside: robot 1 steps aside sooner (tick 17, not 28). Not faster here, though: robot
-/// 0 is home at 10.3 s, not 9.2 s. Decided while robot 0 was still 0.6 m off (its plan pressed),
-/// the way off robot 0's line that robot 1 found, boxed in by the wall, led along it, ahead of
-/// robot 0, which then had to go round it (docs/benchmarks.md, "Making room at once").
+/// of robots 0.45 m apart that never move (idle, with `idle_makes_room` off), so that nobody
+/// passes beside it — is made room for after `give_way_through_ticks` (5) once it is stuck
+/// there, not half a stall window (15 for robot 1) as for a traveller passing beside: robot 1
+/// steps aside sooner (tick 37, not 48) and robot 0 is home sooner (9.6 s, not 10.4 s). With
+/// the wall 0.5 m apart robot 0 squeezed past robot 1 at `d_min`, and robot 1 never moved: it
+/// makes room only for a traveller that is not getting past on its own. Until then it stepped
+/// aside at tick 17, while robot 0 was still 0.6 m off, and robot 0 was home at 10.3 s: the way
+/// off robot 0's line that robot 1 found, boxed in by the wall, led along it, ahead of robot 0,
+/// which then had to go round it (docs/benchmarks.md, "Making room at once").
 #[test]
 fn a_parked_robot_in_the_travellers_way_makes_room_at_once() {
     let wall = inline(
         "name='gap'\nmax_time=40\narena={min=[-2.0,-1.8],max=[2.0,1.8]}\n\
          [[agents]]\nstart=[-1.0,0.0,0.0]\ngoal=[1.0,0.0]\n\
          [[agents]]\nstart=[0.0,0.0,1.5708]\ngoal=[0.0,0.0]\n\
-         [[agents]]\nstart=[0.0,0.5,1.5708]\n[[agents]]\nstart=[0.0,-0.5,1.5708]\n\
-         [[agents]]\nstart=[0.0,1.0,1.5708]\n[[agents]]\nstart=[0.0,-1.0,1.5708]\n\
-         [[agents]]\nstart=[0.0,1.5,1.5708]\n[[agents]]\nstart=[0.0,-1.5,1.5708]\n\
+         [[agents]]\nstart=[0.0,0.45,1.5708]\n[[agents]]\nstart=[0.0,-0.45,1.5708]\n\
+         [[agents]]\nstart=[0.0,0.9,1.5708]\n[[agents]]\nstart=[0.0,-0.9,1.5708]\n\
+         [[agents]]\nstart=[0.0,1.35,1.5708]\n[[agents]]\nstart=[0.0,-1.35,1.5708]\n\
          [controller]\nidle_makes_room = false\n",
     );
     let run = |ticks: usize| {
@@ -261,9 +264,33 @@ fn a_parked_robot_in_the_travellers_way_makes_room_at_once() {
     let (soon, home_soon) = run(5);
     let (late, home_late) = run(100);
     assert!(
-        soon + 8 <= late,
+        soon + 8 <= late && home_soon < home_late,
         "made room at tick {soon}, {late} with half a window (home at {home_soon} s, {home_late} s)"
     );
+}
+
+/// A parked robot beside a traveller's way (its centre 0.27 m off the line — its goal is its
+/// look-ahead point, 3 cm ahead — beyond `d_min`, within the 5 cm in which a plan counts as
+/// pressed) stays parked while the traveller drives past. Its plan
+/// presses against the robot for about 3 s as it passes, longer than half a stall window, and
+/// the parked robot used to make room for it anyway: a trip out and back for a robot that was
+/// never in the way.
+#[test]
+fn a_parked_robot_beside_a_travellers_way_stays_while_it_drives_past() {
+    let s = inline(
+        "name='beside'\nmax_time=40\narena={min=[-2.0,-1.5],max=[2.0,1.5]}\n\
+         [[agents]]\nstart=[-1.2,0.0,0.0]\ngoal=[1.2,0.0]\n\
+         [[agents]]\nstart=[0.0,0.27,1.5708]\ngoal=[0.0,0.30]\n",
+    );
+    let mut r = ReferenceLoop::new(&s);
+    let sum = r.run();
+    assert!(sum.success, "{}", sum.table());
+    let trips = r
+        .steering
+        .iter()
+        .filter(|row| matches!(row[1].0, Steering::GivingWay { .. }))
+        .count();
+    assert_eq!(trips, 0, "the parked robot made room for {trips} ticks");
 }
 
 /// A goal held between two parked robots (their goals 0.252 m from it, legal): the rows stop
@@ -357,7 +384,9 @@ fn an_eight_robot_circle_circulates_instead_of_locking() {
 /// Robot 1's goal lies on robot 0's way, and it would get there just as robot 0 passes (robot 0
 /// drives 3 m along the x axis through it; robot 1 comes 1.5 m down the y axis). With
 /// `hold_short_s` it waits short of its goal for robot 0, off its way, and never gives way;
-/// without, it arrives on robot 0's way, is pressed, and has to give way to it.
+/// without, it arrives on robot 0's way first. It used to be pressed there and give way; since
+/// a parked robot makes room only for a traveller that is not getting past on its own, robot 0
+/// drives round it and it never moves.
 #[test]
 fn a_robot_due_on_a_longer_way_waits_short_of_its_goal_instead_of_giving_way() {
     let s = inline("name='wait2'\nmax_time=60\narena={min=[-2,-1],max=[2,2]}\n[[agents]]\nstart=[-1.5,0,0]\ngoal=[1.5,0]\n[[agents]]\nstart=[0,1.5,-1.5707963]\ngoal=[0,0]\n");
@@ -386,7 +415,7 @@ fn a_robot_due_on_a_longer_way_waits_short_of_its_goal_instead_of_giving_way() {
     );
     let (held, gave_way) = run(0.0);
     assert!(
-        held == 0 && gave_way > 0,
+        held == 0 && gave_way == 0,
         "held {held} ticks, gave way {gave_way}"
     );
 }
