@@ -111,9 +111,11 @@ const TURN_FIRST_HEADINGS_DEG: [f64; 5] = [0.0, -45.0, 45.0, -90.0, 90.0];
 const TURN_FIRST_SPEED: f64 = 0.5;
 
 /// A traveller pressing against a parked robot is getting past it on its own — the parked robot
-/// does not make room for it — while its plan carries it at least this fraction of the way a
-/// plan at `v_max` would (0.15 m and 0.25 m over the default 2 s): past a robot beside its way,
-/// and through one in its way, which it has to get through and slows for as it comes up.
+/// does not make room for it, for two stall windows at most — while its plan carries it at least
+/// this fraction of the way a plan at `v_max` would (0.15 m and 0.25 m over the default 2 s),
+/// start to end: past a robot beside its way, and through one in its way, which it has to get
+/// through and slows for as it comes up. Arriving robots, and everybody in a single-file arena
+/// (where no way counts as through), take the first.
 /// Measured against making room whatever the traveller did (docs/benchmarks.md, "Making room
 /// only for a robot that is stuck"): with 0.05 m through, formation changes took 4 % longer;
 /// with 0.15 m through, one 16-robot grid of 720 shut a robot in for good (boxed-in parked

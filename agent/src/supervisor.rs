@@ -95,8 +95,11 @@ pub struct Supervisor {
     /// A robot on its way somewhere, and not getting past on its own, that this robot's plans
     /// have been pressed against since the given tick, without a break.
     pressed_by_traveller: Option<(u32, u64)>,
-    /// The same for any robot on its way, getting past or not: the net under `getting_past`.
-    pressed_by_any_traveller: Option<(u32, u64)>,
+    /// Every robot on its way (arriving or not, getting past or not) that this robot's plans
+    /// have been pressed against without a break, each with the tick it began: the net under
+    /// `getting_past` and `arriving_since`. Per robot, so that a stream of robots driving past
+    /// does not restart the count of one that stays.
+    pressed_by_any_traveller: Vec<(u32, u64)>,
     /// Travellers pressing against this robot that are getting past it on their own this cycle
     /// ([`Supervisor::note_getting_past`]).
     getting_past: Vec<u32>,
@@ -132,7 +135,7 @@ impl Supervisor {
             constrained_by: Vec::new(),
             stalls: 0,
             pressed_by_traveller: None,
-            pressed_by_any_traveller: None,
+            pressed_by_any_traveller: Vec::new(),
             getting_past: Vec::new(),
             arriving_since: Vec::new(),
             detours: 0,
@@ -253,7 +256,7 @@ impl Supervisor {
 
     /// Records which of the travellers pressing against this robot are getting past it on their
     /// own (their plans carry them far enough, `crate::controller`): the robot does not make
-    /// room for those.
+    /// room for those, unless they press for two whole windows ([`Supervisor::pressed_long_enough`]).
     pub fn note_getting_past(&mut self, ids: Vec<u32>) {
         self.getting_past = ids;
     }
@@ -261,9 +264,10 @@ impl Supervisor {
     /// The traveller this robot has been pressed by for long enough to make room for it, if
     /// any: one not getting past on its own, for half a stall window, or for
     /// `give_way_through_ticks` if its way runs through this robot (it has nowhere else to go);
-    /// or any traveller, for two whole windows. That last is the net under `getting_past`, which
-    /// believes plans: a robot whose plans say it drives on but which stays (one the simulator
-    /// holds, say) is made room for as one that is stuck.
+    /// or any robot on its way, arriving or not, for two whole windows (the one pressing
+    /// longest). That last is the net under `getting_past` and `arriving_since`, which believe
+    /// plans: a robot whose plans say it drives on, or arrives, but which stays (one the
+    /// simulator holds, say) is made room for as one that is stuck.
     fn pressed_long_enough(&self, tick: u64, s: &MpcSettings) -> Option<u32> {
         let stuck = self.pressed_by_traveller.and_then(|(id, since)| {
             let wait = if self.ways_through.contains(&id) {
@@ -274,7 +278,10 @@ impl Supervisor {
             (tick >= since + wait as u64).then_some(id)
         });
         stuck.or_else(|| {
-            let (id, since) = self.pressed_by_any_traveller?;
+            let (id, since) = *self
+                .pressed_by_any_traveller
+                .iter()
+                .min_by_key(|(id, since)| (*since, *id))?;
             (tick >= since + 2 * self.window(s) as u64).then_some(id)
         })
     }
@@ -355,8 +362,14 @@ impl Supervisor {
             .copied()
             .filter(|id| !self.getting_past.contains(id))
             .collect();
-        self.pressed_by_any_traveller =
-            still_pressing(self.pressed_by_any_traveller, &travellers, tick);
+        let on_their_way: Vec<u32> = travellers.iter().chain(arriving).copied().collect();
+        self.pressed_by_any_traveller
+            .retain(|(id, _)| on_their_way.contains(id));
+        for &id in &on_their_way {
+            if !self.pressed_by_any_traveller.iter().any(|(a, _)| *a == id) {
+                self.pressed_by_any_traveller.push((id, tick));
+            }
+        }
         self.pressed_by_traveller = still_pressing(self.pressed_by_traveller, &stuck, tick);
         self.note_constraints(tick, pressing, s);
     }
@@ -404,7 +417,7 @@ impl Supervisor {
         let d_goal = dist(pose, &goal);
         if let Some((point, id)) = self.give_way_point(obs, d_goal, arena, radius, s) {
             self.pressed_by_traveller = None;
-            self.pressed_by_any_traveller = None;
+            self.pressed_by_any_traveller.clear();
             return self.start_detour(point, tick, s, Some(id));
         }
         let around = self.way_around_standing(pose, goal, obs, arena, radius, s);

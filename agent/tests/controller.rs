@@ -577,11 +577,12 @@ fn a_plan_carries_the_current_waypoint_while_en_route_and_none_once_parked() {
 /// A robot parked at its goal makes room for a traveller pressed against it whose way leads
 /// through it; for a robot whose plan ends at its own goal beside it (goals 0.26 m apart are
 /// legal) only once that plan has failed to come true for a whole horizon (here it never does:
-/// the neighbour's plan is held fixed) — and as that plan drives 0.22 m, it reads as getting past
-/// on its own, so only after two stall windows more, the net under plans that do not come true;
-/// and never for a robot that is itself stepping aside for somebody (it is en route only back to
-/// where it stood). Making room at once for the last two made chains and pairs of parked robots
-/// leave their goals for each other in dense formations.
+/// the neighbour's plan is held fixed), and then after half a window if it stands 3.5 cm short of
+/// its goal; if its plan drives 0.22 m in, it reads as getting past on its own, and only the net under
+/// plans that do not come true makes room for it, after two stall windows; and never for a robot
+/// that is itself stepping aside for somebody (it is en route only back to where it stood).
+/// Making room at once for the last two made chains and pairs of parked robots leave their goals
+/// for each other in dense formations.
 #[test]
 fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_through_it() {
     let gives_way = |goal: [f64; 2], poses: Vec<[f64; 3]>, giving_way: bool| {
@@ -619,19 +620,30 @@ fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_throug
     let arriving: Vec<[f64; 3]> = (0..t)
         .map(|k| [0.48 - 0.022 * (k.min(10) as f64), 0.0, std::f64::consts::PI])
         .collect();
+    // Standing 3.5 cm short of its goal 0.3 m off ours, its plan ending there.
+    let held_off = vec![[0.265, 0.0, std::f64::consts::PI]; t];
     let through = gives_way([-0.8, 0.0], blocked.clone(), false);
     let beside = gives_way([0.26, 0.0], arriving, false);
+    let standing_beside = gives_way([0.3, 0.0], held_off, false);
     let stepping_aside = gives_way([-0.8, 0.0], blocked, true);
     println!(
-        "gives way: through {through:?}, beside {beside:?}, stepping aside {stepping_aside:?}"
+        "gives way: through {through:?}, beside {beside:?}, standing beside \
+         {standing_beside:?}, stepping aside {stepping_aside:?}"
     );
     let settings = MpcSettings::default();
     let (horizon, window) = (settings.horizon as u64, settings.stall_window as u64);
     let through = through.expect("a traveller whose way leads through us");
     let beside = beside.expect("a robot whose plan to arrive beside us never comes true");
+    let standing_beside =
+        standing_beside.expect("a robot standing beside us, short of its goal, for good");
     assert!(
-        beside >= through + horizon + 2 * window - settings.give_way_through_ticks as u64,
-        "believed for a horizon and two windows: {beside} against {through}"
+        standing_beside >= through + horizon,
+        "believed for a horizon: {standing_beside} against {through}"
+    );
+    assert!(
+        beside >= through + 2 * window - settings.give_way_through_ticks as u64
+            && beside > standing_beside,
+        "a plan that drives in is believed for two windows: {beside} against {through}"
     );
     assert_eq!(stepping_aside, None, "a robot stepping aside itself");
 }
