@@ -345,12 +345,7 @@ impl Supervisor {
         arriving: &[u32],
         s: &MpcSettings,
     ) {
-        self.arriving_since.retain(|(id, _)| arriving.contains(id));
-        for &id in arriving {
-            if !self.arriving_since.iter().any(|(a, _)| *a == id) {
-                self.arriving_since.push((id, tick));
-            }
-        }
+        count_on(&mut self.arriving_since, arriving, tick);
         let overdue = self
             .arriving_since
             .iter()
@@ -363,14 +358,12 @@ impl Supervisor {
             .filter(|id| !self.getting_past.contains(id))
             .collect();
         let on_their_way: Vec<u32> = travellers.iter().chain(arriving).copied().collect();
-        self.pressed_by_any_traveller
-            .retain(|(id, _)| on_their_way.contains(id));
-        for &id in &on_their_way {
-            if !self.pressed_by_any_traveller.iter().any(|(a, _)| *a == id) {
-                self.pressed_by_any_traveller.push((id, tick));
-            }
-        }
-        self.pressed_by_traveller = still_pressing(self.pressed_by_traveller, &stuck, tick);
+        count_on(&mut self.pressed_by_any_traveller, &on_their_way, tick);
+        self.pressed_by_traveller = match (self.pressed_by_traveller, stuck.first()) {
+            (Some((id, since)), _) if stuck.contains(&id) => Some((id, since)),
+            (_, Some(&id)) => Some((id, tick)),
+            (_, None) => None,
+        };
         self.note_constraints(tick, pressing, s);
     }
 
@@ -608,13 +601,14 @@ impl Supervisor {
     }
 }
 
-/// The robot pressed against since a tick: the one of `pressing` it was, while it still is
-/// (since the same tick), else the first of `pressing` (since now).
-fn still_pressing(held: Option<(u32, u64)>, pressing: &[u32], tick: u64) -> Option<(u32, u64)> {
-    match (held, pressing.first()) {
-        (Some((id, since)), _) if pressing.contains(&id) => Some((id, since)),
-        (_, Some(&id)) => Some((id, tick)),
-        (_, None) => None,
+/// Keeps, for each of `ids`, the tick since which it has been in the list without a break:
+/// those no longer in it are dropped, new ones start now.
+fn count_on(since: &mut Vec<(u32, u64)>, ids: &[u32], tick: u64) {
+    since.retain(|(id, _)| ids.contains(id));
+    for &id in ids {
+        if !since.iter().any(|(a, _)| *a == id) {
+            since.push((id, tick));
+        }
     }
 }
 
