@@ -754,8 +754,9 @@ impl Controller {
             .collect();
         // Of those, the ones on their way somewhere — not a robot stepping aside itself, which
         // is going back to where it stood (making room for it sent chains of parked robots off
-        // their goals in dense grids, each for the one before) — split by whether their plans
-        // end at their waypoints.
+        // their goals in dense grids, each for the one before), unless it is boxed in: then its
+        // plan does not say it steps aside (`Supervisor::boxed_in`) — split by whether their
+        // plans end at their waypoints.
         let (arriving, travellers): (Vec<&Neighbour>, Vec<&Neighbour>) = obs
             .neighbours
             .iter()
@@ -817,9 +818,13 @@ impl Controller {
             v: inputs[0][0],
             omega: inputs[0][1],
         };
+        // Boxed in while making room, a robot is on its way (to the point it makes room at) even
+        // within the tolerance of its goal, where it may stand stuck for good: said as parked,
+        // nobody would make room for it (`Supervisor::boxed_in`).
         let en_route = self
             .supervisor
-            .en_route(&obs.pose, self.settings.goal_tolerance);
+            .en_route(&obs.pose, self.settings.goal_tolerance)
+            || self.supervisor.boxed_in();
         let plan = PlanMsg {
             id: self.id,
             // Cycle k is the plan made at tick k: the key the sequence barrier is queried by.
@@ -842,7 +847,11 @@ impl Controller {
             en_route,
             heading_for: self.steering_for.filter(|_| en_route),
             goal: self.supervisor.current_goal().filter(|_| en_route),
-            giving_way: en_route && matches!(self.steering().0, Steering::GivingWay { .. }),
+            // A robot giving way with no way out says it is on its way, so that the parked
+            // robots boxing it in make room for it (`Supervisor::boxed_in`).
+            giving_way: en_route
+                && matches!(self.steering().0, Steering::GivingWay { .. })
+                && !self.supervisor.boxed_in(),
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

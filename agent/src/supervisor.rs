@@ -34,6 +34,9 @@ struct Detour {
     /// back at once, it stood in the same way again (measured: two robots traded places at a
     /// goal three times, 15 s, tuning seed 1000).
     giving_way_to: Option<u32>,
+    /// The nearest it has come to `point`, and the tick it last came 2 cm nearer.
+    closest: f64,
+    closer_at: u64,
 }
 
 /// What a robot steers for in a cycle, and why (`fleet reference --steering` writes it per tick:
@@ -120,6 +123,8 @@ pub struct Supervisor {
     /// Travellers pressing against this robot whose way (from where each stands to the point it
     /// steers for) runs through it, this cycle ([`Supervisor::note_ways_through`]).
     ways_through: Vec<u32>,
+    /// Giving way with no way out, this cycle ([`Supervisor::boxed_in`]).
+    boxed_in: bool,
 }
 
 impl Supervisor {
@@ -144,6 +149,7 @@ impl Supervisor {
             holding_short_for: None,
             station: None,
             ways_through: Vec::new(),
+            boxed_in: false,
         }
     }
 
@@ -185,6 +191,20 @@ impl Supervisor {
     /// The current detour point, if the robot is on a detour.
     pub fn detour_point(&self) -> Option<[f64; 2]> {
         self.detour.map(|d| d.point)
+    }
+
+    /// Whether the robot is giving way with no way out: the straight way to the point it makes
+    /// room at passes within `d_min` of a parked robot ([`no_way_out`]), and it has come no
+    /// nearer that point (by 2 cm) for half of `detour_ticks`. Its plan then says it is on its way
+    /// and not that it gives way, so the parked robots in its way count it as a traveller, and
+    /// make room for it in turn (`crate::controller`: a robot giving way is no traveller, so that
+    /// parked robots are not sent off their goals in chains, each for the one before). Without
+    /// it, a robot shut in the middle of a packed grid stayed there for good: the robots round it
+    /// tried to make room and could not, boxed in by the outer ring, which made room for nobody
+    /// that was itself making room (`a_robot_shut_in_a_packed_grid_gets_out`). It moves targets
+    /// only; safety never depends on it.
+    pub fn boxed_in(&self) -> bool {
+        self.boxed_in
     }
 
     /// `(waypoints reached, route length)`: the waypoints before the current one are passed; the
@@ -390,6 +410,13 @@ impl Supervisor {
         s: &MpcSettings,
     ) -> [f64; 2] {
         let (tick, pose) = (obs.tick, &obs.pose);
+        self.boxed_in = false;
+        if let Some(d) = self.detour.as_mut() {
+            let to = dist(pose, &d.point);
+            if to < d.closest - 0.02 {
+                (d.closest, d.closer_at) = (to, tick);
+            }
+        }
         if let Some(d) = self.detour {
             let over = match d.giving_way_to {
                 None => dist(pose, &d.point) < 0.1,
@@ -403,6 +430,12 @@ impl Supervisor {
                 self.detour = None;
                 self.progress.clear();
             } else {
+                // Boxed in only once it has come no nearer its point for as long as a trip out
+                // takes at least: said at once, it sent the parked robots round it off their
+                // goals for robots that would have got out (tuning grids, 16 robots: +5.6 %).
+                self.boxed_in = d.giving_way_to.is_some()
+                    && tick >= d.closer_at + (s.detour_ticks / 2) as u64
+                    && no_way_out(pose, d.point, d.giving_way_to, obs.neighbours, s);
                 return d.point;
             }
         }
@@ -524,6 +557,8 @@ impl Supervisor {
             started: tick,
             until_tick: tick + ticks,
             giving_way_to,
+            closest: f64::INFINITY,
+            closer_at: tick,
         });
         self.detours += 1;
         point
@@ -626,6 +661,24 @@ fn detour_point(
 ) -> [f64; 2] {
     let heading = (towards[1] - pose[1]).atan2(towards[0] - pose[0]);
     clear_point(pose, heading, &DETOUR, neighbours, &[], arena, radius, s)
+}
+
+/// Whether the straight way from `pose` to `point` passes within `d_min` of a parked neighbour
+/// (not `traveller`, the robot we make room for): a robot giving way there cannot get out unless
+/// that neighbour moves ([`Supervisor::boxed_in`]).
+fn no_way_out(
+    pose: &Pose,
+    point: [f64; 2],
+    traveller: Option<u32>,
+    neighbours: &[Neighbour],
+    s: &MpcSettings,
+) -> bool {
+    let from = [pose[0], pose[1]];
+    neighbours
+        .iter()
+        .filter(|n| n.parked && Some(n.id) != traveller)
+        .filter_map(|n| n.poses.first())
+        .any(|q| planner::segment_distance(from, point, [q[0], q[1]]) < s.d_min)
 }
 
 /// How far beyond `d_min` a parked robot that gives way keeps from the traveller's way.
@@ -952,6 +1005,82 @@ mod tests {
             hold_short_of_goal(&five_pose, [2.0, 0.0], &[us_as_neighbour], &s),
             None
         );
+    }
+
+    /// Robot 3, parked at its goal (0, 0), makes room for robot 1, whose way runs through it.
+    /// Ringed by parked robots 0.3 m off (a packed grid), and held where it stands, it is boxed
+    /// in once it has come no nearer the point it makes room at for 1 s (`detour_ticks / 2`), not
+    /// before; in the open it never is.
+    #[test]
+    fn a_robot_making_room_says_it_is_boxed_in_once_it_cannot_get_out() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [-2.0, -2.0],
+            max: [2.0, 2.0],
+        };
+        let pose = [0.0, 0.0, 0.0];
+        let traveller = travelling(1, [-0.28, 0.0], [1.5, 0.0]);
+        let ring: Vec<Neighbour> = [[0.0, 0.3], [0.0, -0.3], [0.3, 0.3], [0.3, -0.3], [0.3, 0.0]]
+            .iter()
+            .enumerate()
+            .map(|(k, at)| Neighbour {
+                parked: true,
+                ..standing(10 + k as u32, *at)
+            })
+            .collect();
+        for (boxed, others) in [(true, ring), (false, vec![])] {
+            let neighbours: Vec<Neighbour> =
+                std::iter::once(traveller.clone()).chain(others).collect();
+            let mut sup = Supervisor::new(3, vec![[0.0, 0.0]]);
+            let (mut started, mut boxed_at) = (None, None);
+            for tick in 0..60 {
+                sup.note_ways_through(vec![1]);
+                sup.note_pressure(tick, &[1], &[1], &[], &s);
+                let obs = Observation {
+                    tick,
+                    pose,
+                    neighbours: &neighbours,
+                };
+                sup.target(&obs, [0.0, 0.0], &arena, 0.105, &s);
+                if started.is_none() && sup.detour.is_some_and(|d| d.giving_way_to == Some(1)) {
+                    started = Some(tick);
+                }
+                if boxed_at.is_none() && sup.boxed_in() {
+                    boxed_at = Some(tick);
+                }
+            }
+            let started = started.expect("made room");
+            if boxed {
+                // It first looks how near it is in the cycle after it sets out.
+                assert_eq!(boxed_at, Some(started + 1 + (s.detour_ticks / 2) as u64));
+            } else {
+                assert_eq!(boxed_at, None);
+            }
+        }
+    }
+
+    /// A robot making room at (0.6, 0) from (0, 0) has no way out past two parked robots 0.3 m
+    /// apart across its way (each 0.15 m off it, under `d_min`); it has one where they stand 0.6 m
+    /// apart, past robots that are not parked (they make room for nobody, so saying it is on its
+    /// way changes nothing), and past the robot it makes room for.
+    #[test]
+    fn a_robot_making_room_is_boxed_in_only_by_parked_robots_across_its_way() {
+        let s = MpcSettings::default();
+        let (pose, point) = ([0.0, 0.0, 0.0], [0.6, 0.0]);
+        let parked = |id, at| Neighbour {
+            parked: true,
+            ..standing(id, at)
+        };
+        let gate = [parked(1, [0.3, 0.15]), parked(2, [0.3, -0.15])];
+        assert!(no_way_out(&pose, point, Some(9), &gate, &s));
+        let wide = [parked(1, [0.3, 0.3]), parked(2, [0.3, -0.3])];
+        assert!(!no_way_out(&pose, point, Some(9), &wide, &s));
+        let not_parked = [standing(1, [0.3, 0.15]), standing(2, [0.3, -0.15])];
+        assert!(!no_way_out(&pose, point, Some(9), &not_parked, &s));
+        assert!(!no_way_out(&pose, point, Some(1), &gate[..1], &s));
+        // Beyond the point it makes room at, or behind it: not in its way.
+        let aside = [parked(1, [0.9, 0.0]), parked(2, [-0.3, 0.0])];
+        assert!(!no_way_out(&pose, point, Some(9), &aside, &s));
     }
 
     /// The scene that traded places for 15 s (tuning seed 1000, 8 robots, one per 0.5 m²): a

@@ -87,7 +87,8 @@ pub struct PlanMsg {
     /// its neighbourhood: this grows with its neighbours, not with the fleet).
     #[serde(default)]
     pub plans_received: u64,
-    /// The robot has a goal it has not reached yet (parked robots give way to such robots).
+    /// The robot has a goal it has not reached yet, or is making room with no way out (parked
+    /// robots give way to such robots).
     #[serde(default)]
     pub en_route: bool,
     /// The point it steered for this cycle (its goal, a waypoint round standing robots, a

@@ -340,6 +340,41 @@ fn succeeds_within(s: Scenario, makespan_s: f64) {
     );
 }
 
+/// A grid of `side` × `side` robots `gap` apart, each parked at its own cell but robot `leaver`,
+/// which drives to `goal` outside the grid.
+fn packed_grid_with_one_leaving(side: usize, gap: f64, leaver: usize, goal: [f64; 2]) -> Scenario {
+    let far = (side - 1) as f64 * gap + 0.8;
+    let mut text =
+        format!("name='leave{side}'\nmax_time=90\narena={{min=[-1,-1],max=[{far},{far}]}}\n");
+    for c in 0..side * side {
+        let at = [(c % side) as f64 * gap, (c / side) as f64 * gap];
+        let to = if c == leaver { goal } else { at };
+        text += &format!(
+            "[[agents]]\nid={c}\nstart=[{},{},0]\ngoal=[{},{}]\n",
+            at[0], at[1], to[0], to[1]
+        );
+    }
+    inline(&text)
+}
+
+/// A robot shut in a packed grid gets out. In a 5 × 5 (or 6 × 6) grid 0.3 m apart the middle
+/// robot leaves for a point beyond a corner: the robots round it must make room, and they are
+/// boxed in by the outer ring, which made room for nobody that was making room itself. Before
+/// robots giving way with no way out said they were on their way (`Supervisor::boxed_in`), 2 of
+/// 25 (3 of 36) were not home at 90 s, and the middle one never got out; now 21.5 and 22.5 s.
+#[test]
+fn a_robot_shut_in_a_packed_grid_gets_out() {
+    for (side, leaver) in [(5, 12), (6, 14)] {
+        let s = packed_grid_with_one_leaving(side, 0.3, leaver, [-0.6, -0.6]);
+        let mut r = ReferenceLoop::new(&s);
+        let sum = r.run();
+        println!("{}", sum.table());
+        assert!(sum.success, "{}", sum.table());
+        assert!(sum.makespan_s <= 45.0, "makespan {} s", sum.makespan_s);
+        assert!(r.world.min_distance() >= s.d_safe);
+    }
+}
+
 /// A way through a parked robot when the way round is long: in this scene (16 robots, one per
 /// 0.5 m², tuning seed 1007) robot 1 was led round a group of parked robots along the arena's
 /// edge, 8 m, and held against the wall on a waypoint beyond it (last arrival 46.6 s; 24.1 s with
