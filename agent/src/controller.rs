@@ -46,6 +46,8 @@ pub struct Neighbour {
     /// It steps aside for a robot on its way (its plan says so): parked robots do not give way
     /// to it in turn.
     pub giving_way: bool,
+    /// While it gives way, the robot it makes room for (its plan says so).
+    pub making_room_for: Option<u32>,
 }
 
 impl Neighbour {
@@ -852,6 +854,10 @@ impl Controller {
             giving_way: en_route
                 && matches!(self.steering().0, Steering::GivingWay { .. })
                 && !self.supervisor.boxed_in(),
+            making_room_for: match self.steering().0 {
+                Steering::GivingWay { to } => Some(to),
+                _ => None,
+            },
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -173,6 +173,7 @@ pub fn observe(
             !p.en_route && (idle_makes_room || p.status != common::ControlStatus::Idle)
         }),
         giving_way: plan.is_some_and(|p| p.en_route && p.giving_way),
+        making_room_for: plan.and_then(|p| p.making_room_for),
     }
 }
 
@@ -343,6 +344,7 @@ mod tests {
             heading_for: Some([0.0, 0.0]),
             goal: None,
             giving_way: false,
+            making_room_for: None,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };

@@ -718,6 +718,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
         }
     }
 
@@ -945,6 +946,7 @@ mod tests {
                         goal: (!home).then_some(goals[j]),
                         parked: home,
                         giving_way: false,
+                        making_room_for: None,
                     }
                 };
                 let next: Vec<[f64; 2]> = (0..n)

@@ -252,6 +252,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
         };
@@ -279,6 +280,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
             id: 1,
             poses: vec![[0.26, 0.0, 0.0]; 21],
         }];
@@ -311,6 +313,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
         }];
@@ -355,6 +358,7 @@ mod properties {
                     goal: None,
                     parked: false,
                     giving_way: false,
+                    making_room_for: None,
                     id: i as u32 + 1,
                     poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
                 })

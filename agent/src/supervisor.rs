@@ -8,7 +8,8 @@
 //! contact; what is left is resolved by *priority*: robots are totally ordered (a lower id
 //! goes first). A robot that made less than `stall_progress` towards its target over its stall
 //! window while constrained gives way — it detours to its right for `detour_ticks` — if one of
-//! the robots constraining it has priority over it. The robot with the highest priority in a jam
+//! the robots constraining it has priority over it (and is not making room for it: that one is
+//! leaving the way, not holding it). The robot with the highest priority in a jam
 //! never gives way on the first stall, so a jam never becomes a rotation of everyone detouring at
 //! once (what identical timers did); it gives way only when it has been stalled for two windows
 //! in a row (the robots in its way are not stalled themselves: parked at their goals, or idle).
@@ -468,7 +469,7 @@ impl Supervisor {
             around
         };
         let steer = planner::pass_on_the_right(pose, steer, obs.neighbours, s.d_min, s.pass_range);
-        if !self.gives_way_in_a_jam(pose, d_goal, window, s) {
+        if !self.gives_way_in_a_jam(pose, d_goal, window, obs.neighbours, s) {
             return steer;
         }
         if self.holds_station() {
@@ -597,6 +598,7 @@ impl Supervisor {
         pose: &Pose,
         d_goal: f64,
         window: usize,
+        neighbours: &[Neighbour],
         s: &MpcSettings,
     ) -> bool {
         self.progress.push_back((d_goal, [pose[0], pose[1]]));
@@ -627,7 +629,19 @@ impl Supervisor {
             self.stalls = 0;
             return true;
         }
-        let outranked = self.constrained_by.iter().any(|(id, _)| *id < self.id);
+        // Not by a robot that is making room for us: it is leaving our way, not in it. Deferring
+        // to it, a robot shut in a packed grid took detours out of the jam, away from its goal,
+        // for the robots round it making room for it, until the run's end
+        // (`scenarios/shut-in/shut_in36-k1-s50106`).
+        let making_room_for_us = |id: u32| {
+            neighbours
+                .iter()
+                .any(|n| n.id == id && n.making_room_for == Some(self.id))
+        };
+        let outranked = self
+            .constrained_by
+            .iter()
+            .any(|(id, _)| *id < self.id && !making_room_for_us(*id));
         if !outranked && self.stalls < 2 {
             return false;
         }
@@ -922,6 +936,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
         }
     }
 
@@ -942,6 +957,7 @@ mod tests {
             goal: Some(goal),
             parked: false,
             giving_way: false,
+            making_room_for: None,
         }
     }
 
@@ -1005,6 +1021,48 @@ mod tests {
             hold_short_of_goal(&five_pose, [2.0, 0.0], &[us_as_neighbour], &s),
             None
         );
+    }
+
+    /// Robot 21, stalled against robot 20 standing in its way, defers to it (lower id: it goes
+    /// first) and detours out of the jam after one stall window; not when robot 20's plan says
+    /// it is making room for robot 21 (it is leaving the way): then only after a second window,
+    /// as a robot that nobody outranks.
+    #[test]
+    fn a_robot_does_not_defer_in_a_jam_to_a_robot_making_room_for_it() {
+        let s = MpcSettings::default();
+        let arena = Arena {
+            min: [-2.0, -2.0],
+            max: [2.0, 2.0],
+        };
+        let pose = [0.0, 0.0, 0.0];
+        let window = Supervisor::new(21, vec![]).window(&s) as u64;
+        for (making_room, detour_at) in [(None, window), (Some(21), 2 * window + 1)] {
+            let twenty = Neighbour {
+                making_room_for: making_room,
+                ..standing(20, [0.27, 0.0])
+            };
+            let neighbours = [twenty];
+            let mut sup = Supervisor::new(21, vec![[1.5, 0.0]]);
+            let mut detoured = None;
+            for tick in 0..3 * window {
+                sup.note_pressure(tick, &[20], &[], &[], &s);
+                let obs = Observation {
+                    tick,
+                    pose,
+                    neighbours: &neighbours,
+                };
+                sup.target(&obs, [1.5, 0.0], &arena, 0.105, &s);
+                if sup.detour.is_some_and(|d| d.giving_way_to.is_none()) {
+                    detoured = Some(tick);
+                    break;
+                }
+            }
+            assert_eq!(
+                detoured,
+                Some(detour_at),
+                "making room for: {making_room:?}"
+            );
+        }
     }
 
     /// Robot 3, parked at its goal (0, 0), makes room for robot 1, whose way runs through it.
@@ -1103,6 +1161,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
         };
         let others = [traveller.clone(), standing(4, [0.49, 1.60])];
         let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
@@ -1175,6 +1234,7 @@ mod tests {
             goal: Some(goal_of_traveller),
             parked: false,
             giving_way: false,
+            making_room_for: None,
         };
         let others = [traveller.clone(), standing(13, [0.69, 1.96])];
         let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
@@ -1215,6 +1275,7 @@ mod tests {
             goal: Some(goal_of_traveller),
             parked: false,
             giving_way: false,
+            making_room_for: None,
         };
         let others = [
             traveller.clone(),
@@ -1282,6 +1343,7 @@ mod tests {
                 goal: None,
                 parked: false,
                 giving_way: false,
+                making_room_for: None,
             };
             let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);
             let room = s.d_min + GIVE_WAY_CLEARANCE;
@@ -1307,6 +1369,7 @@ mod tests {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
         };
         assert!(!way_is_clear_of(
             goal,

@@ -148,6 +148,7 @@ fn accepted_solutions_satisfy_their_constraints() {
                 goal: None,
                 parked: false,
                 giving_way: false,
+                making_room_for: None,
                 id: 7,
                 poses: vec![[0.0, 0.02, 0.0]; 21],
             };
@@ -156,6 +157,7 @@ fn accepted_solutions_satisfy_their_constraints() {
                 goal: None,
                 parked: false,
                 giving_way: false,
+                making_room_for: None,
                 id: 8,
                 poses: rollout_midpoint(
                     &[0.4, -1.0 + 0.022 * tick as f64, 1.57],
@@ -205,6 +207,7 @@ fn paper_constraint_leaves_positions_unrestricted() {
         goal: None,
         parked: false,
         giving_way: false,
+        making_room_for: None,
         id: 1,
         poses: vec![[0.0, 0.0, 0.0]; 21],
     };
@@ -292,11 +295,12 @@ proptest! {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { heading_for: None, goal: None, parked: false, giving_way: false, id: 9, poses: vec![pose; 21] });
+            nbrs.push(Neighbour { heading_for: None, goal: None, parked: false, giving_way: false, making_room_for: None, id: 9, poses: vec![pose; 21] });
         }
         let mut x = pose;
         for tick in 0..ticks {
@@ -344,6 +348,7 @@ fn broken_inputs_never_give_unsafe_commands() {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
             id: 1,
             poses: vec![[f64::NAN, 0.0, 0.0]; 21],
         },
@@ -352,6 +357,7 @@ fn broken_inputs_never_give_unsafe_commands() {
             goal: None,
             parked: false,
             giving_way: false,
+            making_room_for: None,
             id: 2,
             poses: vec![[0.1, 0.0, 0.0]; 3],
         },
@@ -460,6 +466,7 @@ fn a_robot_pressed_head_on_turns_off_the_line_and_drives_past() {
                 goal: None,
                 parked: false,
                 giving_way: false,
+                making_room_for: None,
             }];
             let out = c.step(&Observation {
                 tick,
@@ -509,6 +516,7 @@ fn a_boxed_in_robot_backs_off_from_turning_first() {
                 goal: None,
                 parked: true,
                 giving_way: false,
+                making_room_for: None,
             })
             .collect();
         let mut x = [0.0, 0.0, 0.0];
@@ -597,6 +605,7 @@ fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_throug
             goal: Some(goal),
             parked: false,
             giving_way,
+            making_room_for: None,
         }];
         let mut x = [0.0, 0.0, 0.0];
         for tick in 0..120 {

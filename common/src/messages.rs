@@ -105,6 +105,11 @@ pub struct PlanMsg {
     /// but only back to where it stood, so a parked robot does not give way to it in turn.
     #[serde(default)]
     pub giving_way: bool,
+    /// While it gives way (stepping aside, or boxed in while doing so), the robot it makes room
+    /// for: that robot does not let it go first in a jam (it is not in that robot's way, it is
+    /// leaving it).
+    #[serde(default)]
+    pub making_room_for: Option<u32>,
     /// Wall clock (µs since the Unix epoch) when the solve started and when the plan was put:
     /// for measuring the barrier hop across processes on one host.
     #[serde(default)]
@@ -533,6 +538,7 @@ mod tests {
             heading_for: None,
             goal: None,
             giving_way: false,
+            making_room_for: None,
             solve_started_unix_us: 0,
             published_unix_us: 0,
         };
