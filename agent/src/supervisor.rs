@@ -928,6 +928,14 @@ fn clear_point(
 mod tests {
     use super::*;
 
+    /// A 4 × 4 m arena round the origin.
+    fn arena_4m() -> Arena {
+        Arena {
+            min: [-2.0, -2.0],
+            max: [2.0, 2.0],
+        }
+    }
+
     fn standing(id: u32, at: [f64; 2]) -> Neighbour {
         Neighbour {
             id,
@@ -1030,10 +1038,7 @@ mod tests {
     #[test]
     fn a_robot_does_not_defer_in_a_jam_to_a_robot_making_room_for_it() {
         let s = MpcSettings::default();
-        let arena = Arena {
-            min: [-2.0, -2.0],
-            max: [2.0, 2.0],
-        };
+        let arena = arena_4m();
         let pose = [0.0, 0.0, 0.0];
         let window = Supervisor::new(21, vec![]).window(&s) as u64;
         for (making_room, detour_at) in [(None, window), (Some(21), 2 * window + 1)] {
@@ -1072,10 +1077,7 @@ mod tests {
     #[test]
     fn a_robot_making_room_says_it_is_boxed_in_once_it_cannot_get_out() {
         let s = MpcSettings::default();
-        let arena = Arena {
-            min: [-2.0, -2.0],
-            max: [2.0, 2.0],
-        };
+        let arena = arena_4m();
         let pose = [0.0, 0.0, 0.0];
         let traveller = travelling(1, [-0.28, 0.0], [1.5, 0.0]);
         let ring: Vec<Neighbour> = [[0.0, 0.3], [0.0, -0.3], [0.3, 0.3], [0.3, -0.3], [0.3, 0.0]]
@@ -1186,10 +1188,7 @@ mod tests {
     #[test]
     fn a_robot_boxed_in_never_makes_room_onto_the_travellers_goal() {
         let s = MpcSettings::default();
-        let arena = Arena {
-            min: [-2.0, -2.0],
-            max: [2.0, 2.0],
-        };
+        let arena = arena_4m();
         let pose = [0.0, 0.0, 0.0];
         let goal_of_traveller = [0.5, 0.0];
         let traveller = travelling(24, [-0.3, 0.0], goal_of_traveller);
@@ -1400,10 +1399,7 @@ mod tests {
     #[test]
     fn an_idle_robot_holds_its_station_and_makes_room_when_pressed() {
         let s = MpcSettings::default();
-        let arena = Arena {
-            min: [-2.0, -2.0],
-            max: [2.0, 2.0],
-        };
+        let arena = arena_4m();
         let pose = [0.0, 0.0, 0.0];
         let mut sup = Supervisor::new(3, vec![]);
         // Still running a plan out: no station yet. At rest: its look-ahead point, and nothing
@@ -1500,10 +1496,7 @@ mod tests {
     #[test]
     fn an_idle_robot_kept_from_its_station_takes_a_new_one() {
         let s = MpcSettings::default();
-        let arena = Arena {
-            min: [-2.0, -2.0],
-            max: [2.0, 2.0],
-        };
+        let arena = arena_4m();
         let mut sup = Supervisor::new(9, vec![]);
         assert_eq!(sup.station_to_hold(&[0.0, 0.0, 0.0], true, 0, &s), None);
         let station = crate::formulation::lookahead_point(&[0.0, 0.0, 0.0], s.lookahead);
