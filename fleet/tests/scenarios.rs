@@ -251,15 +251,12 @@ fn a_parked_robot_in_the_travellers_way_makes_room_at_once() {
     let run = |ticks: usize| {
         let mut s = wall.clone();
         s.controller.give_way_through_ticks = ticks;
-        let mut r = ReferenceLoop::new(&s);
-        let sum = r.run();
-        assert!(sum.success, "{}", sum.table());
-        let gave_way = r
-            .steering
+        let (makespan, steering) = steering_of_robot_1(&s);
+        let gave_way = steering
             .iter()
-            .position(|row| row[1].0 == Steering::GivingWay { to: 0 })
+            .position(|st| *st == Steering::GivingWay { to: 0 })
             .expect("robot 1 never made room");
-        (gave_way, sum.makespan_s)
+        (gave_way, makespan)
     };
     let (soon, home_soon) = run(5);
     let (late, home_late) = run(100);
@@ -282,15 +279,23 @@ fn a_parked_robot_beside_a_travellers_way_stays_while_it_drives_past() {
          [[agents]]\nstart=[-1.2,0.0,0.0]\ngoal=[1.2,0.0]\n\
          [[agents]]\nstart=[0.0,0.27,1.5708]\ngoal=[0.0,0.30]\n",
     );
-    let mut r = ReferenceLoop::new(&s);
-    let sum = r.run();
-    assert!(sum.success, "{}", sum.table());
-    let trips = r
-        .steering
+    let (_, steering) = steering_of_robot_1(&s);
+    let trips = steering
         .iter()
-        .filter(|row| matches!(row[1].0, Steering::GivingWay { .. }))
+        .filter(|st| matches!(st, Steering::GivingWay { .. }))
         .count();
     assert_eq!(trips, 0, "the parked robot made room for {trips} ticks");
+}
+
+/// Runs `s`, which must succeed: its makespan, and what robot 1 steered for, tick by tick.
+fn steering_of_robot_1(s: &Scenario) -> (f64, Vec<Steering>) {
+    let mut r = ReferenceLoop::new(s);
+    let sum = r.run();
+    assert!(sum.success, "{}", sum.table());
+    (
+        sum.makespan_s,
+        r.steering.iter().map(|row| row[1].0).collect(),
+    )
 }
 
 /// A goal held between two parked robots (their goals 0.252 m from it, legal): the rows stop
