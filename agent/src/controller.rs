@@ -854,6 +854,9 @@ impl Controller {
             giving_way: en_route
                 && matches!(self.steering().0, Steering::GivingWay { .. })
                 && !self.supervisor.boxed_in(),
+            // Said while boxed in too, unlike `giving_way`: left out then, the robot it makes
+            // room for deferred to it again, and `shut_in36-k1-s50106`'s livelock came back
+            // (docs/benchmarks.md, "The three slower scenes, looked into").
             making_room_for: match self.steering().0 {
                 Steering::GivingWay { to } => Some(to),
                 _ => None,
