@@ -41,13 +41,9 @@ fn case(n: usize, solver: QpSolver) -> (Controller, [f64; 3], Vec<Neighbour>) {
                 a + std::f64::consts::PI,
             ];
             Neighbour {
-                heading_for: None,
-                goal: None,
-                parked: false,
-                giving_way: false,
-                making_room_for: None,
                 id: k as u32 + 1,
                 poses: rollout_midpoint(&start, &[[0.15, 0.0]; 20], 0.1),
+                ..Default::default()
             }
         })
         .collect();

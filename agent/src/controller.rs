@@ -25,8 +25,10 @@ use common::{CollisionMode, MpcSettings, QpSolver};
 use std::time::Instant;
 
 /// A neighbour's predicted poses, already aligned with our horizon: `poses[t]` is its predicted
-/// pose at our step `t` (`T + 1` poses).
-#[derive(Debug, Clone, PartialEq)]
+/// pose at our step `t` (`T + 1` poses). `Default` (no poses, parked, idle, not giving way) is
+/// for tests and benches that set only what they are about; [`crate::neighbours::observe`], the
+/// one place that builds neighbours from plans, spells every field.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Neighbour {
     pub id: u32,
     pub poses: Vec<Pose>,

@@ -715,10 +715,7 @@ mod tests {
             id,
             poses,
             heading_for: Some(to),
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         }
     }
 
@@ -945,8 +942,7 @@ mod tests {
                         heading_for: (!home).then_some(goals[j]),
                         goal: (!home).then_some(goals[j]),
                         parked: home,
-                        giving_way: false,
-                        making_room_for: None,
+                        ..Default::default()
                     }
                 };
                 let next: Vec<[f64; 2]> = (0..n)

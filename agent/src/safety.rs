@@ -248,13 +248,9 @@ mod tests {
         let nominal_inputs = vec![[0.0, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let other = Neighbour {
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
             id: 1,
             poses: vec![[0.4, 0.0, 0.0]; 21],
+            ..Default::default()
         };
         let nbrs = [other];
         let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena(), 0.105);
@@ -276,13 +272,9 @@ mod tests {
         let nominal_inputs = vec![[0.22, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, dt);
         let held = [Neighbour {
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
             id: 1,
             poses: vec![[0.26, 0.0, 0.0]; 21],
+            ..Default::default()
         }];
         let (inputs, reference) = safe_reference(&x0, &nominal_inputs, &nominal, &held, d_min, dt);
         assert!(inputs.iter().all(|u| *u == [0.0, 0.0]));
@@ -309,13 +301,9 @@ mod tests {
         let nominal_inputs = vec![[0.0, 0.0]; 20];
         let nominal = rollout_exact(&x0, &nominal_inputs, 0.1);
         let nbrs = [Neighbour {
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
             id: 1,
             poses: vec![[0.2, 0.0, 0.0]; 21],
+            ..Default::default()
         }];
         let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena(), 0.105);
         let c = certify(&x0, &nominal_inputs, &[[0.05, 0.0]; 20], &bounds, 0.1);
@@ -355,12 +343,9 @@ mod properties {
                 .enumerate()
                 .map(|(i, (s, u))| Neighbour {
                     heading_for: Some([0.0, 0.0]),
-                    goal: None,
-                    parked: false,
-                    giving_way: false,
-                    making_room_for: None,
                     id: i as u32 + 1,
                     poses: rollout_exact(&[s.0, s.1, s.2], u, 0.1),
+                    ..Default::default()
                 })
                 .collect();
             let bounds = ClearanceBounds::new(&nominal, &nbrs, 0.3, &arena, 0.105);

@@ -940,11 +940,7 @@ mod tests {
         Neighbour {
             id,
             poses: vec![[at[0], at[1], 0.0]; 21],
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         }
     }
 
@@ -963,9 +959,7 @@ mod tests {
             poses,
             heading_for: Some(goal),
             goal: Some(goal),
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         }
     }
 
@@ -1160,10 +1154,7 @@ mod tests {
             id: 6,
             poses: vec![[1.05, 1.31, 0.2]; 21],
             heading_for: Some(goal_of_traveller),
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         };
         let others = [traveller.clone(), standing(4, [0.49, 1.60])];
         let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
@@ -1231,9 +1222,7 @@ mod tests {
             poses: vec![[from[0], from[1], -2.9]; 21],
             heading_for: Some(to),
             goal: Some(goal_of_traveller),
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         };
         let others = [traveller.clone(), standing(13, [0.69, 1.96])];
         let p = off_the_way(&pose, &traveller, &others, &arena, 0.105, &s);
@@ -1272,9 +1261,7 @@ mod tests {
             poses: vec![[from[0], from[1], 0.6]; 21],
             heading_for: Some(to),
             goal: Some(goal_of_traveller),
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         };
         let others = [
             traveller.clone(),
@@ -1339,10 +1326,7 @@ mod tests {
                 id: 1,
                 poses: vec![[from[0], from[1], heading]; 21],
                 heading_for: Some(to),
-                goal: None,
-                parked: false,
-                giving_way: false,
-                making_room_for: None,
+                ..Default::default()
             };
             let p = off_the_way(&pose, &traveller, std::slice::from_ref(&traveller), &arena, 0.105, &s);
             let room = s.d_min + GIVE_WAY_CLEARANCE;
@@ -1365,10 +1349,7 @@ mod tests {
             id: 3,
             poses: vec![[0.4, 1.0, 0.0]; 21],
             heading_for: Some([1.8, 1.1]),
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
+            ..Default::default()
         };
         assert!(!way_is_clear_of(
             goal,

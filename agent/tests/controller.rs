@@ -144,26 +144,18 @@ fn accepted_solutions_satisfy_their_constraints() {
         for tick in 0..60 {
             // A neighbour parked on the straight path, and one crossing it.
             let parked = Neighbour {
-                heading_for: None,
-                goal: None,
-                parked: false,
-                giving_way: false,
-                making_room_for: None,
                 id: 7,
                 poses: vec![[0.0, 0.02, 0.0]; 21],
+                ..Default::default()
             };
             let crossing = Neighbour {
-                heading_for: None,
-                goal: None,
-                parked: false,
-                giving_way: false,
-                making_room_for: None,
                 id: 8,
                 poses: rollout_midpoint(
                     &[0.4, -1.0 + 0.022 * tick as f64, 1.57],
                     &[[0.22, 0.0]; 20],
                     0.1,
                 ),
+                ..Default::default()
             };
             let nbrs = [parked, crossing];
             let out = c.step(&Observation {
@@ -203,13 +195,9 @@ fn accepted_solutions_satisfy_their_constraints() {
 #[test]
 fn paper_constraint_leaves_positions_unrestricted() {
     let parked = Neighbour {
-        heading_for: None,
-        goal: None,
-        parked: false,
-        giving_way: false,
-        making_room_for: None,
         id: 1,
         poses: vec![[0.0, 0.0, 0.0]; 21],
+        ..Default::default()
     };
     for mode in [
         CollisionMode::Paper,
@@ -291,16 +279,12 @@ proptest! {
         let s = MpcSettings { collision: mode, ..Default::default() };
         let mut c = controller(pose, [goal.0, goal.1], s.clone());
         let mut nbrs: Vec<Neighbour> = others.iter().enumerate().map(|(i, (p, v, w))| Neighbour {
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
             id: i as u32 + 1,
             poses: rollout_midpoint(p, &vec![[*v, *w]; 20], 0.1),
+            ..Default::default()
         }).collect();
         if on_top {
-            nbrs.push(Neighbour { heading_for: None, goal: None, parked: false, giving_way: false, making_room_for: None, id: 9, poses: vec![pose; 21] });
+            nbrs.push(Neighbour { id: 9, poses: vec![pose; 21], ..Default::default() });
         }
         let mut x = pose;
         for tick in 0..ticks {
@@ -344,22 +328,14 @@ fn broken_inputs_never_give_unsafe_commands() {
     assert!(out.plan.poses.iter().all(|p| *p == seen));
     let bad = [
         Neighbour {
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
             id: 1,
             poses: vec![[f64::NAN, 0.0, 0.0]; 21],
+            ..Default::default()
         },
         Neighbour {
-            heading_for: None,
-            goal: None,
-            parked: false,
-            giving_way: false,
-            making_room_for: None,
             id: 2,
             poses: vec![[0.1, 0.0, 0.0]; 3],
+            ..Default::default()
         },
     ];
     let out = c.step(&Observation {
@@ -463,10 +439,7 @@ fn a_robot_pressed_head_on_turns_off_the_line_and_drives_past() {
                 id: 1,
                 poses,
                 heading_for: Some([0.27, 3.0]),
-                goal: None,
-                parked: false,
-                giving_way: false,
-                making_room_for: None,
+                ..Default::default()
             }];
             let out = c.step(&Observation {
                 tick,
@@ -512,11 +485,8 @@ fn a_boxed_in_robot_backs_off_from_turning_first() {
             .map(|(k, p)| Neighbour {
                 id: k as u32 + 1,
                 poses: vec![[p[0], p[1], 0.0]; 21],
-                heading_for: None,
-                goal: None,
                 parked: true,
-                giving_way: false,
-                making_room_for: None,
+                ..Default::default()
             })
             .collect();
         let mut x = [0.0, 0.0, 0.0];
@@ -603,9 +573,8 @@ fn a_parked_robot_makes_room_at_once_only_for_a_traveller_whose_way_leads_throug
             poses,
             heading_for: Some(goal),
             goal: Some(goal),
-            parked: false,
             giving_way,
-            making_room_for: None,
+            ..Default::default()
         }];
         let mut x = [0.0, 0.0, 0.0];
         for tick in 0..120 {
