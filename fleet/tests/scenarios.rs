@@ -117,6 +117,18 @@ fn grid_mirror25_arrives() {
     check(s, CollisionMode::Hyperplane);
 }
 
+/// The densest of `scenarios/dense/` (drawn 2026-12-25, seed 53000, run once, never tuned on):
+/// 20 robots in 2.2 × 2.2 m, one per 0.24 m², starts and goals 0.36 m apart — half the room per
+/// robot of the densest `fleet bench` suite. Every robot arrives and no pair comes within d_safe
+/// (in 26.2 s, 2.8× the bound; ORCA at its footprint touches in every scene of that set:
+/// docs/results.md, "Denser than the suites").
+#[test]
+fn twenty_robots_in_five_square_metres_arrive() {
+    let s = Scenario::load(&manifest_dir().join("../scenarios/dense/dense20-side2.2-s53000.toml"))
+        .unwrap();
+    check(s, CollisionMode::Hyperplane);
+}
+
 fn inline(text: &str) -> Scenario {
     Scenario::parse(text, "inline", "inline").unwrap()
 }
