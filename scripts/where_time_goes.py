@@ -7,8 +7,11 @@ scene's last robot by what it was doing:
 
   after_home_giving_way   it had reached its goal once, and was giving way to another robot
   after_home_returning    it had reached its goal once, and was on its way back from giving way
-  after_home_nudged       it had reached its goal once, had not given way since, and was off
-                          the goal again (pushed out of the tolerance, creeping back)
+  after_home_waiting      it had reached its goal once, and stood within the tolerance of it
+                          (to arrive for good it still had to leave again: give way, or be nudged)
+  after_home_nudged       it had reached its goal once, had not given way since it was last
+                          there, and was off the goal again (pushed out of the tolerance, creeping
+                          back)
   giving_way              giving way before it first got within the tolerance (parked 5-10 cm off)
   out_of_jam              a detour out of a jam
   around                  steering for a point that is not its waypoint (round standing robots,
@@ -97,6 +100,9 @@ def last_robot_time(fleet, scene, settings, tmp):
             if k == "giving_way":
                 gave_way_since_home = True
                 label = "after_home_giving_way"
+            elif home(robot, t):
+                gave_way_since_home = False
+                label = "after_home_waiting"
             elif gave_way_since_home:
                 label = "after_home_returning"
             else:

@@ -321,6 +321,7 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
         .chain(&[
             "after_home_giving_way",
             "after_home_returning",
+            "after_home_waiting",
             "after_home_nudged",
         ])
         .map(|k| seconds(k))
