@@ -509,16 +509,25 @@ fn random_agents(
         .iter()
         .filter_map(|(_, a)| a.route.last().copied())
         .collect();
+    // Said with the numbers the user can change, and how far placement got.
+    let full = |what: &str, k: usize| {
+        e.at(
+            "random.n",
+            format!(
+                "cannot place {} {what} {} m apart in the {:.2} x {:.2} m inside the margin \
+                 (placed {k} after 10000 tries for the next): lower n or min_separation, or \
+                 widen the arena",
+                r.n,
+                r.min_separation,
+                hi[0] - lo[0],
+                hi[1] - lo[1]
+            ),
+        )
+    };
     let mut agents = Vec::with_capacity(r.n);
     for k in 0..r.n {
-        let s = draw(&mut starts).ok_or_else(|| {
-            e.at(
-                "random.n",
-                "cannot place that many robots at min_separation",
-            )
-        })?;
-        let g = draw(&mut goals)
-            .ok_or_else(|| e.at("random.n", "cannot place that many goals at min_separation"))?;
+        let s = draw(&mut starts).ok_or_else(|| full("robots", k))?;
+        let g = draw(&mut goals).ok_or_else(|| full("goals", k))?;
         let heading = (g[1] - s[1]).atan2(g[0] - s[0]);
         agents.push((
             format!("random[{k}]"),
@@ -842,5 +851,31 @@ waypoints = [[0, 1], [-1, 0]]
         let below = listed.replace("4294967295", "4294967294");
         let s = Scenario::parse(&format!("{below}[random]\nn = 1\nseed = 1\n"), "t", "t").unwrap();
         assert_eq!(s.ids(), vec![u32::MAX - 1, u32::MAX]);
+    }
+
+    /// More random robots than fit at `min_separation`: refused on `random.n`, with the numbers
+    /// to change and how far placement got, not a hang.
+    #[test]
+    fn a_random_scene_too_dense_to_draw_says_what_to_change() {
+        let e = bad("arena = { min = [0, 0], max = [1.4, 1.4] }\n[random]\nn = 12\nseed = 53000\nmin_separation = 0.45\nmargin = 0.2\n");
+        assert_eq!(e.field, "random.n", "{e}");
+        assert!(
+            e.problem.starts_with("cannot place 12 ")
+                && e.problem
+                    .contains(" 0.45 m apart in the 1.00 x 1.00 m inside the margin")
+                && e.problem.contains("lower n or min_separation"),
+            "{e}"
+        );
+        let placed: usize = e
+            .problem
+            .split("(placed ")
+            .nth(1)
+            .unwrap()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!((1..12).contains(&placed), "{e}");
     }
 }
