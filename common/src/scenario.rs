@@ -462,6 +462,9 @@ fn circle_agents(
     Ok(agents)
 }
 
+/// Random points a `[random]` generator tries for each start or goal before it gives up.
+const DRAW_TRIES: usize = 10_000;
+
 /// `[random]`: `n` starts and `n` goals drawn (seeded) inside the arena's margin, each at least
 /// `min_separation` from the starts (goals) already placed, `placed` included.
 fn random_agents(
@@ -489,7 +492,7 @@ fn random_agents(
         return Err(e.at("random.margin", "leaves no room in the arena"));
     }
     let mut draw = |taken: &mut Vec<[f64; 2]>| -> Option<[f64; 2]> {
-        for _ in 0..10_000 {
+        for _ in 0..DRAW_TRIES {
             let p = [rng.gen_range(lo[0]..hi[0]), rng.gen_range(lo[1]..hi[1])];
             if taken
                 .iter()
@@ -515,8 +518,8 @@ fn random_agents(
             "random.n",
             format!(
                 "cannot place {} {what} {} m apart in the {:.2} x {:.2} m inside the margin \
-                 (placed {k} after 10000 tries for the next): lower n or min_separation, or \
-                 widen the arena",
+                 (placed {k} after {DRAW_TRIES} tries for the next): lower n or \
+                 min_separation, or widen the arena",
                 r.n,
                 r.min_separation,
                 hi[0] - lo[0],
