@@ -125,7 +125,10 @@ const MAX_PASS_TURN: f64 = std::f64::consts::FRAC_PI_3;
 /// robot ahead within `range` (one that is not moving our way) along the right tangent of its disc
 /// of `d_min + PASS_CLEARANCE`, at most [`MAX_PASS_TURN`] (60°). Two robots that meet head on both
 /// turn right and pass; four that meet at a crossing circulate counter-clockwise, like a
-/// roundabout. Without it, each cost pulls its robot straight into the other's half-plane, the
+/// roundabout. Keeping right breaks the tie of a meeting that leans to neither side: one that
+/// already leans to the other (each robot would pass the other on its right, by more than
+/// [`LEAN_MARGIN`]) is passed on that side, turning counter-clockwise onto the left tangent
+/// ([`meeting_leans_left`], which both robots read alike). Without it, each cost pulls its robot straight into the other's half-plane, the
 /// rows' turn fades to nothing as the robots close in (it must, to keep the shifted plan feasible,
 /// see `crate::collision::yield_angle`), and a symmetric jam waits for the stall timers (measured:
 /// the paper's four-robot intersection stood 8 s in the centre). The rule picks the same side for
@@ -149,6 +152,7 @@ pub fn pass_on_the_right(
         return steer;
     }
     let straight = to[1].atan2(to[0]);
+    let e0 = [straight.cos(), straight.sin()];
     let mut heading = straight;
     // A turn can bring another robot into the way: a few passes settle it.
     for _ in 0..3 {
@@ -167,10 +171,18 @@ pub fn pass_on_the_right(
             } else {
                 FRAC_PI_2
             };
-            let right = c[1].atan2(c[0]) - half_width;
-            if wrap_angle(heading - right) > 1e-9 {
-                heading = straight - wrap_angle(straight - right).clamp(0.0, MAX_PASS_TURN);
-                turned = true;
+            if meeting_leans_left(n, c, e0) {
+                let left = c[1].atan2(c[0]) + half_width;
+                if wrap_angle(left - heading) > 1e-9 {
+                    heading = straight + wrap_angle(left - straight).clamp(0.0, MAX_PASS_TURN);
+                    turned = true;
+                }
+            } else {
+                let right = c[1].atan2(c[0]) - half_width;
+                if wrap_angle(heading - right) > 1e-9 {
+                    heading = straight - wrap_angle(straight - right).clamp(0.0, MAX_PASS_TURN);
+                    turned = true;
+                }
             }
         }
         if !turned {
@@ -181,6 +193,27 @@ pub fn pass_on_the_right(
         return steer;
     }
     [p[0] + len * heading.cos(), p[1] + len * heading.sin()]
+}
+
+/// A meeting leans to one side by at least this much (m of miss distance) before the robots pass
+/// on that side rather than keep right.
+const LEAN_MARGIN: f64 = 0.05;
+
+/// Whether the meeting with `n` (at `c` from us; we head along `e`) already leans to the side
+/// where each robot keeps the other on its right: the signed distance by which the two would
+/// miss each other, both going at one speed along their ways (`n`'s from its prediction), is
+/// clockwise by more than [`LEAN_MARGIN`]. The sign is the pair's, not one robot's: swapping the
+/// two negates both the offset and the relative motion, so both robots read the same side, and
+/// neither turns into the other. Keeping right whatever the lean sent a robot that had the other
+/// 0.18 m to its right, and moving further right, across the other's way: a 60° turn held for
+/// 3 s that ran into a third robot's goal (tuning seed 1008, 8 robots per 0.5 m²).
+fn meeting_leans_left(n: &Neighbour, c: [f64; 2], e: [f64; 2]) -> bool {
+    let (first, last) = (n.poses[0], n.poses[n.poses.len() - 1]);
+    let motion = [last[0] - first[0], last[1] - first[1]];
+    let travel = motion[0].hypot(motion[1]);
+    let w = [motion[0] / travel - e[0], motion[1] / travel - e[1]];
+    let closing = w[0].hypot(w[1]);
+    closing > 1e-9 && (c[0] * w[1] - c[1] * w[0]) / closing < -LEAN_MARGIN
 }
 
 /// Whether a neighbour's prediction does not carry it our way (direction `e`): standing in a jam,
@@ -752,6 +785,34 @@ mod tests {
         assert!(segment_distance(a, sa, b) >= 0.35 - 1e-6 || dist(&a, &b) < 0.35);
         // The distance to the target is kept: only the direction changes.
         assert!((dist(&a, &sa) - dist(&a, &a_goal)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn two_robots_whose_meeting_leans_left_both_turn_left_and_so_pass() {
+        // b drives 0.2 m to a's right: keeping right, each would have to cross the other's way.
+        let (a, b) = ([0.0, 0.0], [0.8, -0.2]);
+        let a_goal = [2.0, 0.0];
+        let b_goal = [-1.2, -0.2];
+        let sa = pass_on_the_right(
+            &[a[0], a[1], 0.0],
+            a_goal,
+            &[driving(1, b, [0.4, -0.2])],
+            0.3,
+            1.2,
+        );
+        let sb = pass_on_the_right(
+            &[b[0], b[1], PI],
+            b_goal,
+            &[driving(0, a, [0.4, 0.0])],
+            0.3,
+            1.2,
+        );
+        let (ta, tb) = (turn(a, a_goal, sa), turn(b, b_goal, sb));
+        assert!(ta > 0.0 && tb > 0.0, "both left: {ta} {tb}");
+        // Only as far as the other's disc needs, which is less than keeping right would.
+        assert!(ta < 0.25 && tb < 0.25, "{ta} {tb}");
+        assert!(segment_distance(a, sa, b) >= 0.35 - 1e-6);
+        assert!(segment_distance(b, sb, a) >= 0.35 - 1e-6);
     }
 
     #[test]

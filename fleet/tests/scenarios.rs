@@ -345,6 +345,16 @@ fn giving_way_does_not_trade_places() {
     succeeds_within(fleet::bench::random(8, 0.5, 1000), 15.0);
 }
 
+/// A meeting that leans to one side is passed on that side (`planner::meeting_leans_left`). In
+/// the bench's 8-robot scene of tuning seed 1008 at one robot per 0.5 m², robot 5 met robot 3
+/// coming across its way 0.18 m to its right; keeping right regardless, it turned 60° across
+/// 3's way for 3 s, into robot 6's goal, and 6 had to make room: last robot home at 10.7 s.
+/// Passing on the side the meeting leans to: 6.6 s (bound 6.45 s).
+#[test]
+fn an_oncoming_robot_is_passed_on_the_side_the_meeting_leans_to() {
+    succeeds_within(fleet::bench::random(8, 0.5, 1008), 8.0);
+}
+
 /// The reference loop on `s` succeeds, the last robot home within `makespan_s`.
 fn succeeds_within(s: Scenario, makespan_s: f64) {
     let sum = ReferenceLoop::new(&s).run();
