@@ -128,7 +128,8 @@ const MAX_PASS_TURN: f64 = std::f64::consts::FRAC_PI_3;
 /// roundabout. Keeping right breaks the tie of a meeting that leans to neither side: one that
 /// already leans to the other (each robot would pass the other on its right, by more than
 /// [`LEAN_MARGIN`]) is passed on that side, turning counter-clockwise onto the left tangent
-/// ([`meeting_leans_left`], which both robots read alike). Without it, each cost pulls its robot straight into the other's half-plane, the
+/// ([`meeting_leans_left`], which both robots read alike). A robot making room for somebody is
+/// always passed on the right, as before. Without it, each cost pulls its robot straight into the other's half-plane, the
 /// rows' turn fades to nothing as the robots close in (it must, to keep the shifted plan feasible,
 /// see `crate::collision::yield_angle`), and a symmetric jam waits for the stall timers (measured:
 /// the paper's four-robot intersection stood 8 s in the centre). The rule picks the same side for
@@ -171,7 +172,11 @@ pub fn pass_on_the_right(
             } else {
                 FRAC_PI_2
             };
-            if meeting_leans_left(n, c, e0) {
+            // A robot making room sidesteps off a way on purpose and comes back: that is no way
+            // of its own to lean by. Read as one, it turned a robot leaving a packed grid back
+            // and forth among the robots making room for it for 250 s (5 × 5 grid 0.3 m apart,
+            // test `a_robot_shut_in_a_packed_grid_gets_out`; 23.4 s with it kept right).
+            if n.making_room_for.is_none() && meeting_leans_left(n, c, e0) {
                 let left = c[1].atan2(c[0]) + half_width;
                 if wrap_angle(left - heading) > 1e-9 {
                     heading = straight + wrap_angle(left - straight).clamp(0.0, MAX_PASS_TURN);
@@ -759,25 +764,35 @@ mod tests {
         wrap_angle((steer[1] - p[1]).atan2(steer[0] - p[0]) - a)
     }
 
+    /// Robot a (at `.0`, heading for `.1` along +x) and robot b (heading along −x) meeting, each
+    /// seeing the other drive to `.2` over its horizon: where each steers to pass.
+    fn meet(
+        a: ([f64; 2], [f64; 2], [f64; 2]),
+        b: ([f64; 2], [f64; 2], [f64; 2]),
+    ) -> ([f64; 2], [f64; 2]) {
+        let sa = pass_on_the_right(
+            &[a.0[0], a.0[1], 0.0],
+            a.1,
+            &[driving(1, b.0, b.2)],
+            0.3,
+            1.2,
+        );
+        let sb = pass_on_the_right(
+            &[b.0[0], b.0[1], PI],
+            b.1,
+            &[driving(0, a.0, a.2)],
+            0.3,
+            1.2,
+        );
+        (sa, sb)
+    }
+
     #[test]
     fn two_robots_head_on_both_turn_right_and_so_pass() {
         let (a, b) = ([0.0, 0.0], [0.8, 0.02]);
         let a_goal = [2.0, 0.0];
         let b_goal = [-1.2, 0.0];
-        let sa = pass_on_the_right(
-            &[a[0], a[1], 0.0],
-            a_goal,
-            &[driving(1, b, [0.4, 0.02])],
-            0.3,
-            1.2,
-        );
-        let sb = pass_on_the_right(
-            &[b[0], b[1], PI],
-            b_goal,
-            &[driving(0, a, [0.4, 0.0])],
-            0.3,
-            1.2,
-        );
+        let (sa, sb) = meet((a, a_goal, [0.4, 0.0]), (b, b_goal, [0.4, 0.02]));
         let (ta, tb) = (turn(a, a_goal, sa), turn(b, b_goal, sb));
         assert!(ta < -0.3 && tb < -0.3, "both right: {ta} {tb}");
         assert!(ta >= -MAX_PASS_TURN - 1e-9 && tb >= -MAX_PASS_TURN - 1e-9);
@@ -793,26 +808,25 @@ mod tests {
         let (a, b) = ([0.0, 0.0], [0.8, -0.2]);
         let a_goal = [2.0, 0.0];
         let b_goal = [-1.2, -0.2];
-        let sa = pass_on_the_right(
-            &[a[0], a[1], 0.0],
-            a_goal,
-            &[driving(1, b, [0.4, -0.2])],
-            0.3,
-            1.2,
-        );
-        let sb = pass_on_the_right(
-            &[b[0], b[1], PI],
-            b_goal,
-            &[driving(0, a, [0.4, 0.0])],
-            0.3,
-            1.2,
-        );
+        let (sa, sb) = meet((a, a_goal, [0.4, 0.0]), (b, b_goal, [0.4, -0.2]));
         let (ta, tb) = (turn(a, a_goal, sa), turn(b, b_goal, sb));
         assert!(ta > 0.0 && tb > 0.0, "both left: {ta} {tb}");
         // Only as far as the other's disc needs, which is less than keeping right would.
         assert!(ta < 0.25 && tb < 0.25, "{ta} {tb}");
         assert!(segment_distance(a, sa, b) >= 0.35 - 1e-6);
         assert!(segment_distance(b, sb, a) >= 0.35 - 1e-6);
+    }
+
+    #[test]
+    fn a_robot_making_room_is_passed_on_the_right_whatever_the_lean() {
+        let (a, b) = ([0.0, 0.0], [0.8, -0.2]);
+        let a_goal = [2.0, 0.0];
+        let making_room = Neighbour {
+            making_room_for: Some(7),
+            ..driving(1, b, [0.4, -0.2])
+        };
+        let sa = pass_on_the_right(&[a[0], a[1], 0.0], a_goal, &[making_room], 0.3, 1.2);
+        assert!(turn(a, a_goal, sa) < -0.3, "right: {}", turn(a, a_goal, sa));
     }
 
     #[test]

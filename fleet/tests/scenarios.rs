@@ -120,7 +120,7 @@ fn grid_mirror25_arrives() {
 /// The densest of `scenarios/dense/` (drawn 2026-12-25, seed 53000, run once, never tuned on):
 /// 20 robots in 2.2 × 2.2 m, one per 0.24 m², starts and goals 0.36 m apart — half the room per
 /// robot of the densest `fleet bench` suite. Every robot arrives and no pair comes within d_safe
-/// (in 27.3 s, 2.9× the bound; ORCA at its footprint touches in every scene of that set:
+/// (in 27.6 s, 3.0× the bound; ORCA at its footprint touches in every scene of that set:
 /// docs/results.md, "Denser than the suites").
 #[test]
 fn twenty_robots_in_five_square_metres_arrive() {
