@@ -125,14 +125,14 @@ const MAX_PASS_TURN: f64 = std::f64::consts::FRAC_PI_3;
 /// robot ahead within `range` (one that is not moving our way) along the right tangent of its disc
 /// of `d_min + PASS_CLEARANCE`, at most [`MAX_PASS_TURN`] (60°). Two robots that meet head on both
 /// turn right and pass; four that meet at a crossing circulate counter-clockwise, like a
-/// roundabout. Keeping right breaks the tie of a meeting that leans to neither side: one that
-/// already leans to the other (each robot would pass the other on its right, by more than
-/// [`LEAN_MARGIN`]) is passed on that side, turning counter-clockwise onto the left tangent
-/// ([`meeting_leans_left`], which both robots read alike). A robot making room for somebody is
-/// always passed on the right, as before. Without it, each cost pulls its robot straight into the other's half-plane, the
+/// roundabout. Without it, each cost pulls its robot straight into the other's half-plane, the
 /// rows' turn fades to nothing as the robots close in (it must, to keep the shifted plan feasible,
 /// see `crate::collision::yield_angle`), and a symmetric jam waits for the stall timers (measured:
-/// the paper's four-robot intersection stood 8 s in the centre). The rule picks the same side for
+/// the paper's four-robot intersection stood 8 s in the centre). Keeping right only breaks the
+/// tie of a meeting that leans to neither side: one that already leans to the other (each robot
+/// would pass the other on its right, by more than [`LEAN_MARGIN`]) is passed on that side,
+/// turning counter-clockwise onto the left tangent ([`meeting_leans_left`]); a robot making room
+/// for somebody is always passed on the right. Either way the rule picks the same side for
 /// both robots of every pair, so it never turns one into the other; robots moving our way
 /// (followers, leaders) and crossing traffic are left to the rows. It moves a target only, so
 /// safety never depends on it. By a wall on the right the target may lie beyond the wall, on
