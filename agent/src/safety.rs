@@ -54,7 +54,8 @@
 //! the distance to a neighbour that stands; one that moves is predicted from its state or its new
 //! plan and is answerable for its own plan, which sees this robot stand. The surprise of one tick
 //! (a neighbour held where its plan said it would move) costs at most `2·v_max·dt` = 4.4 cm, inside
-//! `d_min − d_safe` = 5 cm; after it, nobody closes in on a standing robot.
+//! `d_min − d_safe` = 5 cm (a scenario where it would not be inside is refused when it is
+//! loaded, `common::scenario::check_margin`); after it, nobody closes in on a standing robot.
 //!
 //! What the argument does not cover, stated so that nobody relies on it: the `ring` neighbourhood
 //! (robots that are not ring neighbours are never checked against each other, however close);

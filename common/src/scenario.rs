@@ -206,6 +206,7 @@ impl Scenario {
         self.controller
             .validate_with_dt(dt)
             .map_err(|x| e.at(&format!("controller.{}", x.field), x.problem))?;
+        check_margin(&self.controller, dt, d_safe, &e)?;
         if !self.robot_radius.is_finite() || self.robot_radius <= 0.0 {
             return Err(e.at("robot_radius", "must be a finite number > 0"));
         }
@@ -266,6 +267,7 @@ impl ScenarioFile {
             let random = random_agents(r, &arena, &agents, &mut next_id, &e)?;
             agents.extend(random);
         }
+        check_margin(&controller, dt, d_safe, &e)?;
         check_placement(&agents, &arena, d_safe, controller.d_min, ROBOT_RADIUS, &e)?;
         let mut agents: Vec<AgentSpec> = agents.into_iter().map(|(_, a)| a).collect();
         agents.sort_by_key(|a| a.id);
@@ -544,6 +546,36 @@ fn random_agents(
     Ok(agents)
 }
 
+/// `d_safe` at least `2 v dt` below `d_min` (`v` the larger speed bound): the safety filter keeps
+/// every pair `d_min` apart while each robot follows its plan, and a neighbour held for one tick
+/// where its plan moved (a frozen agent, a late plan) can close at most `2 v dt` before the next
+/// cycle sees it (`agent::safety`), so only then is `d_safe` kept through such a fault. At the
+/// defaults 0.25 − 0.2 = 5 cm against 4.4 cm; `--set v_max=0.3` alone would leave 5 cm against
+/// 6 cm, a configuration the argument does not cover, refused rather than run.
+fn check_margin(
+    controller: &MpcSettings,
+    dt: f64,
+    d_safe: f64,
+    e: &Errors,
+) -> Result<(), ScenarioError> {
+    let surprise = 2.0 * controller.v_max.max(-controller.v_min) * dt;
+    if d_safe > controller.d_min - surprise + 1e-12 {
+        return Err(e.at(
+            "d_safe",
+            format!(
+                "d_min - d_safe = {:.3} m is less than 2 v dt = {surprise:.3} m: a neighbour held \
+                 for one tick where its plan moved closes up to that much before anyone re-plans, \
+                 so d_safe ({d_safe} m) could not be kept; give d_safe <= {:.3}, a larger d_min \
+                 ({} m now), or a lower speed bound or dt",
+                controller.d_min - d_safe,
+                controller.d_min - surprise,
+                controller.d_min
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Robots at all, unique ids, starts and waypoints inside the arena, starts at least `d_safe`
 /// apart, final goals at least `d_min` apart (else both robots can never be at their goals), and
 /// no swap in an arena too narrow to pass ([`check_single_file`], with footprints of
@@ -744,6 +776,27 @@ waypoints = [[0, 1], [-1, 0]]
         let e = bad(text);
         assert_eq!(e.field, "agents[1].goal", "{e}");
         assert!(e.problem.contains("d_min"), "{e}");
+    }
+
+    /// The fault margin: `d_min − d_safe` must cover `2 v dt`. Faster robots (0.3 m/s: 6 cm)
+    /// are refused at the default spacing, by file and when checked again after overrides, and
+    /// pass once `d_safe` leaves the room; a finer `dt` leaves it too.
+    #[test]
+    fn a_speed_whose_one_tick_surprise_exceeds_the_margin_is_refused() {
+        let fast = format!("{GOOD}[controller]\nv_max = 0.3\nv_min = -0.3\n");
+        let e = bad(&fast);
+        assert_eq!(e.field, "d_safe", "{e}");
+        assert!(
+            e.problem.contains("0.060") && e.problem.contains("0.190"),
+            "{e}"
+        );
+        Scenario::parse(&format!("d_safe = 0.19\n{fast}"), "t", "t").unwrap();
+        Scenario::parse(&format!("dt = 0.05\n{fast}"), "t", "t").unwrap();
+        let mut good = Scenario::parse(GOOD, "t.toml", "t").unwrap();
+        good.controller.v_max = 0.3;
+        assert_eq!(good.check("sim/scenario").unwrap_err().field, "d_safe");
+        good.d_safe = 0.19;
+        assert_eq!(good.check("sim/scenario"), Ok(()));
     }
 
     /// Two robots swapping ends of a corridor: refused where it is too narrow for them to pass

@@ -14,7 +14,7 @@ use crate::reference::ReferenceLoop;
 use anyhow::Context;
 use common::model::{dist, route_length};
 use common::scenario::{AgentSpec, MAX_GENERATED};
-use common::{CollisionMode, Scenario};
+use common::{CollisionMode, MpcSettings, Scenario};
 use rand::{Rng, SeedableRng};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -162,10 +162,15 @@ pub const FORMATIONS: [(&str, &[usize]); 3] = [
 /// * `line`: a line 0.3–0.45 m apart at a random angle, goals in the reverse order 0.5–1.5 m
 ///   further along it (everyone passes everyone).
 ///
+/// The spacings are for the default `d_min` (0.25 m); for a larger `d_min` every gap is
+/// stretched by `d_min / 0.25`, so that the scene stays as tight relative to the robots (for the
+/// default, bit for bit the scenes drawn before `d_min` was an argument).
+///
 /// The arena is the box round starts and goals, 0.8 m wider on every side. These are the kinds
 /// of scene in `scenarios/invented*` where the controller was furthest from ORCA; drawn, they
 /// can be tuned on some seeds and reported on others, like the random scenes.
-pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String> {
+pub fn formation_file(kind: &str, n: usize, seed: u64, d_min: f64) -> anyhow::Result<String> {
+    let spread = (d_min / MpcSettings::default().d_min).max(1.0);
     let k = FORMATIONS
         .iter()
         .position(|(name, _)| *name == kind)
@@ -182,7 +187,7 @@ pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String>
                 side * side == n,
                 "a grid needs a square robot count, not {n}"
             );
-            let gap = rng.gen_range(0.32..0.5);
+            let gap = rng.gen_range(0.32..0.5) * spread;
             let half = 0.5 * gap * (side - 1) as f64;
             let cells: Vec<[f64; 2]> = (0..n)
                 .map(|c| {
@@ -206,7 +211,7 @@ pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String>
         }
         "ring" => {
             anyhow::ensure!(n >= 3, "a ring needs at least 3 robots, not {n}");
-            let gap = rng.gen_range(0.3..0.45);
+            let gap = rng.gen_range(0.3..0.45) * spread;
             let radius = gap / (2.0 * (std::f64::consts::PI / n as f64).sin());
             let shift = rng.gen_range(1..=n / 2);
             let phase = rng.gen_range(0.0..tau);
@@ -224,7 +229,7 @@ pub fn formation_file(kind: &str, n: usize, seed: u64) -> anyhow::Result<String>
         }
         _ => {
             anyhow::ensure!(n >= 2, "a line needs at least 2 robots, not {n}");
-            let gap = rng.gen_range(0.3..0.45);
+            let gap = rng.gen_range(0.3..0.45) * spread;
             let beyond = rng.gen_range(0.5..1.5);
             let angle = rng.gen_range(0.0..tau);
             let e = [angle.cos(), angle.sin()];
@@ -304,7 +309,11 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
             scenario.controller.collision = c;
         }
         scenario.controller = scenario.controller.with_overrides(&spec.overrides)?;
-        scenario.controller.validate_with_dt(scenario.dt)?;
+        // Under the overrides a scene can be one that no controller may run (goals closer than a
+        // larger `d_min`): said before anything runs, with the scene's name.
+        scenario
+            .check(&scenario.name)
+            .map_err(|e| anyhow::anyhow!("scene {}: {e}", scenario.name))?;
         out.push(Scene {
             suite: suite.to_string(),
             scenario,
@@ -345,10 +354,15 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
                 }
             }
             "formations" => {
+                // Spread out for a larger `d_min` (`--set d_min=...`), else its grids and lines
+                // would start and end closer than it.
+                let d_min = MpcSettings::default()
+                    .with_overrides(&spec.overrides)?
+                    .d_min;
                 for (kind, sizes) in FORMATIONS {
                     for &n in sizes {
                         for seed in seeds.clone() {
-                            let source = formation_file(kind, n, seed)?;
+                            let source = formation_file(kind, n, seed, d_min)?;
                             let scenario = parse(&source, &formation_name(kind, n, seed));
                             push(&format!("formation-{kind}"), scenario, source)?;
                         }
@@ -860,9 +874,9 @@ mod tests {
     fn formations_are_valid_seeded_changes_of_formation() {
         for (kind, sizes) in FORMATIONS {
             for &n in sizes {
-                let text = formation_file(kind, n, 7).unwrap();
-                assert_eq!(text, formation_file(kind, n, 7).unwrap());
-                assert_ne!(text, formation_file(kind, n, 8).unwrap(), "{kind}{n}");
+                let text = formation_file(kind, n, 7, 0.25).unwrap();
+                assert_eq!(text, formation_file(kind, n, 7, 0.25).unwrap());
+                assert_ne!(text, formation_file(kind, n, 8, 0.25).unwrap(), "{kind}{n}");
                 let s = parse(&text, kind);
                 assert_eq!(s.agents.len(), n);
                 let starts: Vec<[f64; 2]> =
@@ -880,8 +894,34 @@ mod tests {
                 assert!(straight_line_bound(&s) > 0.0);
             }
         }
-        assert!(formation_file("star", 4, 1).is_err());
-        assert!(formation_file("grid", 10, 1).is_err());
+        assert!(formation_file("star", 4, 1, 0.25).is_err());
+        assert!(formation_file("grid", 10, 1, 0.25).is_err());
+    }
+
+    /// For a larger `d_min` the formations spread out so that the scene can be run with it (at
+    /// 0.25 m spacing they start and end as close as 0.3 m, which `d_min` = 0.35 refuses); a
+    /// smaller one leaves them as they are.
+    #[test]
+    fn formations_spread_out_for_a_larger_d_min() {
+        for (kind, sizes) in FORMATIONS {
+            for &n in sizes {
+                for seed in 0..10 {
+                    let mut s = parse(&formation_file(kind, n, seed, 0.35).unwrap(), kind);
+                    s.controller.d_min = 0.35;
+                    assert_eq!(s.check(kind), Ok(()), "{kind}{n}-s{seed}");
+                    assert_eq!(
+                        formation_file(kind, n, seed, 0.2).unwrap(),
+                        formation_file(kind, n, seed, 0.25).unwrap()
+                    );
+                }
+            }
+        }
+        let refused = (0..10).any(|seed| {
+            let mut s = parse(&formation_file("line", 8, seed, 0.25).unwrap(), "line");
+            s.controller.d_min = 0.35;
+            s.check("line").is_err()
+        });
+        assert!(refused, "the unspread lines should not all suit d_min 0.35");
     }
 
     #[test]

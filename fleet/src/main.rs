@@ -207,10 +207,10 @@ fn load(args: &ScenarioArgs) -> anyhow::Result<Scenario> {
         .with_overrides(&args.set)
         .map_err(|e| BadInput(format!("--set: {e}")))?;
     // The overrides can make settings that the file's validation never saw (a proximity
-    // neighbourhood with a ring's small radius, say).
-    s.controller
-        .validate_with_dt(s.dt)
-        .map_err(|e| BadInput(format!("{}: {e}", args.scenario.display())))?;
+    // neighbourhood with a ring's small radius, say, or a `d_min` larger than the gap between
+    // two goals): the whole scenario is checked again with them.
+    s.check(&args.scenario.display().to_string())
+        .map_err(|e| BadInput(format!("with the overrides: {e}")))?;
     Ok(s)
 }
 

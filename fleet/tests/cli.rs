@@ -389,6 +389,27 @@ fn bad_scenarios_exit_two_naming_file_and_field() {
             "{name}: message {err:?} should name the file and {expect:?}"
         );
     }
+    // Overrides that make a good file one no controller may run are refused like a bad file:
+    // goals 0.3 m apart under `d_min` 0.35, a speed whose one-tick surprise exceeds the margin.
+    let p = tmp("close_goals.toml");
+    std::fs::write(&p, "arena = { min = [-2, -2], max = [2, 2] }\n[[agents]]\nstart = [-1, 0, 0]\ngoal = [1, 0]\n[[agents]]\nstart = [-1, 1, 0]\ngoal = [1, 0.3]\n").unwrap();
+    for (set, expect) in [
+        (vec!["--set", "d_min=0.35"], "closer than d_min (0.35)"),
+        (vec!["--set", "v_max=0.3"], "2 v dt = 0.060 m"),
+    ] {
+        let r = fleet()
+            .arg("reference")
+            .arg(&p)
+            .args(&set)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(2), "{set:?}: {err}");
+        assert!(
+            err.contains("close_goals.toml") && err.contains(expect),
+            "{set:?}: {err}"
+        );
+    }
     let r = fleet()
         .arg("reference")
         .arg("/nonexistent/x.toml")

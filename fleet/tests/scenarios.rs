@@ -99,7 +99,7 @@ fn every_invented_scene_arrives_without_contact() {
 fn a_drawn_formation_change_of_each_kind_arrives_without_contact() {
     for (kind, sizes) in fleet::bench::FORMATIONS {
         for n in [sizes[0], sizes[sizes.len() - 1]] {
-            let text = fleet::bench::formation_file(kind, n, 1000).unwrap();
+            let text = fleet::bench::formation_file(kind, n, 1000, 0.25).unwrap();
             let s = Scenario::parse(&text, kind, kind).unwrap();
             check(s, CollisionMode::Hyperplane);
         }
