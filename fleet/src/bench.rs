@@ -312,8 +312,8 @@ pub fn scenes(spec: &BenchSpec) -> anyhow::Result<Vec<Scene>> {
         // Under the overrides a scene can be one that no controller may run (goals closer than a
         // larger `d_min`): said before anything runs, with the scene's name.
         scenario
-            .check(&scenario.name)
-            .map_err(|e| anyhow::anyhow!("scene {}: {e}", scenario.name))?;
+            .check(&format!("scene {}", scenario.name))
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         out.push(Scene {
             suite: suite.to_string(),
             scenario,

@@ -429,7 +429,7 @@ fn bad_scenarios_exit_two_naming_file_and_field() {
 fn bad_bench_arguments_exit_two_naming_the_flag() {
     let empty = tmp("empty-dir");
     std::fs::create_dir_all(&empty).unwrap();
-    let cases: [(Vec<&str>, &str); 8] = [
+    let cases: [(Vec<&str>, &str); 9] = [
         (
             vec!["--suite", "random", "--dir", empty.to_str().unwrap()],
             "leaves out",
@@ -452,6 +452,22 @@ fn bad_bench_arguments_exit_two_naming_the_flag() {
         (
             vec!["--suite", "random", "--seed-base", "18446744073709551615"],
             "--seed-base",
+        ),
+        // Scenes drawn 0.5 m apart, run with a d_min of 0.6 m: refused before anything runs.
+        (
+            vec![
+                "--suite",
+                "random",
+                "--sizes",
+                "8",
+                "--seeds",
+                "1",
+                "--set",
+                "d_min=0.6",
+                "--set",
+                "neighbour_radius=3",
+            ],
+            "closer than d_min (0.6)",
         ),
     ];
     for (args, expect) in cases {
