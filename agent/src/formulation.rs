@@ -154,6 +154,74 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     b.linear(l.s_terminal, s.lambda_terminal);
 }
 
+/// The curvature that linearising the model in the heading leaves out, put back as cost (the
+/// second-order term of sequential quadratic programming, with the costate read off the
+/// trajectory the model is linearised about).
+///
+/// Linearised, a turn by `δφ` moves the robot sideways by `v dt δφ` per step and costs it no
+/// progress along its way, where the unicycle moves on a circle: `v dt (cos δφ − 1)` of progress
+/// is lost, second order in `δφ`. A target beyond the horizon's reach (`R` metres away, `D =
+/// v T dt` of reach) is then a lateral error of `R sin(bearing − θ)` that the linearised QP
+/// turns to correct `R / D` times too far, up to the heading trust region; the next cycle,
+/// linearised about that overshoot, turns back as far. Measured: one robot alone, driving 3 m
+/// to a goal, alternated `ω = ±0.5 rad/s` every tick for 7 s (a heading limit cycle of ±0.1
+/// rad); in the 8-robot circle 2.5 sign changes of `ω` per robot-second while driving.
+///
+/// The term: step `s`'s midpoint heading `φ_s = θ_s + ½ ω_s dt` moves the position by
+/// `v_s dt (cos φ_s, sin φ_s)`, whose second derivative in `φ_s` is `−v_s dt e(φ_s)`. Weighted by
+/// the position costate after step `s`, `λ = Σ_{t>s} 2 w_t Q (h_t − g)` (the cost's gradient
+/// carried back; `h_t` the look-ahead point, `g` the target, `w_t` the terminal weight), the
+/// Lagrangian's curvature in `φ_s` is `2 v_s dt Σ_{t>s} w_t Q (g − h_t)·e(φ_s)`: positive while
+/// the target lies ahead. The look-ahead point's own rotation adds `2 w_t ℓ Q (g − h_t)·e(θ_t)`
+/// at each step. Each is added as `½ curvature · (φ − φ̄)²` about the linearisation trajectory,
+/// only where positive, so the QP stays convex and its minimiser matches the unicycle's to second
+/// order. It is cost only: the rows, and so the safety argument, are unchanged.
+pub fn add_turning_curvature(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
+    let s = p.settings;
+    let t_len = s.horizon;
+    let (inputs, poses) = p.about();
+    let q = [s.q[0], s.q[1]];
+    // `pull[t] = w_t Q (g − h_t)`, per coordinate.
+    let pull: Vec<[f64; 2]> = (0..=t_len)
+        .map(|t| {
+            if t == 0 {
+                return [0.0, 0.0];
+            }
+            let w = if t == t_len { s.terminal_weight } else { 1.0 };
+            let (sn, cs) = poses[t][2].sin_cos();
+            let h = [
+                poses[t][0] + s.lookahead * cs,
+                poses[t][1] + s.lookahead * sn,
+            ];
+            [
+                w * q[0] * (p.target[0] - h[0]),
+                w * q[1] * (p.target[1] - h[1]),
+            ]
+        })
+        .collect();
+    let mut carried = [0.0, 0.0];
+    for st in (0..t_len).rev() {
+        carried = [carried[0] + pull[st + 1][0], carried[1] + pull[st + 1][1]];
+        let phi = poses[st][2] + 0.5 * p.dt * inputs[st][1];
+        let (sn, cs) = phi.sin_cos();
+        let half_curvature = inputs[st][0] * p.dt * (carried[0] * cs + carried[1] * sn);
+        if half_curvature > 0.0 {
+            b.square(
+                &[(xi(l, st, 2), 1.0), (ui(l, st, 1), 0.5 * p.dt)],
+                phi,
+                half_curvature,
+            );
+        }
+    }
+    for (t, pt) in pull.iter().enumerate().skip(1) {
+        let (sn, cs) = poses[t][2].sin_cos();
+        let half_curvature = s.lookahead * (pt[0] * cs + pt[1] * sn);
+        if half_curvature > 0.0 {
+            b.square(&[(xi(l, t, 2), 1.0)], poses[t][2], half_curvature);
+        }
+    }
+}
+
 /// The heading the predicted state `nom` is pulled towards, and the weight of the pull, unwrapped
 /// next to `nom`'s heading.
 ///
@@ -375,6 +443,7 @@ pub fn build(p: &Problem) -> LocalQp {
     let l = layout(p.settings.horizon, pairs.len(), p.settings.collision);
     let mut b = QpBuilder::new(l.clone());
     add_cost(&mut b, &l, p);
+    add_turning_curvature(&mut b, &l, p);
     add_dynamics(&mut b, &l, p);
     add_input_bounds(&mut b, &l, p);
     add_arena_rows(&mut b, &l, p);

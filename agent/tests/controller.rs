@@ -378,6 +378,49 @@ fn a_goal_heading_is_faced_on_arrival() {
     assert!(free[2].abs() < 0.3, "turned without being asked: {free:?}");
 }
 
+/// Linearised in the heading, a turn moves the robot sideways at no loss of progress, so a
+/// target beyond the horizon's reach reads as a lateral error that the QP over-corrects up to
+/// the heading trust region, and the next cycle turns back as far: measured before the
+/// curvature term (`agent::formulation::add_turning_curvature`), one robot alone alternated
+/// `ω = ±0.5 rad/s` every tick for 7 s on its way to a goal 3 m off. Driving to far goals from
+/// several headings, the turn rate may change sign (above 0.3 rad/s both ways) at most twice, and
+/// the robot arrives.
+#[test]
+fn a_robot_driving_to_a_far_goal_turns_smoothly() {
+    for (start, goal) in [
+        ([0.0, 0.0, 1.5], [2.5, 1.0]),
+        ([-2.0, -2.0, 0.0], [2.0, 1.0]),
+        ([1.0, -2.0, 3.0], [-2.0, 2.5]),
+        ([2.0, 2.0, -2.0], [-2.5, -1.0]),
+    ] {
+        let mut c = controller(start, goal, MpcSettings::default());
+        let mut x = start;
+        let mut omegas = Vec::new();
+        for tick in 0..400 {
+            let out = c.step(&Observation {
+                tick,
+                pose: x,
+                neighbours: &[],
+            });
+            if out.cmd.v.abs() > 0.1 {
+                omegas.push(out.cmd.omega);
+            }
+            x = common::model::step_exact(&x, &[out.cmd.v, out.cmd.omega], 0.1);
+        }
+        let turning: Vec<f64> = omegas.into_iter().filter(|w| w.abs() > 0.3).collect();
+        let sign_changes = turning.windows(2).filter(|w| w[0] * w[1] < 0.0).count();
+        let off = (x[0] - goal[0]).hypot(x[1] - goal[1]);
+        assert!(
+            off <= 0.05,
+            "from {start:?} to {goal:?}: ended {off:.3} m off"
+        );
+        assert!(
+            sign_changes <= 2,
+            "from {start:?} to {goal:?}: the turn rate changed sign {sign_changes} times"
+        );
+    }
+}
+
 /// A robot standing still a few centimetres beside its goal, facing across it, cannot reach it
 /// through an LTV model of its axle (at v = 0 a heading change moves nothing in the
 /// linearisation): seen in the dispatcher runs, robots parked 5-7 cm off their goals for minutes.

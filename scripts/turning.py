@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""How smoothly the robots of a scene turn: the turn rate read back from the trace.
+
+Runs `fleet reference SCENE --trace T` for every scenario file given and, over every tick on
+which a robot drives (|v| > 0.1 m/s), reports
+
+  mean |omega|         rad/s
+  mean |d omega / dt|  rad/s^2, tick to tick
+  reversals / s        how often the turn rate changes sign between two ticks that both turn
+                       faster than 0.3 rad/s, per robot-second of driving: a heading that
+                       wobbles tick by tick (a limit cycle of the controller) shows here; a
+                       robot that turns one way and then back once does not
+
+per scene and over all of them. Usage:
+
+  scripts/turning.py scenarios/circle8.toml
+  fleet bench --suite random --sizes 32 --seeds 2 --no-orca --write-scenes /tmp/s
+  scripts/turning.py /tmp/s/*.toml
+  scripts/turning.py --set r=[1,0.5] /tmp/s/*.toml   (controller settings, as for
+                                                     `fleet reference --set`)
+
+The fleet binary is $FLEET, else the one `cargo build` puts in $CARGO_TARGET_DIR (scripts/env.sh).
+"""
+import collections
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+
+DRIVING = 0.1  # m/s
+TURNING = 0.3  # rad/s
+
+
+def fleet_binary():
+    if os.environ.get("FLEET"):
+        return os.environ["FLEET"]
+    target = os.environ.get(
+        "CARGO_TARGET_DIR", os.path.expanduser("~/.cache/dmpc-fleet/target")
+    )
+    return os.path.join(target, "debug", "fleet")
+
+
+def turning(fleet, scene, settings, tmp):
+    """(driving ticks, sum |omega|, sum |d omega/dt|, reversals, dt) of one scene."""
+    dt = json.loads(subprocess.check_output([fleet, "show", scene] + settings))["dt"]
+    trace = os.path.join(tmp, "trace.csv")
+    run = subprocess.run(
+        [fleet, "reference", scene, "--trace", trace] + settings,
+        capture_output=True,
+        text=True,
+    )
+    if run.returncode not in (0, 3):
+        sys.exit(f"{scene}: fleet reference failed:\n{run.stderr}")
+    poses = collections.defaultdict(dict)
+    for row in csv.DictReader(open(trace)):
+        poses[int(row["id"])][int(row["tick"])] = (
+            float(row["x"]),
+            float(row["y"]),
+            float(row["theta"]),
+        )
+    n = 0
+    sum_w = sum_dw = 0.0
+    reversals = 0
+    for p in poses.values():
+        for t in sorted(p):
+            if t + 1 not in p or t + 2 not in p:
+                continue
+            a, b, c = p[t], p[t + 1], p[t + 2]
+            if math.dist(a[:2], b[:2]) / dt <= DRIVING:
+                continue
+            w1 = math.remainder(b[2] - a[2], 2 * math.pi) / dt
+            w2 = math.remainder(c[2] - b[2], 2 * math.pi) / dt
+            n += 1
+            sum_w += abs(w1)
+            sum_dw += abs(w2 - w1) / dt
+            if abs(w1) > TURNING and abs(w2) > TURNING and w1 * w2 < 0:
+                reversals += 1
+    return n, sum_w, sum_dw, reversals, dt
+
+
+def line(name, n, sum_w, sum_dw, reversals, dt):
+    if n == 0:
+        return f"{name}: no robot drove"
+    return (
+        f"{name}: {n * dt:.1f} robot-s driving, mean |omega| {sum_w / n:.3f} rad/s, "
+        f"mean |d omega/dt| {sum_dw / n:.2f} rad/s^2, reversals {reversals / (n * dt):.3f} / s"
+    )
+
+
+def main():
+    args = sys.argv[1:]
+    settings, scenes = [], []
+    while args:
+        a = args.pop(0)
+        if a == "--set":
+            settings += ["--set", args.pop(0)]
+        elif a.startswith("--set="):
+            settings += ["--set", a[len("--set=") :]]
+        else:
+            scenes.append(a)
+    if not scenes:
+        sys.exit(__doc__)
+    fleet = fleet_binary()
+    total = [0, 0.0, 0.0, 0]
+    dt = 0.1
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in scenes:
+            n, w, dw, rev, dt = turning(fleet, scene, settings, tmp)
+            print(line(os.path.basename(scene), n, w, dw, rev, dt))
+            for i, v in enumerate((n, w, dw, rev)):
+                total[i] += v
+    if len(scenes) > 1:
+        print(line("all", *total, dt))
+
+
+if __name__ == "__main__":
+    main()
