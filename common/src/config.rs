@@ -272,7 +272,13 @@ pub struct MpcSettings {
     pub q: [f64; 3],
     /// Multiplier of `q` on the last predicted state.
     pub terminal_weight: f64,
-    /// Input weights `[rv, romega]`.
+    /// Input weights `[rv, romega]`. The turn rate is bounded by `omega_max` already; its weight
+    /// decides how readily a robot turns, which matters only among others: alone, a robot is at
+    /// its straight-line bound either way. 0.2, not 0.5 (until 2026-12-25, never tuned): with the
+    /// curvature term (`agent::formulation::add_turning_curvature`) the robots turn without
+    /// wobbling at either, and 0.2 was 1.7 % faster over the 575 scenes of the tuning sets, every
+    /// one finished (0.05: 1.4 % faster, one packed grid unfinished); docs/benchmarks.md, "The
+    /// curvature of turning".
     pub r: [f64; 2],
     /// Within this distance of the target the heading reference is the axis through it (the
     /// bearing or its opposite, the nearer), fading out between the goal tolerance and half of
@@ -408,7 +414,7 @@ impl Default for MpcSettings {
             omega_max: 2.84,
             q: [10.0, 10.0, 0.5],
             terminal_weight: 5.0,
-            r: [1.0, 0.5],
+            r: [1.0, 0.2],
             heading_deweight_radius: 0.5,
             lookahead: 0.03,
             alpha: 0.5,
