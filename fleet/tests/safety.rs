@@ -91,11 +91,15 @@ proptest! {
 }
 
 /// Without the filter the same check must fail somewhere: the paper's own constraint mode, on a
-/// head-on swap, drives the robots through each other (so the check above can fail).
+/// head-on swap, drives the robots through each other (so the check above can fail). Keeping
+/// right is off: it steers the two round each other whatever the rows do (since the turning
+/// curvature, 2026-12-25, far enough to pass this check in paper mode), which would hide what the
+/// constraint does not do.
 #[test]
 fn the_check_catches_the_papers_constraint() {
     let mut s = Scenario::parse("name='head_on'\nmax_time=20\narena={min=[-2,-2],max=[2,2]}\n[[agents]]\nstart=[-1.2,0,0]\ngoal=[1.2,0]\n[[agents]]\nstart=[1.2,0,3.141592653589793]\ngoal=[-1.2,0]\n", "x", "x").unwrap();
     s.controller.collision = common::CollisionMode::Paper;
+    s.controller.pass_range = 0.0;
     assert!(check_plans_keep_clear(&s).is_err());
 }
 

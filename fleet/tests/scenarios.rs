@@ -505,14 +505,17 @@ fn reference_loop_is_deterministic() {
 /// Mode `paper` runs to the end, and does what docs/design.md's argument predicts: its constraint
 /// restricts nothing, so robots that cross drive (almost) through each other — closer than d_safe.
 /// (Checked here so that a change that silently made `paper` separate would be noticed.) The
-/// roundabout is off: it steers the four robots of intersection4 round each other, which keeps
-/// them apart in any mode (0.227 m in paper mode), and would hide what the constraint does not do.
+/// roundabout and keeping right are off: they steer the robots round each other, which keeps
+/// them apart in any mode (intersection4 in paper mode: 0.227 m with both; 0.210 m with keeping
+/// right alone since the turning curvature, 2026-12-25), and would hide what the constraint does
+/// not do.
 #[test]
 fn paper_mode_runs_and_fails_to_separate() {
     for name in ["crossing2.toml", "intersection4.toml"] {
         let mut s = shipped(name);
         s.controller.collision = CollisionMode::Paper;
         s.controller.roundabout = false;
+        s.controller.pass_range = 0.0;
         let sum = ReferenceLoop::new(&s).run();
         println!("{}", sum.table());
         assert_eq!(
