@@ -30,30 +30,17 @@ import subprocess
 import sys
 import tempfile
 
+from where_time_goes import fleet_binary, reference  # one rule for the binary and its exit codes
+
 DRIVING = 0.1  # m/s
 TURNING = 0.3  # rad/s
-
-
-def fleet_binary():
-    if os.environ.get("FLEET"):
-        return os.environ["FLEET"]
-    target = os.environ.get(
-        "CARGO_TARGET_DIR", os.path.expanduser("~/.cache/dmpc-fleet/target")
-    )
-    return os.path.join(target, "debug", "fleet")
 
 
 def turning(fleet, scene, settings, tmp):
     """(driving ticks, sum |omega|, sum |d omega/dt|, reversals, dt) of one scene."""
     dt = json.loads(subprocess.check_output([fleet, "show", scene] + settings))["dt"]
     trace = os.path.join(tmp, "trace.csv")
-    run = subprocess.run(
-        [fleet, "reference", scene, "--trace", trace] + settings,
-        capture_output=True,
-        text=True,
-    )
-    if run.returncode not in (0, 3):
-        sys.exit(f"{scene}: fleet reference failed:\n{run.stderr}")
+    reference(fleet, scene, ["--trace", trace] + settings)
     poses = collections.defaultdict(dict)
     for row in csv.DictReader(open(trace)):
         poses[int(row["id"])][int(row["tick"])] = (

@@ -52,6 +52,16 @@ def fleet_binary():
     return os.path.join(target, "debug", "fleet")
 
 
+def reference(fleet, scene, args):
+    """Runs `fleet reference SCENE ARGS`; exits naming the scene if it fails (exit 3, a scene
+    that did not succeed, is an answer, not a failure)."""
+    run = subprocess.run(
+        [fleet, "reference", scene] + args, capture_output=True, text=True
+    )
+    if run.returncode not in (0, 3):
+        sys.exit(f"{scene}: fleet reference failed:\n{run.stderr}")
+
+
 def last_robot_time(fleet, scene, settings, tmp):
     """(seconds by kind, seconds over the straight line) of the robot that arrives last, and
     every robot's give-way trips."""
@@ -62,13 +72,7 @@ def last_robot_time(fleet, scene, settings, tmp):
     goal = {a["id"]: a["route"][-1] for a in spec["agents"] if a["route"]}
     start = {a["id"]: a["start"] for a in spec["agents"]}
     trace, steering = os.path.join(tmp, "trace.csv"), os.path.join(tmp, "steering.csv")
-    run = subprocess.run(
-        [fleet, "reference", scene, "--trace", trace, "--steering", steering] + settings,
-        capture_output=True,
-        text=True,
-    )
-    if run.returncode not in (0, 3):
-        sys.exit(f"{scene}: fleet reference failed:\n{run.stderr}")
+    reference(fleet, scene, ["--trace", trace, "--steering", steering] + settings)
     pos = collections.defaultdict(dict)
     for row in csv.DictReader(open(trace)):
         pos[int(row["id"])][int(row["tick"])] = (float(row["x"]), float(row["y"]))

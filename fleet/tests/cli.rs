@@ -283,6 +283,64 @@ fn reference_writes_what_every_robot_steered_for() {
     }
 }
 
+/// `scripts/turning.py` reads the turn rate back from `--trace`: its driving time and its count
+/// of turn-rate reversals are the ones computed here from the same trace (|v| > 0.1 m/s; both
+/// turn rates above 0.3 rad/s, of opposite signs).
+#[test]
+fn turning_counts_the_reversals_of_the_turn_rate_in_the_trace() {
+    let scene = crowded_scene("turning8");
+    let trace = tmp("turning8-trace.csv");
+    let r = fleet()
+        .arg("reference")
+        .arg(&scene)
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let mut poses: std::collections::BTreeMap<(u32, u64), [f64; 3]> = Default::default();
+    for line in std::fs::read_to_string(&trace).unwrap().lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let v = |i: usize| f[i].parse::<f64>().unwrap();
+        poses.insert(
+            (f[1].parse().unwrap(), f[0].parse().unwrap()),
+            [v(2), v(3), v(4)],
+        );
+    }
+    let dt = 0.1;
+    let (mut driving, mut reversals) = (0usize, 0usize);
+    for (&(id, t), a) in &poses {
+        let (Some(b), Some(c)) = (poses.get(&(id, t + 1)), poses.get(&(id, t + 2))) else {
+            continue;
+        };
+        if (b[0] - a[0]).hypot(b[1] - a[1]) / dt <= 0.1 {
+            continue;
+        }
+        let turn = |p: &[f64; 3], q: &[f64; 3]| (q[2] - p[2]).sin().atan2((q[2] - p[2]).cos()) / dt;
+        let (w1, w2) = (turn(a, b), turn(b, c));
+        driving += 1;
+        if w1.abs() > 0.3 && w2.abs() > 0.3 && w1 * w2 < 0.0 {
+            reversals += 1;
+        }
+    }
+    assert!(driving > 100, "the robots hardly drove: {driving} ticks");
+    let r = Command::new("python3")
+        .arg(manifest_dir().join("../scripts/turning.py"))
+        .arg(&scene)
+        .env("FLEET", env!("CARGO_BIN_EXE_fleet"))
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let out = String::from_utf8_lossy(&r.stdout);
+    let want = format!("{:.1} robot-s driving", driving as f64 * dt);
+    assert!(out.contains(&want), "wanted {want:?} in {out}");
+    let want = format!(
+        "reversals {:.3} / s",
+        reversals as f64 / (driving as f64 * dt)
+    );
+    assert!(out.contains(&want), "wanted {want:?} in {out}");
+}
+
 /// `scripts/where_time_goes.py` reads `--trace` and `--steering` of the scenes it is given and
 /// accounts for the last robot's time: the parts add up to its arrival; and counts every robot's
 /// give-way trips, as many as the steering file shows robots setting off to give way.
