@@ -174,8 +174,9 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
 /// Lagrangian's curvature in `φ_s` is `2 v_s dt Σ_{t>s} w_t Q (g − h_t)·e(φ_s)`: positive while
 /// the target lies ahead. The look-ahead point's own rotation adds `2 w_t ℓ Q (g − h_t)·e(θ_t)`
 /// at each step. Each is added as `½ curvature · (φ − φ̄)²` about the linearisation trajectory,
-/// only where positive, so the QP stays convex and its minimiser matches the unicycle's to second
-/// order. It is cost only: the rows, and so the safety argument, are unchanged.
+/// only where positive, so the QP stays convex; where it is added, the QP's curvature in the
+/// heading is the unicycle's, as far as the costate carried back (which leaves out the heading
+/// terms) is the true one. It is cost only: the rows, and so the safety argument, are unchanged.
 pub fn add_turning_curvature(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
     let s = p.settings;
     let t_len = s.horizon;

@@ -273,10 +273,11 @@ pub struct MpcSettings {
     /// Multiplier of `q` on the last predicted state.
     pub terminal_weight: f64,
     /// Input weights `[rv, romega]`. The turn rate is bounded by `omega_max` already; its weight
-    /// decides how readily a robot turns, which matters only among others: alone, a robot is at
-    /// its straight-line bound either way. 0.2, not 0.5 (until 2026-12-25, never tuned): with the
-    /// curvature term (`agent::formulation::add_turning_curvature`) the robots turn without
-    /// wobbling at either, and 0.2 was 1.7 % faster over the 575 scenes of the tuning sets, every
+    /// decides how readily a robot turns, which matters only among others: alone, a robot was at
+    /// its straight-line bound with 0.5 and with 0.05 (median 0.999× over 40 random scenes). 0.2,
+    /// not 0.5 (until 2026-12-25, never tuned): with the curvature term
+    /// (`agent::formulation::add_turning_curvature`) the turn rate reverses 0.12 times per
+    /// robot-second of driving at 0.2 (0.08 at 0.5, 1.85 at 0.5 without it), and 0.2 was 1.7 % faster over the 575 scenes of the tuning sets, every
     /// one finished (0.05: 1.4 % faster, one packed grid unfinished); docs/benchmarks.md, "The
     /// curvature of turning".
     pub r: [f64; 2],
