@@ -283,6 +283,18 @@ fn reference_writes_what_every_robot_steered_for() {
     }
 }
 
+/// Runs `scripts/NAME SCENE` with this build's `fleet`; its stdout, once it has exited 0.
+fn run_script(name: &str, scene: &std::path::Path) -> String {
+    let r = Command::new("python3")
+        .arg(manifest_dir().join("../scripts").join(name))
+        .arg(scene)
+        .env("FLEET", env!("CARGO_BIN_EXE_fleet"))
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    String::from_utf8_lossy(&r.stdout).into_owned()
+}
+
 /// `scripts/turning.py` reads the turn rate back from `--trace`: its driving time and its count
 /// of turn-rate reversals are the ones computed here from the same trace (|v| > 0.1 m/s; both
 /// turn rates above 0.3 rad/s, of opposite signs).
@@ -324,14 +336,7 @@ fn turning_counts_the_reversals_of_the_turn_rate_in_the_trace() {
         }
     }
     assert!(driving > 100, "the robots hardly drove: {driving} ticks");
-    let r = Command::new("python3")
-        .arg(manifest_dir().join("../scripts/turning.py"))
-        .arg(&scene)
-        .env("FLEET", env!("CARGO_BIN_EXE_fleet"))
-        .output()
-        .unwrap();
-    exits_with(&r, 0);
-    let out = String::from_utf8_lossy(&r.stdout);
+    let out = run_script("turning.py", &scene);
     let want = format!("{:.1} robot-s driving", driving as f64 * dt);
     assert!(out.contains(&want), "wanted {want:?} in {out}");
     let want = format!(
@@ -360,14 +365,7 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
     exits_with(&r, 0);
     let s: common::messages::Summary =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    let r = Command::new("python3")
-        .arg(manifest_dir().join("../scripts/where_time_goes.py"))
-        .arg(&scene)
-        .env("FLEET", env!("CARGO_BIN_EXE_fleet"))
-        .output()
-        .unwrap();
-    exits_with(&r, 0);
-    let out = String::from_utf8_lossy(&r.stdout);
+    let out = run_script("where_time_goes.py", &scene);
     let seconds = |name: &str| -> f64 {
         out.lines()
             .find(|l| l.split_whitespace().next() == Some(name))
