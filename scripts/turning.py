@@ -30,14 +30,15 @@ import subprocess
 import sys
 import tempfile
 
-from where_time_goes import fleet_binary, reference  # one rule for the binary and its exit codes
+# One rule for the binary, its exit codes and the command line, shared with where_time_goes.py.
+from where_time_goes import fleet_binary, reference, settings_and_scenes
 
 DRIVING = 0.1  # m/s
 TURNING = 0.3  # rad/s
 
 
 def turning(fleet, scene, settings, tmp):
-    """(driving ticks, sum |omega|, sum |d omega/dt|, reversals, dt) of one scene."""
+    """(driving ticks, driving seconds, sum |omega|, sum |d omega/dt|, reversals) of one scene."""
     dt = json.loads(subprocess.check_output([fleet, "show", scene] + settings))["dt"]
     trace = os.path.join(tmp, "trace.csv")
     reference(fleet, scene, ["--trace", trace] + settings)
@@ -65,42 +66,29 @@ def turning(fleet, scene, settings, tmp):
             sum_dw += abs(w2 - w1) / dt
             if abs(w1) > TURNING and abs(w2) > TURNING and w1 * w2 < 0:
                 reversals += 1
-    return n, sum_w, sum_dw, reversals, dt
+    return n, n * dt, sum_w, sum_dw, reversals
 
 
-def line(name, n, sum_w, sum_dw, reversals, dt):
+def line(name, n, seconds, sum_w, sum_dw, reversals):
     if n == 0:
         return f"{name}: no robot drove"
     return (
-        f"{name}: {n * dt:.1f} robot-s driving, mean |omega| {sum_w / n:.3f} rad/s, "
-        f"mean |d omega/dt| {sum_dw / n:.2f} rad/s^2, reversals {reversals / (n * dt):.3f} / s"
+        f"{name}: {seconds:.1f} robot-s driving, mean |omega| {sum_w / n:.3f} rad/s, "
+        f"mean |d omega/dt| {sum_dw / n:.2f} rad/s^2, reversals {reversals / seconds:.3f} / s"
     )
 
 
 def main():
-    args = sys.argv[1:]
-    settings, scenes = [], []
-    while args:
-        a = args.pop(0)
-        if a == "--set":
-            settings += ["--set", args.pop(0)]
-        elif a.startswith("--set="):
-            settings += ["--set", a[len("--set=") :]]
-        else:
-            scenes.append(a)
-    if not scenes:
-        sys.exit(__doc__)
+    settings, scenes = settings_and_scenes(sys.argv[1:], __doc__)
     fleet = fleet_binary()
-    total = [0, 0.0, 0.0, 0]
-    dt = 0.1
+    total = [0, 0.0, 0.0, 0.0, 0]
     with tempfile.TemporaryDirectory() as tmp:
         for scene in scenes:
-            n, w, dw, rev, dt = turning(fleet, scene, settings, tmp)
-            print(line(os.path.basename(scene), n, w, dw, rev, dt))
-            for i, v in enumerate((n, w, dw, rev)):
-                total[i] += v
+            counts = turning(fleet, scene, settings, tmp)
+            print(line(os.path.basename(scene), *counts))
+            total = [a + b for a, b in zip(total, counts)]
     if len(scenes) > 1:
-        print(line("all", *total, dt))
+        print(line("all", *total))
 
 
 if __name__ == "__main__":

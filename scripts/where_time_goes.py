@@ -140,10 +140,11 @@ def give_way_trips(pos, kind, goal, tolerance, dt):
     return count, out, back
 
 
-def main():
-    args = sys.argv[1:]
+def settings_and_scenes(args, doc):
+    """`[--set KEY=VALUE]... SCENE...` from the command line; the usage (`doc`) on `-h`, or
+    without arguments (exit 2)."""
     if not args or args[0] in ("-h", "--help"):
-        print(__doc__)
+        print(doc)
         sys.exit(0 if args else 2)
     settings, scenes = [], []
     while args:
@@ -152,6 +153,11 @@ def main():
             settings += ["--set", args.pop(0)]
         else:
             scenes.append(arg)
+    return settings, scenes
+
+
+def main():
+    settings, scenes = settings_and_scenes(sys.argv[1:], __doc__)
     fleet = fleet_binary()
     total = collections.Counter()
     over_line = 0.0
