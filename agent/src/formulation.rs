@@ -164,8 +164,9 @@ pub fn add_cost(b: &mut QpBuilder, l: &VarLayout, p: &Problem) {
 /// v T dt` of reach) is then a lateral error of `R sin(bearing − θ)` that the linearised QP
 /// turns to correct `R / D` times too far, up to the heading trust region; the next cycle,
 /// linearised about that overshoot, turns back as far. Measured: one robot alone, driving 3 m
-/// to a goal, alternated `ω = ±0.5 rad/s` every tick for 7 s (a heading limit cycle of ±0.1
-/// rad); in the 8-robot circle 2.5 sign changes of `ω` per robot-second while driving.
+/// to a goal, alternated `ω = ±0.5 rad/s` every tick for 7 s (its plans ending 0.1 rad either
+/// side of the bearing in turn); in the 8-robot circle 2.5 sign changes of `ω` per robot-second
+/// while driving.
 ///
 /// The term: step `s`'s midpoint heading `φ_s = θ_s + ½ ω_s dt` moves the position by
 /// `v_s dt (cos φ_s, sin φ_s)`, whose second derivative in `φ_s` is `−v_s dt e(φ_s)`. Weighted by
