@@ -22,9 +22,7 @@ fn exits_with(r: &std::process::Output, code: i32) {
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("fleet-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    fleet_tests::scratch_dir("fleet-cli").join(name)
 }
 
 #[test]

@@ -28,9 +28,49 @@ pub fn binary(name: &str) -> PathBuf {
 
 /// A scratch path, unique to this test process.
 pub fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fleet-it-{}", std::process::id()));
+    scratch_dir("fleet-it").join(name)
+}
+
+/// This test process's scratch directory, `$TMPDIR/PREFIX-PID`, made on first use. The first use
+/// in a process also removes the `PREFIX-*` directories of test processes that have exited: the
+/// files of the last run stay to be looked at after a failure, and repeated runs do not pile up
+/// in the temporary directory (they did: 196 directories, 600 MB, after a day of test runs).
+/// Where a process is alive is read from `/proc`; without it (not Linux) nothing is removed.
+pub fn scratch_dir(prefix: &str) -> PathBuf {
+    static SWEPT: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    let tmp = std::env::temp_dir();
+    let mut swept = SWEPT.lock().unwrap();
+    if !swept.iter().any(|p| p == prefix) {
+        swept.push(prefix.to_string());
+        remove_scratch_of_exited_processes(&tmp, prefix);
+    }
+    let d = tmp.join(format!("{prefix}-{}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+    d
+}
+
+fn remove_scratch_of_exited_processes(tmp: &Path, prefix: &str) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(tmp) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix(prefix))
+            .and_then(|n| n.strip_prefix('-'))
+            .and_then(|n| n.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            // Another user's or a concurrent run's directory that we may not remove is left.
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
 }
 
 /// Writes a 32-robot antipodal circle (0.55 m between neighbours) as `name` in [`tmp`]: the
@@ -319,4 +359,31 @@ pub fn start_zenohd(args: &[&std::ffi::OsStr], port: u16) -> ChildGuard {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     guard
+}
+
+#[cfg(test)]
+mod scratch_tests {
+    use super::*;
+
+    /// The sweep removes a directory of a process that cannot exist (beyond any `pid_max`) and
+    /// keeps this process's own and names that only look alike.
+    #[test]
+    fn scratch_of_exited_processes_is_removed_and_the_rest_kept() {
+        let tmp = std::env::temp_dir().join(format!("fleet-sweep-{}", std::process::id()));
+        let prefix = "probe";
+        let dead = tmp.join(format!("{prefix}-4000000000"));
+        let own = tmp.join(format!("{prefix}-{}", std::process::id()));
+        let alike = tmp.join(format!("{prefix}-4000000000.keep"));
+        let other = tmp.join("probes-4000000000");
+        for d in [&dead, &own, &alike, &other] {
+            std::fs::create_dir_all(d.join("inner")).unwrap();
+        }
+        remove_scratch_of_exited_processes(&tmp, prefix);
+        let kept = |d: &PathBuf| d.exists();
+        if Path::new("/proc/self").exists() {
+            assert!(!kept(&dead), "{} not removed", dead.display());
+        }
+        assert!(kept(&own) && kept(&alike) && kept(&other));
+        std::fs::remove_dir_all(&tmp).unwrap();
+    }
 }
