@@ -514,6 +514,15 @@ pub fn run_alone(scenario: &Scenario) -> AloneRun {
     run
 }
 
+/// How the ORCA baseline runs: its discs' radius, and whether the arena's walls keep them in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OrcaOptions {
+    pub radius: OrcaRadius,
+    /// The arena's boundary as an obstacle (`--orca-walls`); without it ORCA's discs may leave
+    /// the arena, which our robots may not (the CSV's `orca_outside_m` says how far they did).
+    pub walls: bool,
+}
+
 /// The disc radius of the ORCA baseline.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum OrcaRadius {
@@ -536,7 +545,7 @@ pub fn threads_for(jobs: usize, scenes: usize) -> usize {
 pub fn run_all(
     scenes: &[Scene],
     jobs: usize,
-    orca: Option<OrcaRadius>,
+    orca: Option<OrcaOptions>,
     alone: bool,
 ) -> Vec<SceneResult> {
     let mut order: Vec<usize> = (0..scenes.len()).collect();
@@ -552,12 +561,12 @@ pub fn run_all(
                 let Some(&i) = order.get(k) else { break };
                 let scene = &scenes[i];
                 let mpc = run_mpc(&scene.scenario);
-                let orca = orca.map(|r| {
-                    let radius = match r {
+                let orca = orca.map(|o| {
+                    let radius = match o.radius {
                         OrcaRadius::Footprint => scene.scenario.robot_radius,
                         OrcaRadius::Metres(m) => m,
                     };
-                    orca::run(&scene.scenario, radius)
+                    orca::run(&scene.scenario, radius, o.walls)
                 });
                 let alone = alone.then(|| run_alone(&scene.scenario));
                 let result = SceneResult {
@@ -775,7 +784,7 @@ pub fn table(rows: &[SuiteRow]) -> String {
 /// One CSV line per scene: our controller, then ORCA's and the alone run's columns (empty where
 /// not run).
 pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
-    let mut out = String::from("suite,scene,agents,bound_s,success,arrived,collisions,contacts,min_distance,makespan_s,makespan_ratio,path_ratio,solve_p50_us,solve_p99_us,fallbacks,filtered,detours,wall_s,orca_arrived,orca_collisions,orca_contacts,orca_min_distance,orca_makespan_s,orca_makespan_ratio,orca_path_ratio,alone_arrived,alone_makespan_s,alone_makespan_ratio\n");
+    let mut out = String::from("suite,scene,agents,bound_s,success,arrived,collisions,contacts,min_distance,makespan_s,makespan_ratio,path_ratio,solve_p50_us,solve_p99_us,fallbacks,filtered,detours,wall_s,orca_arrived,orca_collisions,orca_contacts,orca_min_distance,orca_makespan_s,orca_makespan_ratio,orca_path_ratio,orca_outside_m,alone_arrived,alone_makespan_s,alone_makespan_ratio\n");
     for r in results {
         let m = &r.mpc;
         out += &format!(
@@ -802,17 +811,18 @@ pub fn write_csv(path: &Path, results: &[SceneResult]) -> std::io::Result<()> {
         match &r.orca {
             Some(o) => {
                 out += &format!(
-                    ",{},{},{},{:.4},{:.1},{:.3},{:.3}",
+                    ",{},{},{},{:.4},{:.1},{:.3},{:.3},{:.3}",
                     o.arrived,
                     o.collisions,
                     o.contacts,
                     o.min_distance,
                     o.makespan_s,
                     o.makespan_s / r.bound_s,
-                    o.path_ratio
+                    o.path_ratio,
+                    o.outside_m
                 )
             }
-            None => out += ",,,,,,,",
+            None => out += ",,,,,,,,",
         }
         match &r.alone {
             Some(a) => {
@@ -862,6 +872,7 @@ mod tests {
                 min_distance: 0.205,
                 makespan_s: 10.0,
                 path_ratio: 1.0,
+                outside_m: 0.0,
             }),
             alone: None,
         }
@@ -1016,7 +1027,7 @@ mod tests {
         let ours = run_mpc(&scene);
         assert!(ours.success, "{ours:?}");
         assert!(ours.makespan_s >= least, "{ours:?} against {least:.2} s");
-        let orca = orca::run(&scene, scene.robot_radius);
+        let orca = orca::run(&scene, scene.robot_radius, false);
         assert_eq!(orca.arrived, 2, "{orca:?}");
         assert!(orca.makespan_s >= least, "{orca:?} against {least:.2} s");
         assert!(

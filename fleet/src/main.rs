@@ -140,6 +140,10 @@ struct BenchArgs {
     /// of d_min) makes ORCA keep the spacing our controller keeps.
     #[arg(long, value_name = "M", value_parser = orca_radius)]
     orca_radius: Option<f64>,
+    /// Keep ORCA's discs inside the arena by its walls (an RVO2 obstacle round it), as our robots
+    /// are kept; without it they may pass outside (the CSV's `orca_outside_m` says how far).
+    #[arg(long)]
+    orca_walls: bool,
     /// Also run every robot of every scene alone (its start and route, nobody else): a row
     /// `alone` per suite, the makespan the robots would have without each other.
     #[arg(long)]
@@ -363,11 +367,12 @@ fn bench(args: BenchArgs) -> anyhow::Result<bool> {
         scenes.len(),
         fleet::bench::threads_for(jobs, scenes.len())
     );
-    let orca = (!args.no_orca).then(|| {
-        args.orca_radius.map_or(
+    let orca = (!args.no_orca).then(|| fleet::bench::OrcaOptions {
+        radius: args.orca_radius.map_or(
             fleet::bench::OrcaRadius::Footprint,
             fleet::bench::OrcaRadius::Metres,
-        )
+        ),
+        walls: args.orca_walls,
     });
     let results = fleet::bench::run_all(&scenes, jobs, orca, args.alone);
     let rows = fleet::bench::suite_rows(&results);

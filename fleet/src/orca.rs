@@ -1,8 +1,11 @@
 //! The ORCA baseline of `fleet bench`: the RVO2 algorithm (the `dodgy_2d` crate), on exactly the
 //! scenario's starts and goals. **Holonomic discs**, not unicycles: radius = the scenario's robot
 //! radius (or the bench's `--orca-radius`, e.g. `d_min / 2` to keep our spacing), speed ≤ `v_max`,
-//! no heading, no arena walls. Scored like our runs (d_safe pairs,
-//! contacts, arrival within the goal tolerance, makespan), so the two columns compare.
+//! no heading, and no arena walls unless asked for (`--orca-walls`: the arena's boundary as an
+//! RVO2 obstacle that keeps the discs in, as our robots are kept in). Without the walls a disc
+//! may pass outside the arena where our robots may not; [`OrcaRun::outside_m`] says how far.
+//! Scored like our runs (d_safe pairs, contacts, arrival within the goal tolerance, makespan), so
+//! the two columns compare.
 //!
 //! Each disc follows its route (waypoints passed within `MpcSettings::waypoint_pass_radius`, as
 //! our robots pass them). Each tick every disc computes its velocity from everyone's current position and velocity
@@ -11,8 +14,9 @@
 //! usual with RVO2: without it, symmetric swaps stall (velocity obstacles cancel exactly).
 
 use common::model::{dist, route_length};
+use common::scenario::Arena;
 use common::{MpcSettings, Scenario};
-use dodgy_2d::{Agent, AvoidanceOptions, Vec2};
+use dodgy_2d::{Agent, AvoidanceOptions, Obstacle, Vec2};
 use std::borrow::Cow;
 use std::collections::BTreeSet;
 
@@ -30,11 +34,15 @@ pub struct OrcaRun {
     pub makespan_s: f64,
     /// Driven path over the straight route (start through every waypoint), summed over robots.
     pub path_ratio: f64,
+    /// How far past the arena's walls a disc's edge went, at most (0: every disc stayed inside,
+    /// as our robots must).
+    pub outside_m: f64,
 }
 
 /// Runs ORCA on `scenario` until every disc is home or `max_time`, with discs of `radius` (the
-/// scoring — d_safe, contact at two footprint radii — is the scenario's whatever the radius).
-pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
+/// scoring — d_safe, contact at two footprint radii — is the scenario's whatever the radius),
+/// inside the arena's walls if `walls`.
+pub fn run(scenario: &Scenario, radius: f64, walls: bool) -> OrcaRun {
     let s = &scenario.controller;
     let dt = scenario.dt;
     let n = scenario.agents.len();
@@ -62,6 +70,8 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
     let straight: f64 = (0..n).map(|i| route_length(&pos[i], &routes[i])).sum();
     let mut arrived_at: Vec<Option<f64>> = vec![None; n];
     let mut closeness = Closeness::default();
+    let mut outside_m = 0.0f64;
+    let boundary = walls.then(|| arena_walls(&scenario.arena));
     let max_ticks = scenario.max_ticks();
     let mut tick = 0;
     while tick < max_ticks {
@@ -73,11 +83,19 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
             }
         }
         let targets: Vec<[f64; 2]> = (0..n).map(|i| routes[i][leg[i]]).collect();
-        vel = avoiding_velocities(&pos, &vel, &targets, radius, s, dt);
+        vel = avoiding_velocities(&pos, &vel, &targets, radius, boundary.as_ref(), s, dt);
         for i in 0..n {
-            let p = [pos[i][0] + vel[i][0] * dt, pos[i][1] + vel[i][1] * dt];
+            let mut p = [pos[i][0] + vel[i][0] * dt, pos[i][1] + vel[i][1] * dt];
+            if walls {
+                // RVO2's obstacle lines give way where they conflict with the discs' (measured:
+                // 5 cm through a hallway's wall in `scenarios/invented-3/hallway_swap6`), so
+                // the walls also stop a disc, as a real wall would.
+                p = inside_the_walls(&scenario.arena, p, radius);
+                vel[i] = [(p[0] - pos[i][0]) / dt, (p[1] - pos[i][1]) / dt];
+            }
             path[i] += dist(&pos[i], &p);
             pos[i] = p;
+            outside_m = outside_m.max(past_the_walls(&scenario.arena, p, radius));
         }
         tick += 1;
         closeness.record(&pos, scenario.d_safe, 2.0 * scenario.robot_radius);
@@ -117,7 +135,42 @@ pub fn run(scenario: &Scenario, radius: f64) -> OrcaRun {
         } else {
             1.0
         },
+        outside_m,
     }
+}
+
+/// The arena's boundary as one RVO2 obstacle, its corners clockwise: dodgy_2d (as RVO2) keeps
+/// agents out of the left side of each edge, so a clockwise loop keeps them inside it.
+fn arena_walls(arena: &Arena) -> Obstacle {
+    let [x0, y0] = arena.min.map(|v| v as f32);
+    let [x1, y1] = arena.max.map(|v| v as f32);
+    Obstacle::Closed {
+        vertices: vec![
+            Vec2::new(x0, y0),
+            Vec2::new(x0, y1),
+            Vec2::new(x1, y1),
+            Vec2::new(x1, y0),
+        ],
+    }
+}
+
+/// `p` moved into the arena shrunk by `radius` (where a disc touching a wall has its centre).
+fn inside_the_walls(arena: &Arena, p: [f64; 2], radius: f64) -> [f64; 2] {
+    std::array::from_fn(|k| {
+        let (lo, hi) = (arena.min[k] + radius, arena.max[k] - radius);
+        if lo <= hi {
+            p[k].clamp(lo, hi)
+        } else {
+            p[k]
+        }
+    })
+}
+
+/// How far a disc of `radius` at `p` reaches past the arena's walls (0 inside).
+fn past_the_walls(arena: &Arena, p: [f64; 2], radius: f64) -> f64 {
+    (0..2)
+        .map(|k| (arena.min[k] - (p[k] - radius)).max(p[k] + radius - arena.max[k]))
+        .fold(0.0, f64::max)
 }
 
 /// Pairs closer than `d_safe` and than contact, and the closest distance, over a run.
@@ -162,9 +215,11 @@ fn avoiding_velocities(
     vel: &[[f64; 2]],
     goals: &[[f64; 2]],
     radius: f64,
+    walls: Option<&Obstacle>,
     s: &MpcSettings,
     dt: f64,
 ) -> Vec<[f64; 2]> {
+    let obstacles: Vec<Cow<Obstacle>> = walls.into_iter().map(Cow::Borrowed).collect();
     let options = AvoidanceOptions {
         obstacle_margin: 0.0,
         time_horizon: 2.0,
@@ -200,7 +255,7 @@ fn avoiding_velocities(
                 .collect();
             let v = agents[i].compute_avoiding_velocity(
                 &neighbours,
-                &[],
+                &obstacles,
                 Vec2::new(pref[0] as f32, pref[1] as f32),
                 s.v_max as f32,
                 dt as f32,
@@ -236,13 +291,32 @@ mod tests {
             "swap",
         )
         .unwrap();
-        let footprint = run(&scenario, scenario.robot_radius);
-        let wider = run(&scenario, 0.125);
+        let footprint = run(&scenario, scenario.robot_radius, false);
+        let wider = run(&scenario, 0.125, false);
         for r in [&footprint, &wider] {
             assert_eq!(r.arrived, 2, "{r:?}");
         }
         assert!(footprint.min_distance < 0.24, "{footprint:?}");
         assert!(wider.min_distance > 0.245, "{wider:?}");
         assert!(wider.min_distance > footprint.min_distance + 0.03);
+    }
+
+    /// Six discs swapping ends in a 1 m hallway, three rows each way (the hand-made scene where
+    /// ORCA went furthest outside the arena): without walls they leave it, with `walls` they
+    /// stay inside and still arrive.
+    #[test]
+    fn the_walls_keep_orca_in_the_arena() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../scenarios/invented-3/hallway_swap6.toml");
+        let scenario = Scenario::load(&path).unwrap();
+        let open = run(&scenario, scenario.robot_radius, false);
+        let walled = run(&scenario, scenario.robot_radius, true);
+        assert!(open.outside_m > 0.03, "{open:?}");
+        assert!(walled.outside_m < 1e-9, "{walled:?}");
+        assert_eq!(
+            (open.arrived, walled.arrived),
+            (6, 6),
+            "{open:?}\n{walled:?}"
+        );
     }
 }

@@ -182,6 +182,41 @@ fn bench_dir_keeps_idle_robots_and_says_what_it_leaves_out() {
     assert!((bound - 3.0 / 0.22).abs() < 0.01, "{text}");
 }
 
+/// ORCA's discs have no walls unless `--orca-walls` gives them the arena's: the CSV says how far
+/// they went outside it (`orca_outside_m`), in the hand-made hallway where they went furthest.
+#[test]
+fn bench_says_how_far_orca_left_the_arena_and_orca_walls_keep_it_in() {
+    let dir = tmp("hallway-suite");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(
+        scenario("invented-3/hallway_swap6.toml"),
+        dir.join("hallway_swap6.toml"),
+    )
+    .unwrap();
+    let outside = |walls: bool| -> f64 {
+        let csv = tmp(&format!("hallway-walls-{walls}.csv"));
+        let mut cmd = fleet();
+        cmd.args(["bench", "--dir"])
+            .arg(&dir)
+            .arg("--csv")
+            .arg(&csv);
+        if walls {
+            cmd.arg("--orca-walls");
+        }
+        exits_with(&cmd.output().unwrap(), 0);
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        let header: Vec<&str> = lines[0].split(',').collect();
+        let row: Vec<&str> = lines[1].split(',').collect();
+        let col = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
+        assert_eq!(col("orca_arrived"), "6", "{text}");
+        col("orca_outside_m").parse().unwrap()
+    };
+    let (open, walled) = (outside(false), outside(true));
+    assert!(open > 0.03, "{open}");
+    assert_eq!(walled, 0.0);
+}
+
 /// `--alone` adds a row of every robot alone per suite, and its columns to the CSV.
 #[test]
 fn bench_alone_adds_a_row_and_csv_columns() {
