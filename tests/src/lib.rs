@@ -31,43 +31,56 @@ pub fn tmp(name: &str) -> PathBuf {
     scratch_dir("fleet-it").join(name)
 }
 
-/// This test process's scratch directory, `$TMPDIR/PREFIX-PID`, made on first use. The first use
-/// in a process also removes the `PREFIX-*` directories of test processes that have exited: the
-/// files of the last run stay to be looked at after a failure, and repeated runs do not pile up
-/// in the temporary directory (they did: 196 directories, 600 MB, after a day of test runs).
-/// Where a process is alive is read from `/proc`; without it (not Linux) nothing is removed.
+/// This test process's scratch directory, `$TMPDIR/PREFIX-RUN-PID` (`RUN`: the process that
+/// started the test binaries, `cargo test`; `PID`: this one), made on first use. The first use in
+/// a process also removes the `PREFIX-*` directories of earlier runs, whose processes have all
+/// exited: the files of the last run, every test binary's, stay to be read after a failure, and
+/// runs do not pile up in the temporary directory (they did: 196 directories, 600 MB, after a day
+/// of test runs). Whether a process is alive is read from `/proc`; without it (not Linux) nothing
+/// is removed.
 pub fn scratch_dir(prefix: &str) -> PathBuf {
     static SWEPT: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
     let tmp = std::env::temp_dir();
     let mut swept = SWEPT.lock().unwrap();
     if !swept.iter().any(|p| p == prefix) {
         swept.push(prefix.to_string());
-        remove_scratch_of_exited_processes(&tmp, prefix);
+        remove_scratch_of_earlier_runs(&tmp, prefix);
     }
-    let d = tmp.join(format!("{prefix}-{}", std::process::id()));
+    let d = tmp.join(format!(
+        "{prefix}-{}-{}",
+        std::os::unix::process::parent_id(),
+        std::process::id()
+    ));
     std::fs::create_dir_all(&d).unwrap();
     d
 }
 
-fn remove_scratch_of_exited_processes(tmp: &Path, prefix: &str) {
+/// Removes `tmp/PREFIX-N[-N…]` where no process `N` is alive (a run's starter and its test
+/// process; the older `PREFIX-PID` names too).
+fn remove_scratch_of_earlier_runs(tmp: &Path, prefix: &str) {
     if !Path::new("/proc/self").exists() {
         return;
     }
     let Ok(entries) = std::fs::read_dir(tmp) else {
         return;
     };
+    let alive = |pid: &u32| Path::new(&format!("/proc/{pid}")).exists();
     for entry in entries.flatten() {
         let name = entry.file_name();
-        let Some(pid) = name
+        let Some(pids) = name
             .to_str()
             .and_then(|n| n.strip_prefix(prefix))
             .and_then(|n| n.strip_prefix('-'))
-            .and_then(|n| n.parse::<u32>().ok())
+            .and_then(|n| {
+                n.split('-')
+                    .map(|p| p.parse::<u32>().ok())
+                    .collect::<Option<Vec<u32>>>()
+            })
         else {
             continue;
         };
-        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
-            // Another user's or a concurrent run's directory that we may not remove is left.
+        if !pids.iter().any(alive) {
+            // Another user's directory that we may not remove is left.
             let _ = std::fs::remove_dir_all(entry.path());
         }
     }
@@ -365,25 +378,33 @@ pub fn start_zenohd(args: &[&std::ffi::OsStr], port: u16) -> ChildGuard {
 mod scratch_tests {
     use super::*;
 
-    /// The sweep removes a directory of a process that cannot exist (beyond any `pid_max`) and
-    /// keeps this process's own and names that only look alike.
+    /// The sweep removes the directories of runs whose processes cannot exist (beyond any
+    /// `pid_max`), and keeps those of a run still going — this one's, and another test binary's
+    /// of the same run, whose starter is alive though it has exited — and names that only look
+    /// alike.
     #[test]
-    fn scratch_of_exited_processes_is_removed_and_the_rest_kept() {
+    fn scratch_of_earlier_runs_is_removed_and_the_rest_kept() {
         let tmp = std::env::temp_dir().join(format!("fleet-sweep-{}", std::process::id()));
-        let prefix = "probe";
-        let dead = tmp.join(format!("{prefix}-4000000000"));
-        let own = tmp.join(format!("{prefix}-{}", std::process::id()));
-        let alike = tmp.join(format!("{prefix}-4000000000.keep"));
-        let other = tmp.join("probes-4000000000");
-        for d in [&dead, &own, &alike, &other] {
+        let (prefix, gone, me) = ("probe", 4_000_000_000u32, std::process::id());
+        let run = std::os::unix::process::parent_id();
+        let dead_run = tmp.join(format!("{prefix}-{gone}-{}", gone + 1));
+        let old_name = tmp.join(format!("{prefix}-{gone}"));
+        let own = tmp.join(format!("{prefix}-{run}-{me}"));
+        let same_run = tmp.join(format!("{prefix}-{run}-{gone}"));
+        let alike = tmp.join(format!("{prefix}-{gone}.keep"));
+        let other = tmp.join(format!("probes-{gone}"));
+        for d in [&dead_run, &old_name, &own, &same_run, &alike, &other] {
             std::fs::create_dir_all(d.join("inner")).unwrap();
         }
-        remove_scratch_of_exited_processes(&tmp, prefix);
-        let kept = |d: &PathBuf| d.exists();
+        remove_scratch_of_earlier_runs(&tmp, prefix);
         if Path::new("/proc/self").exists() {
-            assert!(!kept(&dead), "{} not removed", dead.display());
+            for d in [&dead_run, &old_name] {
+                assert!(!d.exists(), "{} not removed", d.display());
+            }
         }
-        assert!(kept(&own) && kept(&alike) && kept(&other));
+        for d in [&own, &same_run, &alike, &other] {
+            assert!(d.exists(), "{} removed", d.display());
+        }
         std::fs::remove_dir_all(&tmp).unwrap();
     }
 }
