@@ -62,37 +62,55 @@ def reference(fleet, scene, args):
         sys.exit(f"{scene}: fleet reference failed:\n{run.stderr}")
 
 
-def last_robot_time(fleet, scene, settings, tmp):
-    """(seconds by kind, seconds over the straight line) of the robot that arrives last, and
-    every robot's give-way trips."""
+def traced_run(fleet, scene, settings, tmp):
+    """`fleet show` and `fleet reference --trace --steering` of a scene: the scenario (JSON),
+    {id: {tick: (x, y)}}, {id: {tick: heading}}, {(id, tick): steering},
+    {(id, tick): the robot it makes room for, or ""}, and {id: final goal}."""
     spec = json.loads(subprocess.check_output([fleet, "show", scene] + settings))
-    dt = spec["dt"]
-    tolerance = spec["controller"]["goal_tolerance"]
-    v_max = spec["controller"]["v_max"]
-    goal = {a["id"]: a["route"][-1] for a in spec["agents"] if a["route"]}
-    start = {a["id"]: a["start"] for a in spec["agents"]}
     trace, steering = os.path.join(tmp, "trace.csv"), os.path.join(tmp, "steering.csv")
     reference(fleet, scene, ["--trace", trace, "--steering", steering] + settings)
-    pos = collections.defaultdict(dict)
+    pos, heading = collections.defaultdict(dict), collections.defaultdict(dict)
     for row in csv.DictReader(open(trace)):
-        pos[int(row["id"])][int(row["tick"])] = (float(row["x"]), float(row["y"]))
-    kind = {}
+        i, t = int(row["id"]), int(row["tick"])
+        pos[i][t] = (float(row["x"]), float(row["y"]))
+        heading[i][t] = float(row["theta"])
+    kind, making_room_for = {}, {}
     for row in csv.DictReader(open(steering)):
-        kind[(int(row["id"]), int(row["tick"]))] = row["steering"]
+        key = (int(row["id"]), int(row["tick"]))
+        kind[key] = row["steering"]
+        making_room_for[key] = row["giving_way_to"]
+    goal = {a["id"]: a["route"][-1] for a in spec["agents"] if a["route"]}
+    return spec, pos, heading, kind, making_room_for, goal
 
-    def home(i, t):
-        return math.dist(pos[i][t], goal[i]) < tolerance
 
-    # Arrival: the first tick from which the robot stays within the tolerance to the end.
+def arrivals(pos, goal, tolerance):
+    """{id: arrival tick}: the first tick from which the robot stays within the tolerance of its
+    goal to the end."""
     arrival = {}
     for i in goal:
         ticks = sorted(pos[i])
         last = ticks[-1]
         for t in reversed(ticks):
-            if not home(i, t):
+            if math.dist(pos[i][t], goal[i]) >= tolerance:
                 break
             last = t
         arrival[i] = last
+    return arrival
+
+
+def last_robot_time(fleet, scene, settings, tmp):
+    """(seconds by kind, seconds over the straight line) of the robot that arrives last, and
+    every robot's give-way trips."""
+    spec, pos, _, kind, _, goal = traced_run(fleet, scene, settings, tmp)
+    dt = spec["dt"]
+    tolerance = spec["controller"]["goal_tolerance"]
+    v_max = spec["controller"]["v_max"]
+    start = {a["id"]: a["start"] for a in spec["agents"]}
+
+    def home(i, t):
+        return math.dist(pos[i][t], goal[i]) < tolerance
+
+    arrival = arrivals(pos, goal, tolerance)
     trips = give_way_trips(pos, kind, goal, tolerance, dt)
     robot = max(arrival, key=lambda i: arrival[i])
     first_home = next((t for t in sorted(pos[robot]) if home(robot, t)), None)

@@ -440,6 +440,48 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
     assert!(seconds("out_total_s") >= seconds("out_median_s"), "{out}");
 }
 
+/// `scripts/follow_robot.py` follows, by default, the robot that arrives last (the summary's
+/// latest arrival), every fifth tick of the trace, with its three nearest neighbours, none of
+/// them closer than the run's closest pair.
+#[test]
+fn follow_robot_prints_the_last_robot_every_fifth_tick() {
+    let scene = crowded_scene("follow8");
+    let summary = tmp("follow8.json");
+    let r = fleet()
+        .arg("reference")
+        .arg(&scene)
+        .arg("--summary")
+        .arg(&summary)
+        .output()
+        .unwrap();
+    exits_with(&r, 0);
+    let s: common::messages::Summary =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let last = s
+        .per_agent
+        .iter()
+        .max_by(|a, b| a.time_s.unwrap().total_cmp(&b.time_s.unwrap()))
+        .unwrap();
+    let out = run_script("follow_robot.py", &scene);
+    let mut lines = out.lines();
+    let head = lines.next().unwrap();
+    assert!(
+        head.contains(&format!("arrives at {:.1} s", last.time_s.unwrap())),
+        "{head}"
+    );
+    let rows: Vec<&str> = lines.skip(1).collect();
+    assert_eq!(rows.len() as u64, (s.ticks + 1).div_ceil(5), "{out}");
+    for row in rows {
+        let near: Vec<f64> = row
+            .split_whitespace()
+            .filter_map(|w| w.split_once(':'))
+            .map(|(_, d)| d.parse().unwrap())
+            .collect();
+        assert_eq!(near.len(), 3, "{row}");
+        assert!(near.iter().all(|&d| d >= s.min_distance - 0.005), "{row}");
+    }
+}
+
 #[test]
 fn paper_mode_failure_exits_three() {
     let r = fleet()
