@@ -316,6 +316,17 @@ fn reference_writes_what_every_robot_steered_for() {
     }
 }
 
+/// Runs `fleet reference SCENE` with the given output flags (`("--trace", path)`, …) and checks
+/// that it exits 0.
+fn reference_writing(scene: &std::path::Path, outputs: &[(&str, &std::path::Path)]) {
+    let mut cmd = fleet();
+    cmd.arg("reference").arg(scene);
+    for (flag, path) in outputs {
+        cmd.arg(flag).arg(path);
+    }
+    exits_with(&cmd.output().unwrap(), 0);
+}
+
 /// Runs `scripts/NAME SCENE` with this build's `fleet`; its stdout, once it has exited 0.
 fn run_script(name: &str, scene: &std::path::Path) -> String {
     let r = Command::new("python3")
@@ -335,14 +346,7 @@ fn run_script(name: &str, scene: &std::path::Path) -> String {
 fn turning_counts_the_reversals_of_the_turn_rate_in_the_trace() {
     let scene = crowded_scene("turning8");
     let trace = tmp("turning8-trace.csv");
-    let r = fleet()
-        .arg("reference")
-        .arg(&scene)
-        .arg("--trace")
-        .arg(&trace)
-        .output()
-        .unwrap();
-    exits_with(&r, 0);
+    reference_writing(&scene, &[("--trace", &trace)]);
     let mut poses: std::collections::BTreeMap<(u32, u64), [f64; 3]> = Default::default();
     for line in std::fs::read_to_string(&trace).unwrap().lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
@@ -386,16 +390,10 @@ fn turning_counts_the_reversals_of_the_turn_rate_in_the_trace() {
 fn where_time_goes_accounts_for_the_last_robots_time() {
     let scene = crowded_scene("where8");
     let (summary, steering) = (tmp("where8.json"), tmp("where8-steering.csv"));
-    let r = fleet()
-        .arg("reference")
-        .arg(&scene)
-        .arg("--summary")
-        .arg(&summary)
-        .arg("--steering")
-        .arg(&steering)
-        .output()
-        .unwrap();
-    exits_with(&r, 0);
+    reference_writing(
+        &scene,
+        &[("--summary", &summary), ("--steering", &steering)],
+    );
     let s: common::messages::Summary =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     let out = run_script("where_time_goes.py", &scene);
@@ -447,14 +445,7 @@ fn where_time_goes_accounts_for_the_last_robots_time() {
 fn follow_robot_prints_the_last_robot_every_fifth_tick() {
     let scene = crowded_scene("follow8");
     let summary = tmp("follow8.json");
-    let r = fleet()
-        .arg("reference")
-        .arg(&scene)
-        .arg("--summary")
-        .arg(&summary)
-        .output()
-        .unwrap();
-    exits_with(&r, 0);
+    reference_writing(&scene, &[("--summary", &summary)]);
     let s: common::messages::Summary =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     let last = s
