@@ -34,7 +34,10 @@ def main():
             value = args.pop(0)
             if not value.isdigit():
                 refuse(f"{arg} takes a whole number, not {value!r}")
-            robot, every = (int(value), every) if arg == "--robot" else (robot, max(1, int(value)))
+            if arg == "--robot":
+                robot = int(value)
+            else:
+                every = max(1, int(value))
         else:
             rest.append(arg)
     settings, scenes = settings_and_scenes(rest, __doc__)
@@ -53,11 +56,14 @@ def main():
         refuse(f"{scenes[0]}: no robot {robot} (robots: {sorted(pos)})")
     dt = spec["dt"]
     to_goal = lambda i, t: math.dist(pos[i][t], goal[i]) if i in goal else float("nan")
-    print(
-        f"{spec['name']}: robot {robot}, goal {goal.get(robot)}, "
-        + (f"arrives at {arrival[robot] * dt:.1f} s" if robot in arrival else "no goal")
-        + f"; every {every} ticks"
-    )
+    end = max(pos[robot])
+    if robot not in goal:
+        when = "no goal"
+    elif to_goal(robot, end) >= spec["controller"]["goal_tolerance"]:
+        when = "not at its goal when the run ends"
+    else:
+        when = f"arrives at {arrival[robot] * dt:.1f} s"
+    print(f"{spec['name']}: robot {robot}, goal {goal.get(robot)}, {when}; every {every} ticks")
     print("t_s     x      y   heading  to_goal  steering            nearest (id:distance steering (to its goal))")
     for t in sorted(pos[robot])[::every]:
         x, y = pos[robot][t]

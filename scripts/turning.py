@@ -21,17 +21,13 @@ per scene and over all of them. Usage:
 
 The fleet binary is $FLEET, else the one `cargo build` puts in $CARGO_TARGET_DIR (scripts/env.sh).
 """
-import collections
-import csv
-import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 
 # One rule for the binary, its exit codes and the command line, shared with where_time_goes.py.
-from where_time_goes import fleet_binary, reference, settings_and_scenes
+from where_time_goes import fleet_binary, settings_and_scenes, traced_run
 
 DRIVING = 0.1  # m/s
 TURNING = 0.3  # rad/s
@@ -39,16 +35,9 @@ TURNING = 0.3  # rad/s
 
 def turning(fleet, scene, settings, tmp):
     """(driving ticks, driving seconds, sum |omega|, sum |d omega/dt|, reversals) of one scene."""
-    dt = json.loads(subprocess.check_output([fleet, "show", scene] + settings))["dt"]
-    trace = os.path.join(tmp, "trace.csv")
-    reference(fleet, scene, ["--trace", trace] + settings)
-    poses = collections.defaultdict(dict)
-    for row in csv.DictReader(open(trace)):
-        poses[int(row["id"])][int(row["tick"])] = (
-            float(row["x"]),
-            float(row["y"]),
-            float(row["theta"]),
-        )
+    spec, pos, heading, *_ = traced_run(fleet, scene, settings, tmp)
+    dt = spec["dt"]
+    poses = {i: {t: pos[i][t] + (heading[i][t],) for t in pos[i]} for i in pos}
     n = 0
     sum_w = sum_dw = 0.0
     reversals = 0

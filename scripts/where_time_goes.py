@@ -66,7 +66,10 @@ def traced_run(fleet, scene, settings, tmp):
     """`fleet show` and `fleet reference --trace --steering` of a scene: the scenario (JSON),
     {id: {tick: (x, y)}}, {id: {tick: heading}}, {(id, tick): steering},
     {(id, tick): the robot it makes room for, or ""}, and {id: final goal}."""
-    spec = json.loads(subprocess.check_output([fleet, "show", scene] + settings))
+    show = subprocess.run([fleet, "show", scene] + settings, capture_output=True, text=True)
+    if show.returncode != 0:
+        sys.exit(f"{scene}: fleet show failed:\n{show.stderr}")
+    spec = json.loads(show.stdout)
     trace, steering = os.path.join(tmp, "trace.csv"), os.path.join(tmp, "steering.csv")
     reference(fleet, scene, ["--trace", trace, "--steering", steering] + settings)
     pos, heading = collections.defaultdict(dict), collections.defaultdict(dict)
